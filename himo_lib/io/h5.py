@@ -1,0 +1,275 @@
+"""OpenSceneFlow-style HDF5 scenes (reference-method.md §1.1–1.2): the only module that imports h5py.
+
+Layout: one HDF5 file per log; one top-level group per frame, named by its timestamp (AV2: the
+sweep timestamp in ns; Scania: the frame number). Per-frame datasets:
+
+=====================  =========  ========  ====================================================
+dataset                shape      dtype     meaning
+=====================  =========  ========  ====================================================
+``lidar``              (N,3|4)    float32   points, metres (4th column = intensity if present)
+``pose``               (4,4)      float64   ego → world (float32 accepted)
+``lidar_dt``           (N,)       float32   seconds after the sweep start
+``lidar_id``           (N,)       uint8     LiDAR index
+``ground_mask``        (N,)       bool      True = ground
+``ego_motion``         (4,4)      float32   ego(t+1) ← ego(t) (optional)
+``flow``               (N,3)      float32   GT full flow to the next frame, incl. ego motion
+``flow_is_valid``      (N,)       bool      GT flow validity
+``flow_category_indices`` (N,)    uint8     0 = none, 1..30 av2 categories
+``flow_instance_id``   (N,)       int16/32  0 = background
+``gt_undistorted``     (N,3)      float32   exact undistorted points (himo simulator only)
+=====================  =========  ========  ====================================================
+
+HiMo results are added to a copy of the scene, per frame: ``lidar_undistorted`` (N,3) float32,
+``comp_dis`` (N,3) float32 (the correction D) and ``flow_est`` (N,3) float32 (estimated residual
+flow, ego motion removed), plus ``dynamic_est`` (N,) bool when the estimator gives one. Point order
+is the input's and every input point appears.
+
+The sensor period is read from the root attribute ``sensor_period_s`` when present, else from the
+median spacing of the frame keys when they are nanosecond timestamps; otherwise the caller must
+give it (Scania files key frames by number).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+from pathlib import Path
+from typing import Iterable, Optional
+
+import numpy as np
+
+from ..errors import FormatError, InputError
+from ..types import Frame, FrameGT, FrameResult, Scene, SceneResult
+
+__all__ = ["read_scene", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
+           "RESULT_DATASETS"]
+
+log = logging.getLogger(__name__)
+
+RESULT_DATASETS = ("lidar_undistorted", "comp_dis", "flow_est", "dynamic_est")
+
+
+def _h5py():
+    import h5py  # the one import of h5py in the project
+
+    return h5py
+
+
+def infer_sensor_period(timestamps_ns: Iterable[int]) -> Optional[float]:
+    """Median frame spacing in seconds, if the keys look like nanosecond times (1 ms .. 10 s apart)."""
+    ts = np.asarray(sorted(timestamps_ns), dtype=np.float64)
+    if ts.size < 2:
+        return None
+    med = float(np.median(np.diff(ts)))
+    if 1e6 <= med <= 1e10:
+        return med * 1e-9
+    return None
+
+
+def _frame_keys(h5file) -> list[str]:
+    keys = []
+    for k in h5file.keys():
+        if not isinstance(h5file[k], _h5py().Group):
+            continue
+        keys.append(k)
+    try:
+        keys.sort(key=lambda k: int(k))
+    except ValueError:
+        raise FormatError("frame groups", f"names {keys[:3]}... are not integer timestamps",
+                          "name each frame group by its timestamp in ns (or frame number)") from None
+    return keys
+
+
+def _read(group, name: str, required: bool = False):
+    if name not in group:
+        if required:
+            raise InputError(f"{group.name.lstrip('/')}/{name}", "dataset is missing",
+                             "OpenSceneFlow frames need 'lidar', 'pose' and 'lidar_dt'")
+        return None
+    try:
+        return group[name][()]
+    except Exception as exc:
+        raise FormatError(f"{group.name.lstrip('/')}/{name}", f"cannot be read ({exc})",
+                          "the file is damaged or truncated; re-export it") from exc
+
+
+def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = None,
+               with_gt: bool = True) -> Scene:
+    """Read an OpenSceneFlow HDF5 scene.
+
+    Args:
+        path: the ``.h5`` file.
+        sensor_period_s: T_sensor override; when None it comes from the file (see module doc).
+        with_gt: also read ground-truth datasets when present.
+    Raises:
+        FormatError: not an HDF5 file, truncated, or frames not keyed by integers.
+        InputError: a frame violates the frame model (names the group and dataset).
+    """
+    h5py = _h5py()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), "file does not exist")
+    try:
+        f = h5py.File(path, "r")
+    except Exception as exc:
+        raise FormatError(str(path), f"is not a readable HDF5 file ({exc})",
+                          "send an OpenSceneFlow .h5 scene; check the upload is complete") from exc
+    with f:
+        keys = _frame_keys(f)
+        if not keys:
+            raise FormatError(str(path), "has no frame groups",
+                              "each frame must be a top-level group named by its timestamp")
+        frames = []
+        for key in keys:
+            g = f[key]
+            prefix = f"{key}/"
+            lidar = _read(g, "lidar", required=True)
+            lidar = np.asarray(lidar)
+            intensity = None
+            if lidar.ndim == 2 and lidar.shape[1] == 4:
+                intensity, lidar = lidar[:, 3], lidar[:, :3]
+            if intensity is None:
+                intensity = _read(g, "intensity")
+            pose = _read(g, "pose")
+            if pose is None:
+                raise InputError(f"{key}/pose", "dataset is missing",
+                                 "every frame needs its 4x4 ego-to-world pose")
+            gt = None
+            if with_gt:
+                flow = _read(g, "flow")
+                cat = _read(g, "flow_category_indices")
+                inst = _read(g, "flow_instance_id")
+                if flow is not None or cat is not None:
+                    n = len(lidar)
+                    valid = _read(g, "flow_is_valid")
+                    gt = FrameGT(
+                        flow=flow,
+                        flow_is_valid=np.ones(n, bool) if valid is None else valid,
+                        instance_id=np.zeros(n, np.int32) if inst is None else inst,
+                        category=np.zeros(n, np.uint8) if cat is None else cat,
+                        undistorted=_read(g, "gt_undistorted"),
+                    )
+            dt = _read(g, "lidar_dt", required=True)
+            frames.append(Frame.build(
+                prefix=prefix, timestamp_ns=int(key), key=key, points=lidar, lidar_dt_s=dt,
+                lidar_id=_read(g, "lidar_id"), world_T_ego=pose, intensity=intensity,
+                ground_mask=_read(g, "ground_mask"), ego_next_T_ego=_read(g, "ego_motion"), gt=gt))
+        attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
+        for k, v in list(attrs.items()):
+            if isinstance(v, bytes):
+                attrs[k] = v.decode()
+    period = sensor_period_s
+    if period is None:
+        period = attrs.get("sensor_period_s")
+    if period is None:
+        period = infer_sensor_period(int(k) for k in keys)
+    if period is None:
+        raise InputError("sensor_period_s", "cannot be inferred: the file has no 'sensor_period_s' "
+                         "attribute and its frame keys are not nanosecond timestamps",
+                         "pass the sensor rate (e.g. --sensor-hz 10)")
+    attrs.setdefault("source", str(path))
+    return Scene(frames=tuple(frames), sensor_period_s=float(period), scene_id=path.stem, attrs=attrs)
+
+
+def _write_frame(g, frame: Frame) -> None:
+    g.create_dataset("lidar", data=frame.points.astype(np.float32))
+    g.create_dataset("pose", data=frame.world_T_ego.astype(np.float64))
+    g.create_dataset("lidar_dt", data=frame.lidar_dt_s.astype(np.float32))
+    g.create_dataset("lidar_id", data=frame.lidar_id.astype(np.uint8))
+    if frame.ground_mask is not None:
+        g.create_dataset("ground_mask", data=frame.ground_mask.astype(bool))
+    if frame.intensity is not None:
+        g.create_dataset("intensity", data=frame.intensity.astype(np.float32))
+    if frame.ego_next_T_ego is not None:
+        g.create_dataset("ego_motion", data=frame.ego_next_T_ego.astype(np.float32))
+    gt = frame.gt
+    if gt is not None:
+        if gt.flow is not None:
+            g.create_dataset("flow", data=gt.flow.astype(np.float32))
+        g.create_dataset("flow_is_valid", data=gt.flow_is_valid.astype(bool))
+        g.create_dataset("flow_category_indices", data=gt.category.astype(np.uint8))
+        g.create_dataset("flow_instance_id", data=gt.instance_id.astype(np.int32))
+        if gt.undistorted is not None:
+            g.create_dataset("gt_undistorted", data=gt.undistorted.astype(np.float32))
+
+
+def _set_attrs(f, attrs: dict) -> None:
+    for k, v in attrs.items():
+        if v is None:
+            continue
+        if isinstance(v, (str, int, float, bool, np.integer, np.floating)):
+            f.attrs[k] = v
+        else:
+            f.attrs[k] = str(v)
+
+
+def write_scene(scene: Scene, path: str | os.PathLike) -> Path:
+    """Write ``scene`` as an OpenSceneFlow HDF5 file (atomically: temp file, then rename)."""
+    h5py = _h5py()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        _set_attrs(f, {**scene.attrs, "sensor_period_s": scene.sensor_period_s})
+        for frame in scene.frames:
+            _write_frame(f.create_group(frame.key), frame)
+    os.replace(tmp, path)
+    return path
+
+
+def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optional[Scene] = None,
+                 source: Optional[str | os.PathLike] = None) -> Path:
+    """Write HiMo results into a copy of the input scene.
+
+    The copy is of ``source`` (the input file, byte for byte, so every dataset users had is kept)
+    when given, else ``scene`` is written first. Per frame, ``lidar_undistorted``, ``comp_dis``,
+    ``flow_est`` (and ``dynamic_est``) are added, replacing earlier results of the same names.
+    """
+    h5py = _h5py()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    if source is not None:
+        shutil.copyfile(source, tmp)
+    elif scene is not None:
+        write_scene(scene, tmp)
+    else:
+        raise ValueError("write_result needs the input scene or its source file")
+    with h5py.File(tmp, "r+") as f:
+        f.attrs["himo_estimator"] = result.estimator
+        f.attrs["sensor_period_s"] = result.sensor_period_s
+        for fr in result.frames:
+            if fr.key not in f:
+                raise InputError(fr.key, "frame of the result is not in the scene file")
+            g = f[fr.key]
+            n = g["lidar"].shape[0]
+            if fr.comp_dis.shape != (n, 3):
+                raise ValueError(f"result for frame {fr.key} has {fr.comp_dis.shape[0]} rows for {n} points")
+            for name, arr in (("lidar_undistorted", fr.points_undistorted), ("comp_dis", fr.comp_dis),
+                              ("flow_est", fr.flow_est), ("dynamic_est", fr.dynamic)):
+                if name in g:
+                    del g[name]
+                if arr is not None:
+                    g.create_dataset(name, data=arr.astype(bool if name == "dynamic_est" else np.float32))
+    os.replace(tmp, path)
+    return path
+
+
+def read_result_arrays(path: str | os.PathLike, name: str = "comp_dis") -> dict[str, np.ndarray]:
+    """Per-frame result dataset ``name`` of a result file, keyed by frame key (frames lacking it are skipped)."""
+    h5py = _h5py()
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except Exception as exc:
+        raise FormatError(str(path), f"is not a readable HDF5 file ({exc})") from exc
+    out = {}
+    with f:
+        for key in _frame_keys(f):
+            if name in f[key]:
+                out[key] = np.asarray(f[key][name][()])
+    if not out:
+        raise InputError(f"{path}:{name}", "no frame has this dataset",
+                         "pass a file written by 'himo undistort'")
+    return out
