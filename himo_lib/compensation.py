@@ -1,0 +1,83 @@
+"""HiMo compensation (paper Sec. III-B, Eqs. 1–2; reference-method.md §2.1).
+
+For every point p of a sweep with firing time ``lidar_dt`` (seconds after the sweep start):
+
+    r(p)  = F_est(p) − pose_flow(p)                 residual (non-ego) flow over one period
+    ΔT(p) = max_over_frame(lidar_dt) − lidar_dt(p)   time to the sweep's last point, ≥ 0
+    D(p)  = r(p) / T_sensor · ΔT(p)                  correction vector (Eq. 1 with V = F / T, Eq. 2)
+    p'    = p + D(p)
+
+Every point moves forward in time to the sweep's latest observation. Conventions kept from the
+reference implementation, and where we differ:
+
+* The max in ΔT is over **all points of the frame** (all LiDARs, ground included), never a
+  per-LiDAR or per-object max. The paper says "the last point in this LiDAR scan"; the reference
+  code uses the frame-wide max and we follow the code, because for a multi-LiDAR rig the copies of
+  an object seen by different LiDARs must be moved to one common time to coincide.
+* T_sensor is the scene's measured sensor period (``Scene.sensor_period_s``), **not** the
+  reference's hard-coded 0.1 s: the reference's flow is "one frame interval" and V = F / T is only
+  right with the true interval (AV2 sweeps are 100.2 ms apart; other rigs run at 20 Hz).
+* r is a displacement in the next frame's axes applied in the current frame's axes; the small
+  ego-rotation mismatch is ignored, as in the reference.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import pose_flow, relative_pose
+from .types import Frame, Scene
+
+__all__ = ["time_to_last_point", "correction_vectors", "compensate_points", "next_T_cur",
+           "residual_from_full_flow"]
+
+
+def time_to_last_point(lidar_dt_s: np.ndarray) -> np.ndarray:
+    """ΔT(p) = max(lidar_dt) − lidar_dt(p) over the whole frame; (N,) float32 seconds, ≥ 0."""
+    dt = np.asarray(lidar_dt_s, dtype=np.float64)
+    return (dt.max() - dt).astype(np.float32)
+
+
+def correction_vectors(residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
+                       sensor_period_s: float) -> np.ndarray:
+    """D = r / T · ΔT (paper Eqs. 1–2); (N, 3) float32 metres.
+
+    Args:
+        residual_flow: (N, 3) residual (non-ego) flow over one sensor period, metres.
+        lidar_dt_s: (N,) firing time after the sweep start, seconds.
+        sensor_period_s: T_sensor, seconds.
+    """
+    r = np.asarray(residual_flow, dtype=np.float64)
+    dT = time_to_last_point(lidar_dt_s).astype(np.float64)
+    return (r * (dT / float(sensor_period_s))[:, None]).astype(np.float32)
+
+
+def compensate_points(points: np.ndarray, residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
+                      sensor_period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted points ``p + D`` and ``D`` itself, both (N, 3) float32."""
+    d = correction_vectors(residual_flow, lidar_dt_s, sensor_period_s)
+    return (np.asarray(points, dtype=np.float32) + d).astype(np.float32), d
+
+
+def next_T_cur(scene: Scene, index: int) -> np.ndarray:
+    """Ego motion from frame ``index`` to the next sweep, ``ego(t+1) ← ego(t)`` (4×4 float64).
+
+    Uses the frame's ``ego_motion`` when stored (the reference does the same), else
+    ``inv(pose[t+1]) @ pose[t]``; on the last frame without ``ego_motion`` the previous step's
+    motion is repeated (constant velocity).
+    """
+    frames = scene.frames
+    f = frames[index]
+    if f.ego_next_T_ego is not None:
+        return f.ego_next_T_ego
+    if index + 1 < len(frames):
+        return relative_pose(f.world_T_ego, frames[index + 1].world_T_ego)
+    if index >= 1:
+        # constant velocity: the motion prev→cur, expressed in cur's frame, repeated
+        return relative_pose(frames[index - 1].world_T_ego, f.world_T_ego)
+    return np.eye(4)
+
+
+def residual_from_full_flow(frame: Frame, full_flow: np.ndarray, ego_next_T_ego: np.ndarray) -> np.ndarray:
+    """Residual flow = full flow (incl. ego motion) − pose flow; (N, 3) float32."""
+    return (np.asarray(full_flow, dtype=np.float32) - pose_flow(frame.points, ego_next_T_ego)).astype(np.float32)

@@ -1,0 +1,45 @@
+"""Scene-flow estimators behind one interface, and their registry.
+
+Adding an estimator = one module with a ``build(**cfg)`` factory + one line in :data:`REGISTRY`.
+Modules are imported only when their estimator is requested, so heavy dependencies (torch,
+onnxruntime) cost nothing to users of the others.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from ..errors import ConfigError
+from .base import Estimator, FlowEstimate, FrameWindow, window
+
+__all__ = ["REGISTRY", "DESCRIPTIONS", "build_estimator", "available", "Estimator", "FlowEstimate",
+           "FrameWindow", "window"]
+
+#: name → "module:factory" (relative to this package).
+REGISTRY: dict[str, str] = {
+    "none": ".simple:build_none",
+    "gt": ".simple:build_gt",
+}
+
+DESCRIPTIONS: dict[str, str] = {
+    "none": "ego-motion compensation only (no object motion correction; the baseline)",
+    "gt": "oracle: the scene's ground-truth flow (needs GT in the input; for testing)",
+}
+
+
+def available() -> list[str]:
+    return list(REGISTRY)
+
+
+def build_estimator(name: str, **cfg) -> Estimator:
+    """Instantiate the estimator ``name`` with options ``cfg``; unknown names raise ConfigError."""
+    spec = REGISTRY.get(name)
+    if spec is None:
+        raise ConfigError(f"unknown estimator {name!r}; choose one of: {', '.join(REGISTRY)}")
+    module, _, factory = spec.partition(":")
+    try:
+        mod = importlib.import_module(module, __name__)
+    except ImportError as exc:  # a missing optional dependency
+        raise ConfigError(f"estimator {name!r} needs an optional dependency ({exc.name}); "
+                          f"install it with: pip install 'himo[all]'") from exc
+    return getattr(mod, factory)(**cfg)
