@@ -1,0 +1,274 @@
+"""The ``himo`` command line: simulate, undistort, eval, export-zip, plot and the embedded demo.
+
+Every command maps library errors to one line ``error: <field>: <problem> (fix: ...)`` and exit
+status 2; there are no tracebacks for bad input.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import click
+
+from . import __version__
+from .errors import HimoError
+from .estimators import DESCRIPTIONS
+
+log = logging.getLogger("himo")
+
+
+def _friendly(fn):
+    """Turn library errors (bad input, unknown names) into a one-line message and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except HimoError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except (OSError, MemoryError) as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+def _period(sensor_hz: Optional[float]) -> Optional[float]:
+    if sensor_hz is None:
+        return None
+    if not sensor_hz > 0:
+        raise click.BadParameter("must be > 0", param_hint="--sensor-hz")
+    return 1.0 / sensor_hz
+
+
+_SENSOR_HZ = click.option("--sensor-hz", type=float, default=None,
+                          help="LiDAR rotation rate in Hz (T = 1/rate). Default: from the file "
+                               "(its 'sensor_period_s' attribute or the spacing of its ns frame keys).")
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="himo")
+@click.option("-v", "--verbose", count=True, help="More logging (-v info, -vv debug).")
+def main(verbose: int) -> None:
+    """HiMo: remove the motion distortion of moving objects from LiDAR point clouds.
+
+    Inputs are OpenSceneFlow-style HDF5 scenes, Argoverse 2 log folders, or raw Ouster
+    recordings (.pcap/.osf). Start with `himo demo`.
+    """
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(verbose, 2)],
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+@main.command()
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Scene file to write (OpenSceneFlow HDF5, with exact ground truth).")
+@click.option("--rig", type=click.Choice(["av2", "truck"]), default="av2", show_default=True,
+              help="av2: two roof LiDARs in opposite phase; truck: six LiDARs at different mounts and phases.")
+@click.option("--frames", type=click.IntRange(2, 1000), default=5, show_default=True,
+              help="Number of consecutive sweeps.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the traffic and noise.")
+@click.option("--sensor-hz", type=float, default=10.0, show_default=True, help="LiDAR rotation rate in Hz.")
+@_friendly
+def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float) -> None:
+    """Simulate a highway sequence with a rolling-shutter multi-LiDAR rig."""
+    from .io.h5 import write_scene
+    from .sim import simulate as run_sim
+
+    scene = run_sim(rig=rig, frames=frames, seed=seed, sensor_hz=sensor_hz, progress=True)
+    write_scene(scene, output)
+    n = sum(f.num_points for f in scene.frames) // len(scene)
+    click.echo(f"wrote {output}: {len(scene)} frames, ~{n} points per frame, rig {rig}, seed {seed}")
+
+
+@main.command()
+@click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Result file: a copy of the scene with lidar_undistorted, comp_dis and flow_est per frame.")
+@click.option("--estimator", "-e", default="none", show_default=True,
+              help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items())
+              + ". (Real estimators and a new default come with the estimator issue.)")
+@_SENSOR_HZ
+@_friendly
+def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float]) -> None:
+    """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording)."""
+    from .estimators import build_estimator
+    from .io import load_scene, scene_kind
+    from .io.h5 import write_result
+    from .pipeline import undistort_scene
+
+    est = build_estimator(estimator)  # fail on a bad name before reading anything
+    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    result = undistort_scene(scene, est, progress=True)
+    src = scene_path if scene_kind(scene_path) == "h5" else None
+    write_result(result, output, scene=scene, source=src)
+    t = result.timings_s["per_frame"]
+    click.echo(f"wrote {output}: {len(result.frames)} frames, estimator {result.estimator}, "
+               f"median {sorted(t)[len(t) // 2] * 1e3:.1f} ms per frame")
+
+
+@main.command(name="eval")
+@click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
+@click.option("--result", "result_path", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              default=None, help="Result of `himo undistort`. Without it the input is scored as it is "
+                                 "(the distortion baseline, ego-motion compensation only).")
+@click.option("--json", "as_json", is_flag=True,
+              help="Print one JSON object: 'reference' and 'per_object' aggregations, each with CAR, "
+                   "OTHERS and Total ('cde', 'mpe' in metres, plus counts), and the three-way EPE.")
+@click.option("--preset", type=click.Choice(["av2", "scania", "highway"]), default=None,
+              help="Evaluation masks and thresholds. Default: the scene's 'eval_preset' attribute, else av2.")
+@click.option("--min-speed", type=float, default=None,
+              help="Minimum mean GT speed of an evaluated object, m/s (preset default: 3.0 av2, 1.5 highway/scania).")
+@click.option("--max-range", type=float, default=None, help="xy radius of evaluated points, m (default 35).")
+@click.option("--min-points", type=int, default=None, help="Minimum points of an evaluated object (default 10).")
+@click.option("--instances", is_flag=True, help="With --json, also list every evaluated instance.")
+@_SENSOR_HZ
+@_friendly
+def eval_cmd(scene_path: Path, result_path: Optional[Path], as_json: bool, preset: Optional[str],
+             min_speed: Optional[float], max_range: Optional[float], min_points: Optional[int],
+             instances: bool, sensor_hz: Optional[float]) -> None:
+    """Print the paper's CDE / MPE table (CAR, OTHERS, Total) for SCENE, before or after HiMo."""
+    from .io import load_scene
+    from .io.h5 import read_result_arrays
+    from .metrics import evaluate_scene, format_table, get_preset
+
+    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    cfg = get_preset(preset, scene).with_(min_speed_mps=min_speed, max_range_m=max_range,
+                                          min_points=min_points)
+    comp = resid = None
+    label = "ego-motion compensation only"
+    if result_path is not None:
+        comp = read_result_arrays(result_path, "comp_dis")
+        resid = read_result_arrays(result_path, "flow_est")
+        label = f"HiMo ({_result_estimator(result_path)})"
+    rep = evaluate_scene(scene, comp, resid, cfg=cfg, label=label)
+    if as_json:
+        click.echo(json.dumps(rep.to_json(with_instances=instances), indent=2))
+    else:
+        click.echo(format_table([rep]))
+        click.echo("")
+        click.echo(format_table([rep], "per_object"))
+        _echo_epe(rep.epe)
+
+
+def _result_estimator(path: Path) -> str:
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        v = f.attrs.get("himo_estimator", "?")
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _echo_epe(epe: dict) -> None:
+    if not epe.get("frames"):
+        return
+    r, w = epe["reference"], epe["weighted"]
+    fmt = lambda v: "-" if v is None else f"{100 * v:.2f}"  # noqa: E731
+    click.echo(f"\nthree-way EPE (cm), {epe['frames']} frames: mean {fmt(r['three_way'])}  "
+               f"FD {fmt(r['FD'])}  FS {fmt(r['FS'])}  BS {fmt(r['BS'])}   "
+               f"(point-weighted: FD {fmt(w['FD'])} FS {fmt(w['FS'])} BS {fmt(w['BS'])})")
+
+
+@main.command(name="export-zip")
+@click.argument("results", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Zip to write: <scene>/<timestamp>.feather with float32 comp_dis_{x,y,z}_m, "
+                   "one row per input point in input order.")
+@_friendly
+def export_zip(results: tuple[Path, ...], output: Path) -> None:
+    """Pack RESULTS (files of `himo undistort`) into a HiMo leaderboard submission zip."""
+    from .io.h5 import read_result_arrays
+    from .io.leaderboard import write_submission_zip
+    from .types import FrameResult, SceneResult
+
+    scenes = []
+    for path in results:
+        comp = read_result_arrays(path, "comp_dis")
+        frames = tuple(FrameResult(key=k, points_undistorted=v, comp_dis=v, flow_est=v) for k, v in comp.items())
+        scenes.append(SceneResult(scene_id=path.stem, estimator="", sensor_period_s=0.1, frames=frames))
+    write_submission_zip(scenes, output)
+    click.echo(f"wrote {output}: {sum(len(s.frames) for s in scenes)} frames from {len(scenes)} scene(s)")
+
+
+@main.command()
+@click.argument("result_path", metavar="RESULT", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="Folder for the PNGs (created).")
+@click.option("--frame", "frame_idx", type=int, multiple=True,
+              help="Frame index to plot (repeatable). Default: every frame.")
+@_friendly
+def plot(result_path: Path, output: Path, frame_idx: tuple[int, ...]) -> None:
+    """Bird's-eye before/after PNGs of the moving objects of RESULT, coloured by LiDAR id."""
+    from .io.h5 import read_scene
+    from .plots import plot_result
+
+    scene, result = _load_result(result_path, read_scene)
+    paths = plot_result(scene, result, output, frames=list(frame_idx) or None)
+    click.echo(f"wrote {len(paths)} plots to {output}")
+
+
+def _load_result(path: Path, read_scene):
+    from .io.h5 import read_result_arrays
+    from .types import FrameResult, SceneResult
+
+    scene = read_scene(path)
+    arrays = {n: read_result_arrays(path, n) for n in ("lidar_undistorted", "comp_dis", "flow_est")}
+    try:
+        dyn = read_result_arrays(path, "dynamic_est")
+    except HimoError:
+        dyn = {}
+    frames = tuple(FrameResult(key=f.key, points_undistorted=arrays["lidar_undistorted"][f.key],
+                               comp_dis=arrays["comp_dis"][f.key], flow_est=arrays["flow_est"][f.key],
+                               dynamic=dyn.get(f.key)) for f in scene.frames)
+    return scene, SceneResult(scene.scene_id, _result_estimator(path), scene.sensor_period_s, frames)
+
+
+@main.command()
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), default=Path("out/demo"),
+              show_default=True, help="Folder for the scene, the result, the JSON report and the plots.")
+@click.option("--rig", type=click.Choice(["av2", "truck"]), default="truck", show_default=True,
+              help="Simulated rig.")
+@click.option("--frames", type=click.IntRange(2, 100), default=5, show_default=True, help="Number of sweeps.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
+@click.option("--estimator", "-e", default="gt", show_default=True,
+              help="Estimator to undistort with (see `himo undistort --help`).")
+@_friendly
+def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None:
+    """The main job on an embedded default: simulate a highway sequence, undistort it, print the
+    CDE/MPE table before and after, and write before/after plots. Needs nothing running."""
+    from .estimators import build_estimator
+    from .io.h5 import write_result, write_scene
+    from .metrics import evaluate_scene, format_table
+    from .pipeline import undistort_scene
+    from .plots import plot_result
+    from .sim import simulate as run_sim
+
+    est = build_estimator(estimator)
+    output.mkdir(parents=True, exist_ok=True)
+    click.echo(f"simulating {frames} sweeps of the {rig} rig (seed {seed}) ...")
+    scene = run_sim(rig=rig, frames=frames, seed=seed, progress=True)
+    write_scene(scene, output / "scene.h5")
+    result = undistort_scene(scene, est, progress=True)
+    write_result(result, output / "result.h5", source=output / "scene.h5")
+    before = evaluate_scene(scene, label="ego-motion compensation only")
+    after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
+                           {f.key: f.flow_est for f in result.frames},
+                           label=f"HiMo ({est.name}{', oracle' if est.name == 'gt' else ''})")
+    click.echo("")
+    click.echo(format_table([before, after]))
+    click.echo("")
+    click.echo(format_table([before, after], "per_object"))
+    (output / "report.json").write_text(json.dumps({"before": before.to_json(), "after": after.to_json()}, indent=2))
+    paths = plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
+    if est.name == "gt":
+        click.echo("\nnote: 'gt' is the ground-truth oracle (an upper bound for testing), not an estimator.")
+    click.echo(f"\nwrote {output}/scene.h5, result.h5, report.json and {len(paths)} plots in {output}/plots")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
