@@ -17,7 +17,21 @@ from typing import Optional
 from ..errors import InputError
 from ..types import Scene
 
-__all__ = ["load_scene", "scene_kind"]
+__all__ = ["load_scene", "scene_kind", "ouster_siblings"]
+
+
+def ouster_siblings(path: Path) -> tuple[Optional[Path], Optional[Path]]:
+    """Metadata JSON and KITTI poses stored beside an Ouster recording, if any.
+
+    The JSON is ``<stem>.json`` or the longest ``*.json`` whose name is a prefix of the recording's
+    (ouster-sdk's test data names them so); poses are ``<stem>_poses_kitti.txt``.
+    """
+    meta = path.with_suffix(".json")
+    if not meta.is_file():
+        cands = [j for j in path.parent.glob("*.json") if path.stem.startswith(j.stem)]
+        meta = max(cands, key=lambda j: len(j.stem)) if cands else None
+    poses = path.with_name(path.stem + "_poses_kitti.txt")
+    return meta, (poses if poses.is_file() else None)
 
 
 def scene_kind(path: str | os.PathLike) -> str:
@@ -46,7 +60,8 @@ def load_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
     if kind == "ouster":
         from .raw import read_ouster
 
-        return read_ouster(p, sensor_period_s=sensor_period_s)
+        meta, poses = ouster_siblings(p)
+        return read_ouster(p, meta_path=meta, poses_path=poses, sensor_period_s=sensor_period_s)
     from .h5 import read_scene
 
     return read_scene(p, sensor_period_s=sensor_period_s)
