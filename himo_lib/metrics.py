@@ -369,8 +369,9 @@ def format_table(reports: list[EvalReport], aggregation: str = "reference") -> s
 
     A reduction versus the first row is shown in brackets, as the paper's blue numbers.
     """
-    head = (f"{'':<28}| {'CDE (m)':^38} | {'MPE (m)':^38}\n"
-            f"{'':<28}| {'Total':<10}{'CAR':<14}{'OTHERS':<14} | {'Total':<10}{'CAR':<14}{'OTHERS':<14}")
+    w = max([30] + [len(r.label) + 1 for r in reports])
+    head = (f"{'':<{w}}| {'CDE (m)':^43} | {'MPE (m)':^43}\n"
+            f"{'':<{w}}| {'Total':<13}{'CAR':<15}{'OTHERS':<15} | {'Total':<13}{'CAR':<15}{'OTHERS':<15}")
     lines = [head, "-" * len(head.splitlines()[1])]
     base = getattr(reports[0], aggregation) if reports else None
     for rep in reports:
@@ -381,8 +382,10 @@ def format_table(reports: list[EvalReport], aggregation: str = "reference") -> s
             red = ""
             if rep is not reports[0] and base and base["Total"][metric] and tot is not None:
                 red = f" ↓{100 * (1 - tot / base['Total'][metric]):.0f}%"
-            cells.append(f"{_fmt(tot) + red:<10}{_fmt(agg['CAR'][metric]):<14}{_fmt(agg['OTHERS'][metric]):<14}")
-        lines.append(f"{rep.label[:27]:<28}| {cells[0]} | {cells[1]}")
+            car, oth = agg["CAR"], agg["OTHERS"]
+            cells.append(f"{_fmt(tot) + red:<13}{_fmt(car[metric], car[metric + '_std']):<15}"
+                         f"{_fmt(oth[metric], oth[metric + '_std']):<15}")
+        lines.append(f"{rep.label:<{w}}| {cells[0]} | {cells[1]}")
     if reports:
         r = getattr(reports[0], aggregation)
         lines.append(f"({aggregation} aggregation, preset {reports[0].config.name}; evaluated: "

@@ -1,0 +1,68 @@
+"""Ground removal for inputs without a ground mask (reference-method.md §3.1 step 2).
+
+The reference runs ``linefit`` on sensor-centred points. We use a grid fit instead, which needs no
+compiled dependency and is robust to the large vehicles of highway scenes:
+
+1. rasterise the points on an xy grid (``cell_m``), keeping each cell's lowest z;
+2. a grey-scale **opening** of that raster (min filter, then max filter, window ``window_m``)
+   removes everything narrower than the window that stands above its surroundings — cars and
+   trucks (≤ 3 m wide), poles, rails — and keeps the smooth ground surface, slopes included;
+3. cells without returns take the height of the nearest filled cell;
+4. a point is ground when it is less than ``height_m`` above that surface (or below it).
+
+Tested against AV2's map-based ground labels (see ``benchmarks/`` and ``tests/test_ground.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["ground_mask_grid", "ensure_ground_mask"]
+
+
+def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float = 10.0,
+                     height_m: float = 0.2, max_range_m: float = 150.0) -> np.ndarray:
+    """(N,) bool ground mask of ``points`` (N, 3) metres in a frame with z up (ego or world).
+
+    Args:
+        cell_m: grid resolution, metres.
+        window_m: opening window; must exceed the width of the widest object to be removed.
+        height_m: points less than this above the fitted surface are ground.
+        max_range_m: points farther than this in xy are never ground (and ignored by the fit).
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = p.shape[0]
+    out = np.zeros(n, bool)
+    if n == 0:
+        return out
+    near = np.hypot(p[:, 0], p[:, 1]) <= max_range_m
+    if not near.any():
+        return out
+    q = p[near]
+    lo = q[:, :2].min(axis=0)
+    ij = np.floor((q[:, :2] - lo) / cell_m).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + 1)
+    flat = ij[:, 0] * shape[1] + ij[:, 1]
+    zmin = np.full(shape[0] * shape[1], np.inf)
+    np.minimum.at(zmin, flat, q[:, 2])
+    zmin = zmin.reshape(shape)
+    k = max(3, int(round(window_m / cell_m)) | 1)
+    eroded = ndimage.minimum_filter(zmin, size=k, mode="nearest")
+    filled = np.isfinite(eroded)
+    surface = ndimage.maximum_filter(np.where(filled, eroded, -np.inf), size=k, mode="nearest")
+    # the max filter may reach into empty regions; keep it only where the erosion saw data
+    surface = np.where(filled & np.isfinite(surface), surface, np.nan)
+    if np.isnan(surface).any() and (~np.isnan(surface)).any():
+        idx = ndimage.distance_transform_edt(np.isnan(surface), return_distances=False, return_indices=True)
+        surface = surface[tuple(idx)]
+    h = surface.reshape(-1)[flat]
+    out[np.nonzero(near)[0]] = q[:, 2] - h < height_m
+    return out
+
+
+def ensure_ground_mask(frame, **kw) -> np.ndarray:
+    """The frame's own ground mask, or one fitted with :func:`ground_mask_grid`."""
+    if frame.ground_mask is not None:
+        return frame.ground_mask
+    return ground_mask_grid(frame.points, **kw)
