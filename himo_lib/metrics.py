@@ -41,7 +41,7 @@ from .types import Scene
 
 __all__ = ["EvalConfig", "PRESETS", "get_preset", "InstanceScore", "chamfer_distance",
            "instance_scores", "aggregate_reference", "aggregate_per_object", "three_way_epe",
-           "EvalReport", "evaluate_scene", "format_table"]
+           "EvalReport", "evaluate_scene", "format_table", "alignment_shift"]
 
 INF = float("inf")
 
@@ -392,3 +392,20 @@ def format_table(reports: list[EvalReport], aggregation: str = "reference") -> s
                      f"CAR {r['CAR']['objects']} objects, OTHERS {r['OTHERS']['objects']} objects, "
                      f"{r['Total']['points']} points)")
     return "\n".join(lines)
+
+
+def alignment_shift(a: np.ndarray, b: np.ndarray, direction: np.ndarray, *, max_shift_m: float = 1.0,
+                    step_m: float = 0.01) -> float:
+    """The shift s along ``direction`` that best registers cloud ``b`` onto ``a`` (mean NN distance).
+
+    Measures how far apart two copies of one object are (e.g. the points of two LiDARs that saw it
+    at different times): about v·Δt before compensation, about 0 after. Plain centroid differences
+    do not measure this, because the copies cover different parts of the object.
+    """
+    u = np.asarray(direction, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    tree = cKDTree(np.asarray(a, dtype=np.float64))
+    b = np.asarray(b, dtype=np.float64)
+    shifts = np.arange(-max_shift_m, max_shift_m + step_m / 2, step_m)
+    cost = [tree.query(b + s * u)[0].mean() for s in shifts]
+    return float(shifts[int(np.argmin(cost))])

@@ -118,9 +118,14 @@ def plot_result(scene: Scene, result: SceneResult, out_dir: str | Path, *,
                     ax.set_aspect("equal")
                     ax.set_title(f"{name}, {sel.size} pts", fontsize=9)
                     ax.tick_params(labelsize=7)
-            axes[0][0].legend(loc="upper left", fontsize=7, markerscale=3)
+            from matplotlib.lines import Line2D
+
+            ids = np.unique(f.lidar_id[np.concatenate(objs)])
+            handles = [Line2D([], [], marker="o", ls="", color=_COLOURS[int(i) % len(_COLOURS)],
+                              label=f"LiDAR {int(i)}") for i in ids]
+            fig.legend(handles=handles, loc="lower center", ncol=len(ids), fontsize=8)
             fig.suptitle(f"{scene.scene_id} frame {f.key}: fastest moving objects, before (top) / after (bottom)")
-            fig.tight_layout()
+            fig.tight_layout(rect=(0, 0.05, 1, 1))
             p = out / f"{f.key}_objects.png"
             fig.savefig(p, dpi=110)
             plt.close(fig)

@@ -344,12 +344,9 @@ def _car(scene):
 
 def _best_shift(a: np.ndarray, b: np.ndarray, u: np.ndarray) -> float:
     """The shift s along ``u`` that best aligns cloud ``b`` onto ``a`` (mean NN distance)."""
-    from scipy.spatial import cKDTree
+    from himo_lib.metrics import alignment_shift
 
-    tree = cKDTree(a)
-    shifts = np.linspace(-1.0, 1.0, 201)
-    cost = [tree.query(b + s * u)[0].mean() for s in shifts]
-    return float(shifts[int(np.argmin(cost))])
+    return alignment_shift(a, b, u)
 
 
 @pytest.mark.realdata
