@@ -19,11 +19,20 @@ __all__ = ["REGISTRY", "DESCRIPTIONS", "build_estimator", "available", "Estimato
 REGISTRY: dict[str, str] = {
     "none": ".simple:build_none",
     "gt": ".simple:build_gt",
+    "rigid": ".rigid:build",
+    "rigid-interframe": ".rigid:build_interframe",
+    "nsfp": ".nsfp:build",
 }
 
 DESCRIPTIONS: dict[str, str] = {
     "none": "ego-motion compensation only (no object motion correction; the baseline)",
     "gt": "oracle: the scene's ground-truth flow (needs GT in the input; for testing)",
+    "rigid": ("fast training-free default: clusters, time-aware velocity voting and ICP, with the "
+              "distortion-aware intra-frame term"),
+    "rigid-interframe": "'rigid' without the intra-frame term (ablation)",
+    "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no training). On CPU it "
+             "trains on a random subset of max_points=30000 points per cloud and is slow "
+             "(tens of seconds to minutes per frame)"),
 }
 
 
