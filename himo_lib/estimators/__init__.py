@@ -20,16 +20,17 @@ REGISTRY: dict[str, str] = {
     "none": ".simple:build_none",
     "gt": ".simple:build_gt",
     "rigid": ".rigid:build",
-    "rigid-interframe": ".rigid:build_interframe",
+    "rigid-da": ".rigid:build_da",
     "nsfp": ".nsfp:build",
 }
 
 DESCRIPTIONS: dict[str, str] = {
     "none": "ego-motion compensation only (no object motion correction; the baseline)",
     "gt": "oracle: the scene's ground-truth flow (needs GT in the input; for testing)",
-    "rigid": ("fast training-free default: clusters, time-aware velocity voting and ICP, with the "
-              "distortion-aware intra-frame term"),
-    "rigid-interframe": "'rigid' without the intra-frame term (ablation)",
+    "rigid": ("fast training-free default: voxel clusters, time-aware velocity voting, "
+              "outlier-count scoring and time-aware ICP against the neighbouring sweeps"),
+    "rigid-da": "'rigid' plus the distortion-aware intra-frame term (copies seen at different "
+                "times within one sweep must coincide)",
     "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no training). On CPU it "
              "trains on a random subset of max_points=30000 points per cloud and is slow "
              "(tens of seconds to minutes per frame)"),
