@@ -17,7 +17,7 @@ import click
 
 from . import __version__
 from .errors import HimoError
-from .estimators import DESCRIPTIONS
+from .estimators import DEFAULT_ESTIMATOR, DESCRIPTIONS
 
 log = logging.getLogger("himo")
 
@@ -90,9 +90,8 @@ def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float) -
 @click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="Result file: a copy of the scene with lidar_undistorted, comp_dis and flow_est per frame.")
-@click.option("--estimator", "-e", default="none", show_default=True,
-              help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items())
-              + ". (Real estimators and a new default come with the estimator issue.)")
+@click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
+              help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items()))
 @_SENSOR_HZ
 @_friendly
 def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float]) -> None:
@@ -235,8 +234,8 @@ def _load_result(path: Path, read_scene):
               help="Simulated rig.")
 @click.option("--frames", type=click.IntRange(2, 100), default=5, show_default=True, help="Number of sweeps.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Simulation seed.")
-@click.option("--estimator", "-e", default="gt", show_default=True,
-              help="Estimator to undistort with (see `himo undistort --help`).")
+@click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
+              help="Estimator to undistort with (see `himo undistort --help`); 'gt' shows the oracle.")
 @_friendly
 def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None:
     """The main job on an embedded default: simulate a highway sequence, undistort it, print the
@@ -259,15 +258,23 @@ def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None
     after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
                            {f.key: f.flow_est for f in result.frames},
                            label=f"HiMo ({est.name}{', oracle' if est.name == 'gt' else ''})")
+    reports = [before, after]
+    if est.name != "gt":
+        gt = undistort_scene(scene, "gt")
+        reports.append(evaluate_scene(scene, {f.key: f.comp_dis for f in gt.frames},
+                                      label="ground-truth oracle (upper bound)"))
     click.echo("")
-    click.echo(format_table([before, after]))
+    click.echo(format_table(reports))
     click.echo("")
-    click.echo(format_table([before, after], "per_object"))
+    click.echo(format_table(reports, "per_object"))
     (output / "report.json").write_text(json.dumps({"before": before.to_json(), "after": after.to_json()}, indent=2))
     paths = plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
     if est.name == "gt":
         click.echo("\nnote: 'gt' is the ground-truth oracle (an upper bound for testing), not an estimator.")
-    click.echo(f"\nwrote {output}/scene.h5, result.h5, report.json and {len(paths)} plots in {output}/plots")
+    t = sorted(result.timings_s["per_frame"])
+    n = sum(f.num_points for f in scene.frames) // len(scene)
+    click.echo(f"\n{est.name}: median {t[len(t) // 2]:.2f} s per frame at ~{n} points per frame")
+    click.echo(f"wrote {output}/scene.h5, result.h5, report.json and {len(paths)} plots in {output}/plots")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -12,7 +12,7 @@ import importlib
 from ..errors import ConfigError
 from .base import Estimator, FlowEstimate, FrameWindow, window
 
-__all__ = ["REGISTRY", "DESCRIPTIONS", "build_estimator", "available", "Estimator", "FlowEstimate",
+__all__ = ["REGISTRY", "DESCRIPTIONS", "DEFAULT_ESTIMATOR", "build_estimator", "available", "Estimator", "FlowEstimate",
            "FrameWindow", "window"]
 
 #: name → "module:factory" (relative to this package).
@@ -23,6 +23,9 @@ REGISTRY: dict[str, str] = {
     "rigid-da": ".rigid:build_da",
     "nsfp": ".nsfp:build",
 }
+
+#: The estimator used when none is named (chosen by benchmarks/estimators.py; see docs/RESULTS.md).
+DEFAULT_ESTIMATOR = "rigid"
 
 DESCRIPTIONS: dict[str, str] = {
     "none": "ego-motion compensation only (no object motion correction; the baseline)",

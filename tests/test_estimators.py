@@ -1,0 +1,151 @@
+"""Estimators behind one interface: shapes, the baseline, recovery of a known motion, static scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from himo_lib.estimators import REGISTRY, build_estimator, window
+from himo_lib.geometry import se3, yaw_matrix
+from himo_lib.pipeline import undistort_scene
+from himo_lib.types import Frame, FrameGT, Scene
+
+FAST_OPTIONS = {"nsfp": {"max_points": 1500, "max_iters": 60}}
+
+
+def _box_surface(rng, centre, size, n):
+    """n points on the faces of an axis-aligned box (a crude car body)."""
+    pts = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    face = rng.integers(0, 3, n)
+    sign = rng.choice([-0.5, 0.5], n)
+    pts[np.arange(n), face] = sign * np.asarray(size)[face]
+    return pts + centre
+
+
+def rigid_object_scene(velocity=(30.0, 0.0), *, n_frames=3, period=0.1, ego_speed=20.0, seed=0,
+                       two_lidars=True) -> Scene:
+    """A box 4.5 × 1.9 × 1.5 m moving at ``velocity`` (world, m/s) past a static wall and poles,
+    seen by two LiDARs half a period apart (the object appears twice), ego driving along x."""
+    rng = np.random.default_rng(seed)
+    v = np.array([*velocity, 0.0])
+    wall = np.c_[rng.uniform(-20, 20, 1500), np.full(1500, -8.0), rng.uniform(0.2, 3.0, 1500)]
+    poles = np.concatenate([np.c_[np.full(80, x) + rng.normal(0, 0.05, 80), np.full(80, 6.0),
+                                  rng.uniform(0.2, 4, 80)] for x in (-12, -3, 9, 17)])
+    frames = []
+    for i in range(n_frames):
+        t0 = i * period
+        ego = np.array([ego_speed * t0, 0.0, 0.0])
+        n_obj = 600
+        dt_obj = np.where(np.arange(n_obj) < n_obj // 2, 0.02, 0.02 + period / 2) if two_lidars \
+            else rng.uniform(0.0, period * 0.2, n_obj)
+        body = _box_surface(rng, np.zeros(3), (4.5, 1.9, 1.5), n_obj)
+        centre0 = np.array([8.0, 2.0, 0.9]) + v * t0
+        obj_world = body + centre0 + v[None] * dt_obj[:, None]
+        stat_world = np.r_[wall, poles] + [ego[0] * 0, 0, 0]
+        dt_stat = rng.uniform(0, period * 0.9, len(stat_world))
+        # ego-motion compensated: express world points in the ego frame at the sweep start
+        pts = np.r_[obj_world, stat_world] - ego
+        dt = np.r_[dt_obj, dt_stat]
+        n = len(pts)
+        flow = np.full((n, 3), [-ego_speed * period, 0.0, 0.0])
+        flow[:n_obj] += v * period
+        frames.append(Frame.build(
+            timestamp_ns=int(round(t0 * 1e9)), points=pts, lidar_dt_s=dt,
+            lidar_id=np.r_[np.where(dt_obj < 0.04, 1, 2), np.ones(len(stat_world))],
+            world_T_ego=se3(translation=ego), ground_mask=np.zeros(n, bool),
+            gt=FrameGT(flow=flow, flow_is_valid=np.ones(n, bool),
+                       instance_id=np.r_[np.ones(n_obj), np.zeros(len(stat_world))],
+                       category=np.r_[np.full(n_obj, 19), np.zeros(len(stat_world))])))
+    return Scene(frames=tuple(frames), sensor_period_s=period, scene_id="rigid")
+
+
+@pytest.fixture(scope="module")
+def small_sim():
+    from himo_lib.sim import simulate
+
+    sc = simulate(rig="av2", frames=3, seed=2)
+    # keep the tests fast: only points within 30 m
+    frames = []
+    for f in sc.frames:
+        m = np.hypot(f.points[:, 0], f.points[:, 1]) < 30
+        frames.append(Frame.build(timestamp_ns=f.timestamp_ns, points=f.points[m], lidar_dt_s=f.lidar_dt_s[m],
+                                  lidar_id=f.lidar_id[m], world_T_ego=f.world_T_ego,
+                                  ground_mask=f.ground_mask[m], ego_next_T_ego=f.ego_next_T_ego,
+                                  gt=FrameGT(f.gt.flow[m], f.gt.flow_is_valid[m], f.gt.instance_id[m],
+                                             f.gt.category[m])))
+    return Scene(frames=tuple(frames), sensor_period_s=sc.sensor_period_s)
+
+
+@pytest.mark.parametrize("name", sorted(REGISTRY))
+def test_every_estimator_runs_and_returns_the_right_shapes(name, small_sim):
+    pytest.importorskip("torch") if name == "nsfp" else None
+    est = build_estimator(name, **FAST_OPTIONS.get(name, {}))
+    assert est.name == name
+    for i in (0, len(small_sim) - 1):  # first (no previous) and last (no next) frame
+        out = est.estimate(window(small_sim, i))
+        n = small_sim.frames[i].num_points
+        assert out.residual_flow.shape == (n, 3) and out.residual_flow.dtype == np.float32
+        assert out.dynamic.shape == (n,) and out.dynamic.dtype == bool
+        assert np.isfinite(out.residual_flow).all()
+
+
+def test_none_gives_zero_residual(small_sim):
+    res = undistort_scene(small_sim, "none")
+    for r in res.frames:
+        assert not r.flow_est.any() and not r.comp_dis.any() and not r.dynamic.any()
+
+
+@pytest.mark.parametrize("velocity", [(30.0, 0.0), (-25.0, 0.0), (45.0, 3.0), (15.0, -2.0)])
+@pytest.mark.parametrize("name", ["rigid", "rigid-da"])
+def test_default_recovers_a_known_rigid_motion_within_2_percent(velocity, name):
+    scene = rigid_object_scene(velocity)
+    est = build_estimator(name)
+    v = np.array([*velocity, 0.0])
+    for i in range(len(scene)):  # centred, first and last (backward) windows
+        out = est.estimate(window(scene, i))
+        obj = scene.frames[i].gt.instance_id == 1
+        got = out.residual_flow[obj].mean(axis=0) / scene.sensor_period_s
+        assert np.linalg.norm(got - v) <= 0.02 * np.linalg.norm(v), (i, got)
+        assert out.dynamic[obj].mean() > 0.95
+        # the static wall and poles stay static
+        assert not out.residual_flow[~obj].any()
+
+
+def test_highway_speed_beyond_the_icp_flow_cap():
+    # ICP-Flow silently caps at 16.7 m/s; 45 m/s oncoming must still be found
+    scene = rigid_object_scene((-45.0, 0.0))
+    out = build_estimator("rigid").estimate(window(scene, 1))
+    obj = scene.frames[1].gt.instance_id == 1
+    np.testing.assert_allclose(out.residual_flow[obj].mean(axis=0)[:2] / 0.1, [-45.0, 0.0], atol=0.9)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.0, 30.0))
+def test_static_scene_stays_unchanged(seed, ego_speed):
+    scene = rigid_object_scene((0.0, 0.0), seed=seed, ego_speed=ego_speed)
+    res = undistort_scene(scene, "rigid")
+    for f, r in zip(scene.frames, res.frames):
+        np.testing.assert_array_equal(r.points_undistorted, f.points)
+
+
+def test_unknown_option_is_a_config_error():
+    from himo_lib.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown option"):
+        build_estimator("rigid", voxel=1.0)
+
+
+def test_ground_is_fitted_when_the_input_has_no_mask():
+    from himo_lib.sim import simulate
+
+    sc = simulate(rig="av2", frames=2, seed=4)
+    f = sc.frames[0]
+    from himo_lib.ground import ground_mask_grid
+
+    m = ground_mask_grid(f.points)
+    tp = (m & f.ground_mask).sum()
+    # the simulator's boxes reach down to z = 0, so their lowest 0.2 m count as "ground" here
+    assert tp / m.sum() > 0.8 and tp / f.ground_mask.sum() > 0.95
+    assert not m[f.points[:, 2] > 0.3].any()
