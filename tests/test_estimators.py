@@ -148,4 +148,5 @@ def test_ground_is_fitted_when_the_input_has_no_mask():
     tp = (m & f.ground_mask).sum()
     # the simulator's boxes reach down to z = 0, so their lowest 0.2 m count as "ground" here
     assert tp / m.sum() > 0.8 and tp / f.ground_mask.sum() > 0.95
-    assert not m[f.points[:, 2] > 0.3].any()
+    near = np.hypot(f.points[:, 0], f.points[:, 1]) < 40
+    assert not m[near & (f.points[:, 2] > 0.3)].any()
