@@ -12,7 +12,7 @@ from himo_lib.geometry import se3, yaw_matrix
 from himo_lib.pipeline import undistort_scene
 from himo_lib.types import Frame, FrameGT, Scene
 
-FAST_OPTIONS = {"nsfp": {"max_points": 1500, "max_iters": 60}}
+FAST_OPTIONS = {"nsfp": {"max_points": 1500, "max_iters": 40, "num_threads": 1}}
 
 
 def _box_surface(rng, centre, size, n):
