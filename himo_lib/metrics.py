@@ -149,6 +149,20 @@ def eval_mask(points: np.ndarray, ground: Optional[np.ndarray], valid: Optional[
     return m
 
 
+def _scored_frames(scene: Scene, estimates: Mapping[str, np.ndarray], name: str):
+    """(frame, estimate, GT residual flow) of every frame with GT flow; the estimate (N, 3) float32
+    is zero where ``estimates`` has none (the input as it is) and must match the frame's points."""
+    for i, f in enumerate(scene.frames):
+        if f.gt is None or f.gt.flow is None:
+            continue
+        est = estimates.get(f.key)
+        est = np.zeros((f.num_points, 3), np.float32) if est is None else np.asarray(est, np.float32)
+        if est.shape != (f.num_points, 3):
+            raise InputError(f"{f.key}/{name}", f"has shape {est.shape} for {f.num_points} points",
+                             "the result must come from the same scene")
+        yield f, est, residual_from_full_flow(f, f.gt.flow, next_T_cur(scene, i))
+
+
 def instance_scores(scene: Scene, comp_dis_est: Mapping[str, np.ndarray], cfg: EvalConfig) -> list[InstanceScore]:
     """Per-instance CDE / MPE for every frame of ``scene`` that has GT flow.
 
@@ -157,18 +171,8 @@ def instance_scores(scene: Scene, comp_dis_est: Mapping[str, np.ndarray], cfg: E
     """
     T = scene.sensor_period_s
     out: list[InstanceScore] = []
-    for i, f in enumerate(scene.frames):
+    for f, d_est, r_gt in _scored_frames(scene, comp_dis_est, "comp_dis"):
         gt = f.gt
-        if gt is None or gt.flow is None:
-            continue
-        d_est = comp_dis_est.get(f.key)
-        if d_est is None:
-            d_est = np.zeros((f.num_points, 3), np.float32)
-        d_est = np.asarray(d_est, dtype=np.float32)
-        if d_est.shape != (f.num_points, 3):
-            raise InputError(f"{f.key}/comp_dis", f"has shape {d_est.shape} for {f.num_points} points",
-                             "the result must come from the same scene")
-        r_gt = residual_from_full_flow(f, gt.flow, next_T_cur(scene, i))
         d_gt = correction_vectors(r_gt, f.lidar_dt_s, T)
         mask = eval_mask(f.points, f.ground_mask, gt.flow_is_valid, cfg)
         for bucket, cats in BUCKETS.items():
@@ -283,14 +287,8 @@ def three_way_epe(scene: Scene, residual_est: Mapping[str, np.ndarray], cfg: Eva
     per_frame = []
     pooled = {k: [0.0, 0] for k in ("FD", "FS", "BS")}
     tp = fp = fn = 0
-    for i, f in enumerate(scene.frames):
+    for f, r_est, r_gt in _scored_frames(scene, residual_est, "flow_est"):
         gt = f.gt
-        if gt is None or gt.flow is None:
-            continue
-        r_est = residual_est.get(f.key)
-        if r_est is None:
-            r_est = np.zeros((f.num_points, 3), np.float32)
-        r_gt = residual_from_full_flow(f, gt.flow, next_T_cur(scene, i))
         p = f.points
         m = np.hypot(p[:, 0], p[:, 1]) <= cfg.max_range_m
         if f.ground_mask is not None:

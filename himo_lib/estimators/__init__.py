@@ -34,9 +34,9 @@ DESCRIPTIONS: dict[str, str] = {
               "outlier-count scoring and time-aware ICP against the neighbouring sweeps"),
     "rigid-da": "'rigid' plus the distortion-aware intra-frame term (copies seen at different "
                 "times within one sweep must coincide)",
-    "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no training). On CPU it "
-             "trains on a random subset of max_points=30000 points per cloud and is slow "
-             "(tens of seconds to minutes per frame)"),
+    "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no weights). On CPU it "
+             "trains on a random subset of max_points=30000 points per cloud and is slow: "
+             "3-8 min per simulated truck frame on 2 cores"),
 }
 
 
