@@ -24,7 +24,7 @@ import numpy as np
 from himo_lib.geometry import pose_flow
 from himo_lib.ground import ground_mask_grid
 from himo_lib.io.av2 import read_av2_log
-from himo_lib.metrics import PRESETS, alignment_shift, evaluate_scene, get_preset
+from himo_lib.metrics import alignment_shift, evaluate_scene, get_preset
 from himo_lib.pipeline import undistort_scene
 from himo_lib.plots import plot_result
 

@@ -7,7 +7,7 @@ target coordinates); points are float32 (N, 3) and are transformed in float64.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 __all__ = ["se3", "inv_se3", "transform_points", "pose_flow", "relative_pose",
            "interpolate_poses", "quat_to_matrix", "yaw_matrix"]

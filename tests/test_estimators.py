@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from himo_lib.estimators import REGISTRY, build_estimator, window
-from himo_lib.geometry import se3, yaw_matrix
+from himo_lib.geometry import se3
 from himo_lib.pipeline import undistort_scene
 from himo_lib.types import Frame, FrameGT, Scene
 

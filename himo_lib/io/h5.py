@@ -40,7 +40,7 @@ from typing import Iterable, Optional
 import numpy as np
 
 from ..errors import FormatError, InputError
-from ..types import Frame, FrameGT, FrameResult, Scene, SceneResult
+from ..types import Frame, FrameGT, Scene, SceneResult
 
 __all__ = ["read_scene", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
            "RESULT_DATASETS"]

@@ -13,7 +13,6 @@ the zip members are stored, not deflated again.
 
 from __future__ import annotations
 
-import io
 import os
 import re
 import tempfile
