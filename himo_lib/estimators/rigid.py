@@ -63,8 +63,8 @@ class RigidConfig:
     min_speed_mps: float = 1.0  #: slower clusters are static
     static_screen_m: float = 0.3
     static_screen_frac: float = 0.01
-    vote_samples: int = 64
-    vote_region_points: int = 2000
+    vote_samples: int = 48
+    vote_region_points: int = 1000
     vote_bin_mps: float = 0.5
     vote_peaks: int = 4
     cost_samples: int = 150
