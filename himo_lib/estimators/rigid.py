@@ -204,7 +204,9 @@ class RigidFlowEstimator:
         radius = 0.5 * float(np.linalg.norm(a.max(axis=0) - a.min(axis=0)))
         regions = []
         for dn, nb_T_cur, cur_T_nb, offset in nbs:
-            reach = radius + cfg.max_speed_mps * (abs(offset) + T) + cfg.inlier_m
+            # the object's points in the neighbour sweep fire at about the same phase, so half a
+            # period of phase drift on top of the frame offset bounds how far it can have moved
+            reach = radius + cfg.max_speed_mps * (abs(offset) + 0.5 * T) + cfg.inlier_m
             idx = dn.tree.query_ball_point(transform_points(nb_T_cur, centre[None])[0], reach)
             if len(idx) < cfg.min_cluster_points:
                 continue
