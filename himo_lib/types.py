@@ -21,7 +21,7 @@ input raises :class:`~himo_lib.errors.InputError` naming the field and the fix.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Optional, Sequence
+from typing import Optional
 
 import numpy as np
 
@@ -268,11 +268,6 @@ class Scene:
         if len(self.frames) < n:
             raise InputError("frames", f"scene has {len(self.frames)} frame(s); {what} needs at least {n}",
                              "send consecutive sweeps of the same log together")
-
-
-def frames_from_sequence(frames: Sequence[Frame]) -> tuple[Frame, ...]:
-    """Sort frames by timestamp (helper for readers)."""
-    return tuple(sorted(frames, key=lambda f: f.timestamp_ns))
 
 
 @dataclass(frozen=True, eq=False)
