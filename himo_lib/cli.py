@@ -203,16 +203,16 @@ def export_zip(results: tuple[Path, ...], output: Path) -> None:
 @_friendly
 def plot(result_path: Path, output: Path, frame_idx: tuple[int, ...]) -> None:
     """Bird's-eye before/after PNGs of the moving objects of RESULT, coloured by LiDAR id."""
-    from .io.h5 import read_scene
     from .plots import plot_result
 
-    scene, result = _load_result(result_path, read_scene)
+    scene, result = _load_result(result_path)
     paths = plot_result(scene, result, output, frames=list(frame_idx) or None)
     click.echo(f"wrote {len(paths)} plots to {output}")
 
 
-def _load_result(path: Path, read_scene):
-    from .io.h5 import read_result_arrays
+def _load_result(path: Path):
+    """The scene stored in a result file and its SceneResult."""
+    from .io.h5 import read_result_arrays, read_scene
     from .types import FrameResult, SceneResult
 
     scene = read_scene(path)

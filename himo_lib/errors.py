@@ -34,11 +34,6 @@ class InputError(HimoError, ValueError):
             msg += f" (fix: {fix})"
         super().__init__(msg)
 
-    def prefixed(self, prefix: str) -> "InputError":
-        """The same error with ``prefix`` prepended to the field path."""
-        err = type(self)(f"{prefix}{self.field}", self.problem, self.fix)
-        return err
-
 
 class FormatError(InputError):
     """A file is not a readable instance of the format it claims to be."""

@@ -246,8 +246,8 @@ def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optiona
             n = g["lidar"].shape[0]
             if fr.comp_dis.shape != (n, 3):
                 raise ValueError(f"result for frame {fr.key} has {fr.comp_dis.shape[0]} rows for {n} points")
-            for name, arr in (("lidar_undistorted", fr.points_undistorted), ("comp_dis", fr.comp_dis),
-                              ("flow_est", fr.flow_est), ("dynamic_est", fr.dynamic)):
+            arrays = (fr.points_undistorted, fr.comp_dis, fr.flow_est, fr.dynamic)
+            for name, arr in zip(RESULT_DATASETS, arrays):
                 if name in g:
                     del g[name]
                 if arr is not None:
