@@ -1,0 +1,545 @@
+"""The REST API (FastAPI): a thin translation from HTTP into :mod:`services.jobs` and ``himo_lib``.
+
+Routes (OpenAPI at ``/docs``):
+
+* ``POST /v1/undistort`` — body: a scene (``application/x-hdf5``, ``application/vnd.himo.arrays`` or
+  small ``application/json``; see :mod:`himo_lib.wire`). Query: ``estimator``, ``sensor_hz``,
+  ``wait`` (s), ``eval_preset``. ``200`` with the result when it finishes within ``wait`` (in the
+  ``Accept`` encoding, default the request's), else ``202`` + ``Location`` of the job. With ground
+  truth in the input the CDE/MPE report (before/after, reference aggregation and per object) is
+  in the result — HDF5 root attribute ``himo_report``, the binary header's ``report``, the JSON
+  ``report`` field — and its totals in the headers ``X-Himo-CDE-Total`` / ``X-Himo-MPE-Total``.
+* ``POST /v1/jobs`` — a scene upload as above, or JSON ``{"source": "/data/log.h5" | "file:///data/dir",
+  ...}`` naming a file or a directory of scenes under ``HIMO_DATA_ROOTS``; ``Idempotency-Key``
+  returns the same job for the same request (409 for a different one). ``GET /v1/jobs/{id}``,
+  ``GET /v1/jobs/{id}/result[?item=i]``, ``DELETE /v1/jobs/{id}`` (cancel).
+* ``GET /healthz`` (process only), ``GET /readyz`` (store, workers, estimator), ``GET /metrics``.
+
+Errors are RFC 9457 ``application/problem+json`` with ``field`` and ``fix``; 413 over the body
+limit, 401/403 when API keys are configured, 422 for invalid input, 503 + ``Retry-After`` when the
+store is down or the queue is full. Bad input never yields a 500.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import hmac
+import json
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+from fastapi import Depends, FastAPI, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.concurrency import run_in_threadpool
+
+from himo_lib import __version__, wire
+from himo_lib.errors import ConfigError, InputError
+from himo_lib.estimators import DESCRIPTIONS, REGISTRY
+from himo_lib.metrics import PRESETS
+
+from ..config import Settings
+from ..jobs import digest, job_view, make_dispatcher, new_job
+from ..store import TERMINAL, IdempotencyConflict, open_store
+from .metrics import ApiMetrics
+
+log = logging.getLogger("himo.api")
+
+try:
+    from redis.exceptions import RedisError as _StoreDown
+except ImportError:  # pragma: no cover
+    class _StoreDown(Exception):
+        pass
+
+
+class Problem(Exception):
+    """An HTTP error with an RFC 9457 body."""
+
+    def __init__(self, status: int, title: str, detail: str, *, field: Optional[str] = None,
+                 fix: str = "", code: str = "", headers: Optional[dict] = None) -> None:
+        super().__init__(detail)
+        self.status, self.title, self.detail = status, title, detail
+        self.field, self.fix, self.code, self.headers = field, fix, code or title.lower().replace(" ", "_"), headers
+
+
+def _problem(p: Problem) -> JSONResponse:
+    body = {"type": f"https://himo.dev/problems/{p.code}", "title": p.title, "status": p.status,
+            "detail": p.detail, "code": p.code, "field": p.field, "fix": p.fix}
+    return JSONResponse(body, status_code=p.status, media_type="application/problem+json", headers=p.headers)
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+class LimitsAndMetrics:
+    """ASGI middleware: the body-size limit (Content-Length and streamed bytes) and request metrics."""
+
+    def __init__(self, app, settings: Settings, metrics_ref: dict) -> None:
+        self.app, self.settings, self.metrics_ref = app, settings, metrics_ref
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = self.settings.max_body_bytes
+        too_large = Problem(413, "Payload too large", f"the request body exceeds the limit of {limit} bytes",
+                            field="body", fix="send fewer frames per request, or use POST /v1/jobs with a "
+                                              "server-side path for whole logs")
+        headers = dict(scope.get("headers") or [])
+        cl = headers.get(b"content-length")
+        t0 = time.perf_counter()
+        state = {"status": 500, "started": False}
+        m: Optional[ApiMetrics] = self.metrics_ref.get("m")
+
+        async def send_wrapper(msg):
+            if msg["type"] == "http.response.start":
+                state["status"], state["started"] = msg["status"], True
+            await send(msg)
+
+        async def finish(route: str):
+            if m is not None:
+                m.requests.labels(route, scope["method"], str(state["status"])).inc()
+                m.latency.labels(route, scope["method"]).observe(time.perf_counter() - t0)
+
+        if cl is not None and cl.isdigit() and int(cl) > limit:
+            if m is not None:
+                m.validation.labels("too_large").inc()
+            await _problem(too_large)(scope, receive, send_wrapper)
+            return await finish("body_limit")
+        seen = 0
+
+        async def receive_wrapper():
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    raise _BodyTooLarge()
+            return msg
+
+        route = "unmatched"
+        gauge = None
+        try:
+            await self.app(scope, receive_wrapper, send_wrapper)
+        except _BodyTooLarge:
+            if m is not None:
+                m.validation.labels("too_large").inc()
+            if not state["started"]:
+                await _problem(too_large)(scope, receive, send_wrapper)
+        finally:
+            r = scope.get("route")
+            route = getattr(r, "path", route)
+            if gauge is not None:
+                gauge.dec()
+            await finish(route)
+
+
+def _api_key_check(settings: Settings):
+    hashes = [hashlib.sha256(k.encode()).digest() for k in settings.api_keys]
+
+    async def check(request: Request) -> None:
+        if not hashes:
+            return
+        key = request.headers.get("x-api-key")
+        auth = request.headers.get("authorization", "")
+        if not key and auth.lower().startswith("bearer "):
+            key = auth[7:].strip()
+        if not key:
+            raise Problem(401, "Unauthorized", "this service requires an API key", field="X-API-Key",
+                          fix="send the header 'X-API-Key: <key>' or 'Authorization: Bearer <key>'",
+                          headers={"WWW-Authenticate": 'Bearer realm="himo"'})
+        h = hashlib.sha256(key.encode()).digest()
+        if not any(hmac.compare_digest(h, x) for x in hashes):
+            raise Problem(403, "Forbidden", "the API key is not valid for this service", field="X-API-Key",
+                          fix="use a key listed in the server's HIMO_API_KEYS")
+
+    return check
+
+
+def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] = None,
+               grpc_host: str = "0.0.0.0") -> FastAPI:
+    settings = settings or Settings.from_env()
+    metrics_ref: dict = {}
+    ctx: dict[str, Any] = {}
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = open_store(settings.redis_url)
+        dispatcher = await run_in_threadpool(make_dispatcher, settings, store)
+        ctx.update(store=store, dispatcher=dispatcher, ready_cache=(0.0, None))
+        metrics_ref["m"] = ApiMetrics(store, dispatcher.queue_depth, settings.estimator, __version__)
+        grpc_handle = None
+        if grpc_port is not None:
+            from ..grpc.server import start_grpc_server
+
+            grpc_handle = await start_grpc_server(grpc_port, host=grpc_host,
+                                                  readiness=lambda: readiness()[0],
+                                                  default_estimator=settings.estimator)
+            ctx["grpc"] = grpc_handle
+            log.info("gRPC listening on %s:%s", grpc_host, grpc_handle.port)
+        log.info("himo API ready (%s mode, store=%s)", dispatcher.mode, store.kind)
+        try:
+            yield
+        finally:
+            ctx["draining"] = True
+            if grpc_handle is not None:
+                await grpc_handle.stop(10.0)
+            dispatcher.shutdown()
+
+    app = FastAPI(title="HiMo", version=__version__, lifespan=lifespan,
+                  description="Non-ego motion compensation of LiDAR point clouds (HiMo). "
+                              "See the module docstring of services.api.app for encodings.")
+    app.state.settings = settings
+    app.state.ctx = ctx
+    auth = Depends(_api_key_check(settings))
+
+    # ------------------------------------------------------------------ errors
+    @app.exception_handler(Problem)
+    async def _on_problem(request: Request, exc: Problem):
+        return _problem(exc)
+
+    @app.exception_handler(InputError)
+    async def _on_input(request: Request, exc: InputError):
+        m = metrics_ref.get("m")
+        if m is not None:
+            m.validation.labels("format" if type(exc).__name__ == "FormatError" else "invalid").inc()
+        return _problem(Problem(422, "Invalid input", exc.problem, field=exc.field, fix=exc.fix,
+                                code="invalid_input"))
+
+    @app.exception_handler(ConfigError)
+    async def _on_config(request: Request, exc: ConfigError):
+        return _problem(Problem(422, "Invalid parameter", str(exc), code="invalid_parameter"))
+
+    @app.exception_handler(RequestValidationError)
+    async def _on_validation(request: Request, exc: RequestValidationError):
+        errs = exc.errors()
+        first = errs[0] if errs else {}
+        field = ".".join(str(x) for x in first.get("loc", ()) if x not in ("query", "body", "header"))
+        m = metrics_ref.get("m")
+        if m is not None:
+            m.validation.labels("parameter").inc()
+        return _problem(Problem(422, "Invalid parameter", first.get("msg", "invalid request"), field=field or None,
+                                fix="see /docs for the accepted values", code="invalid_parameter"))
+
+    @app.exception_handler(_StoreDown)
+    async def _on_store_down(request: Request, exc: Exception):
+        return _problem(Problem(503, "Service unavailable", f"the job store is unreachable ({type(exc).__name__})",
+                                fix="retry after the Retry-After delay", code="store_unavailable",
+                                headers={"Retry-After": "5"}))
+
+    # ------------------------------------------------------------------ readiness
+    def readiness() -> tuple[bool, dict]:
+        t, cached = ctx.get("ready_cache", (0.0, None))
+        if cached is not None and time.monotonic() - t < 1.0:
+            return cached
+        checks: dict[str, dict] = {}
+        if ctx.get("draining"):
+            checks["draining"] = {"ok": False, "detail": "shutting down"}
+        store, disp = ctx.get("store"), ctx.get("dispatcher")
+        if store is None:
+            checks["startup"] = {"ok": False, "detail": "starting"}
+        else:
+            try:
+                checks["store"] = {"ok": True, "detail": store.kind, "latency_s": round(store.ping(), 4)}
+                checks.update(disp.ready())
+            except Exception as exc:
+                checks["store"] = {"ok": False, "detail": f"{type(exc).__name__}: {exc}"}
+        ok = all(c["ok"] for c in checks.values())
+        out = (ok, checks)
+        ctx["ready_cache"] = (time.monotonic(), out)
+        return out
+
+    app.state.readiness = readiness
+
+    @app.get("/healthz", tags=["health"], summary="Liveness: the process answers (checks nothing external)")
+    async def healthz():
+        return {"status": "ok", "version": __version__}
+
+    @app.get("/readyz", tags=["health"], summary="Readiness: store reachable, workers consuming, estimator loaded")
+    async def readyz():
+        ok, checks = await run_in_threadpool(readiness)
+        return JSONResponse({"ready": ok, "mode": getattr(ctx.get("dispatcher"), "mode", None), "checks": checks},
+                            status_code=200 if ok else 503, headers=None if ok else {"Retry-After": "5"})
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics")
+    async def prom():
+        m = metrics_ref["m"]
+        data = await run_in_threadpool(generate_latest, m.registry)
+        return Response(data, media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/v1/estimators", tags=["jobs"], dependencies=[auth], summary="Available estimators")
+    async def estimators():
+        return {"default": settings.estimator, "estimators": {k: DESCRIPTIONS.get(k, "") for k in REGISTRY}}
+
+    # ------------------------------------------------------------------ submission
+    def _params(estimator: Optional[str], sensor_hz: Optional[float], eval_preset: Optional[str],
+                response_encoding: str) -> dict:
+        est = estimator or settings.estimator
+        if est not in REGISTRY:
+            raise Problem(422, "Invalid parameter", f"unknown estimator '{est}'", field="estimator",
+                          fix=f"use one of {', '.join(REGISTRY)}", code="invalid_parameter")
+        if eval_preset is not None and eval_preset not in PRESETS:
+            raise Problem(422, "Invalid parameter", f"unknown eval_preset '{eval_preset}'", field="eval_preset",
+                          fix=f"use one of {', '.join(PRESETS)}", code="invalid_parameter")
+        return {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
+                "eval_preset": eval_preset, "response_encoding": response_encoding}
+
+    def _encoding(request: Request) -> str:
+        try:
+            return wire.encoding_for(request.headers.get("content-type"))
+        except InputError as exc:
+            raise Problem(415, "Unsupported media type", exc.problem, field="Content-Type", fix=exc.fix) from exc
+
+    def _response_encoding(request: Request, default: str) -> str:
+        for part in request.headers.get("accept", "").split(","):
+            ct = part.split(";")[0].strip().lower()
+            if ct in wire.CONTENT_TYPES:
+                return ct
+        return default
+
+    def _shed_if_full() -> None:
+        depth = sum(ctx["dispatcher"].queue_depth().values())
+        if depth >= settings.max_queued:
+            metrics_ref["m"].shed.labels("queue").inc()
+            raise Problem(503, "Service unavailable", f"{depth} jobs are waiting (limit {settings.max_queued})",
+                          fix="retry after the Retry-After delay", code="queue_full", headers={"Retry-After": "10"})
+
+    def _create(kind: str, items: list[dict], params: dict, fingerprint: str, idem: Optional[str]) -> tuple[dict, bool]:
+        store, disp = ctx["store"], ctx["dispatcher"]
+        job = new_job(kind=kind, items=items, params=params, fingerprint=fingerprint)
+        try:
+            job, created = store.create_job(job, settings.result_ttl_s,
+                                            (idem, fingerprint) if idem else None)
+        except IdempotencyConflict as exc:
+            raise Problem(409, "Conflict", f"Idempotency-Key was used for a different request (job {exc.job_id})",
+                          field="Idempotency-Key", fix="use a new key for a new request") from exc
+        if created:
+            try:
+                disp.submit(job)
+            except Exception:
+                store.delete_job(job["id"])  # not accepted: the client gets 503 and retries
+                raise
+        return job, created
+
+    async def _accept_upload(request: Request, kind: str, params: dict, body: bytes, enc: str) -> tuple[dict, bool]:
+        m = metrics_ref["m"]
+        route = request.scope.get("route")
+        m.payload.labels(getattr(route, "path", "?"), enc).observe(len(body))
+        if enc == wire.JSON and len(body) > settings.max_json_bytes:
+            m.validation.labels("too_large").inc()
+            raise Problem(413, "Payload too large", f"JSON bodies are limited to {settings.max_json_bytes} bytes",
+                          field="body", fix=f"send {wire.ARRAYS} or {wire.HDF5} for large scenes")
+        period = params["sensor_period_s"]
+        scene = await run_in_threadpool(wire.decode_scene, body, enc, sensor_period_s=period)
+        scene.require_frames(2, "scene-flow-based undistortion")
+        await run_in_threadpool(_shed_if_full)
+        key = hashlib.sha256(body).hexdigest()
+        name = str(request.query_params.get("name") or scene.scene_id)
+        item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
+                "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
+        store = ctx["store"]
+        await run_in_threadpool(store.put_blob, key, body, settings.blob_ttl_s)
+        fingerprint = digest(key, params)
+        idem = request.headers.get("idempotency-key")
+        return await run_in_threadpool(_create, kind, [item], params, fingerprint, idem)
+
+    def _base(request: Request) -> str:
+        return str(request.base_url).rstrip("/")
+
+    async def _wait_done(job_id: str, wait: float) -> dict:
+        store = ctx["store"]
+        deadline = time.monotonic() + wait
+        delay = 0.01
+        while True:
+            job = await run_in_threadpool(store.get_job, job_id)
+            if job is None or job["state"] in TERMINAL or time.monotonic() >= deadline:
+                return job
+            await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
+            delay = min(delay * 1.5, 0.1)
+
+    def _accepted(request: Request, job: dict, created: bool) -> JSONResponse:
+        view = job_view(job, _base(request))
+        return JSONResponse(view, status_code=202 if created else 200,
+                            headers={"Location": f"/v1/jobs/{job['id']}", "Retry-After": "1"})
+
+    async def _result_response(job: dict, item: int) -> Response:
+        if job["state"] == "failed":
+            err = job.get("error") or {}
+            status = 500 if err.get("code") == "internal" else 422
+            raise Problem(status, "Job failed", err.get("problem", "the job failed"), field=err.get("field"),
+                          fix=err.get("fix", ""), code=err.get("code", "job_failed"))
+        if job["state"] == "cancelled":
+            raise Problem(409, "Job cancelled", "the job was cancelled; it has no result", code="cancelled")
+        if job["state"] != "succeeded" and not job.get(f"item_result:{item}"):
+            raise Problem(409, "Not ready", f"the job is {job['state']} (stage {job.get('stage')})",
+                          fix=f"poll GET /v1/jobs/{job['id']} until state is succeeded", code="not_ready",
+                          headers={"Retry-After": "1"})
+        res = job.get(f"item_result:{item}")
+        if not res:
+            raise Problem(404, "Not found", f"item {item} has no result", field="item")
+        data = await run_in_threadpool(ctx["store"].get_blob, res["key"])
+        if data is None:
+            raise Problem(410, "Gone", "the result expired", fix=f"results are kept {settings.result_ttl_s} s")
+        headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Estimator": job["params"]["estimator"]}
+        rep = job.get(f"item_report:{item}")
+        if rep:
+            tot = rep["after"]["reference"].get("Total") or {}
+            for k in ("cde", "mpe"):
+                if tot.get(k) is not None and math.isfinite(tot[k]):
+                    headers[f"X-Himo-{k.upper()}-Total"] = f"{tot[k]:.6f}"
+        ext = {wire.HDF5: "h5", wire.ARRAYS: "himo", wire.JSON: "json"}[res["content_type"]]
+        headers["Content-Disposition"] = f'attachment; filename="{job["items"][item]["name"]}.result.{ext}"'
+        return Response(data, media_type=res["content_type"], headers=headers)
+
+    @app.post("/v1/undistort", tags=["undistort"], dependencies=[auth], status_code=200,
+              summary="Undistort a scene; 200 with the result within `wait`, else 202 with the job URL",
+              responses={202: {"description": "still running: poll the Location"},
+                         413: {"description": "body over the limit"}, 422: {"description": "invalid input"},
+                         503: {"description": "store down or queue full (Retry-After)"}})
+    async def undistort(request: Request,
+                        estimator: Optional[str] = Query(None, description=f"one of {', '.join(REGISTRY)}"),
+                        sensor_hz: Optional[float] = Query(None, gt=0, le=100, description="LiDAR rate; default from the scene"),
+                        wait: float = Query(30.0, ge=0, description="seconds to wait for the result"),
+                        eval_preset: Optional[str] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}")):
+        enc = _encoding(request)
+        if wait > settings.wait_max_s:
+            raise Problem(422, "Invalid parameter", f"wait must be ≤ {settings.wait_max_s} s", field="wait")
+        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc))
+        body = await request.body()
+        job, created = await _accept_upload(request, "sync", params, body, enc)
+        job = await _wait_done(job["id"], wait)
+        if job is not None and job["state"] in TERMINAL:
+            return await _result_response(job, 0)
+        return _accepted(request, job, True)
+
+    @app.post("/v1/jobs", tags=["jobs"], dependencies=[auth], status_code=202,
+              summary="Submit a job: a scene upload, or JSON {source: path} of a file or directory of scenes")
+    async def submit_job(request: Request,
+                         estimator: Optional[str] = Query(None),
+                         sensor_hz: Optional[float] = Query(None, gt=0, le=100),
+                         eval_preset: Optional[str] = Query(None)):
+        enc = _encoding(request)
+        body = await request.body()
+        if enc == wire.JSON:
+            try:
+                doc = json.loads(body) if body else None
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise Problem(422, "Invalid input", f"body is not valid JSON ({exc})", field="body") from exc
+            if isinstance(doc, dict) and "source" in doc:
+                return await _submit_path(request, doc)
+        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc))
+        job, created = await _accept_upload(request, "batch", params, body, enc)
+        return _accepted(request, job, created)
+
+    async def _submit_path(request: Request, doc: dict) -> JSONResponse:
+        allowed = {"source", "estimator", "sensor_hz", "eval_preset", "response_encoding"}
+        extra = set(doc) - allowed
+        if extra:
+            raise Problem(422, "Invalid parameter", f"unknown field(s) {sorted(extra)}", field=sorted(extra)[0],
+                          fix=f"allowed fields: {sorted(allowed)}")
+        hz = doc.get("sensor_hz")
+        if hz is not None and (not isinstance(hz, (int, float)) or isinstance(hz, bool) or not 0 < hz <= 100):
+            raise Problem(422, "Invalid parameter", f"sensor_hz must be a number in (0, 100], got {hz!r}",
+                          field="sensor_hz")
+        renc = doc.get("response_encoding") or wire.HDF5
+        if renc not in wire.CONTENT_TYPES:
+            raise Problem(422, "Invalid parameter", f"unknown response_encoding {renc!r}", field="response_encoding",
+                          fix=f"use one of {', '.join(wire.CONTENT_TYPES)}")
+        params = _params(doc.get("estimator"), hz, doc.get("eval_preset"), renc)
+        items = await run_in_threadpool(_path_items, doc.get("source"), params["sensor_period_s"])
+        await run_in_threadpool(_shed_if_full)
+        fingerprint = digest([it["digest"] for it in items], params)
+        job, created = await run_in_threadpool(_create, "batch", items, params, fingerprint,
+                                               request.headers.get("idempotency-key"))
+        return _accepted(request, job, created)
+
+    def _path_items(source: Any, period: Optional[float]) -> list[dict]:
+        if not isinstance(source, str) or not source:
+            raise Problem(422, "Invalid parameter", "source must be a path or file:// URI", field="source")
+        if "://" in source and not source.startswith("file://"):
+            raise Problem(422, "Invalid parameter", f"unsupported URI scheme in {source!r}", field="source",
+                          fix="use a path or file:// URI under the server's HIMO_DATA_ROOTS")
+        path = Path(source[7:] if source.startswith("file://") else source)
+        if not settings.data_roots:
+            raise Problem(403, "Forbidden", "server-side paths are disabled on this server", field="source",
+                          fix="upload the scene, or ask the operator to set HIMO_DATA_ROOTS")
+        real = Path(os.path.realpath(path))
+        roots = [Path(os.path.realpath(r)) for r in settings.data_roots]
+        if not any(real == r or r in real.parents for r in roots):
+            raise Problem(403, "Forbidden", f"{source} is outside the allowed data roots", field="source",
+                          fix=f"use a path under {', '.join(settings.data_roots)}")
+        if not real.exists():
+            raise Problem(422, "Invalid input", f"{source} does not exist", field="source")
+        from himo_lib.io import scene_kind
+
+        def is_scene(p: Path) -> bool:
+            if p.is_dir():
+                return (p / "sensors" / "lidar").is_dir()
+            return p.suffix.lower() in (".h5", ".hdf5", ".pcap", ".osf")
+
+        if real.is_dir() and not (real / "sensors" / "lidar").is_dir():
+            paths = sorted(p for p in real.iterdir() if is_scene(p))
+            if not paths:
+                raise Problem(422, "Invalid input", f"{source} holds no scenes (.h5, AV2 logs, .pcap/.osf)",
+                              field="source")
+            if len(paths) > 10000:
+                raise Problem(422, "Invalid input", f"{len(paths)} scenes in one job (limit 10000)", field="source",
+                              fix="split the directory")
+        else:
+            scene_kind(real)
+            paths = [real]
+        items = []
+        for p in paths:
+            st = p.stat()
+            items.append({"name": p.stem if p.is_file() else p.name, "source": {"path": str(p)},
+                          "frames": None, "points": None,
+                          "digest": digest(str(p), st.st_size, st.st_mtime_ns, period)})
+        return items
+
+    @app.get("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Job state, stage, progress, timings, error")
+    async def get_job(request: Request, job_id: str):
+        job = await run_in_threadpool(ctx["store"].get_job, job_id)
+        if job is None:
+            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
+        return job_view(job, _base(request))
+
+    @app.get("/v1/jobs/{job_id}/result", tags=["jobs"], dependencies=[auth], summary="The result of a finished job")
+    async def get_result(job_id: str, item: Optional[int] = Query(None, ge=0)):
+        job = await run_in_threadpool(ctx["store"].get_job, job_id)
+        if job is None:
+            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
+        n = len(job["items"])
+        if item is None:
+            if n > 1:
+                raise Problem(422, "Invalid parameter", f"the job has {n} scenes", field="item",
+                              fix=f"ask for one with ?item=0..{n - 1} (GET the job for their names)")
+            item = 0
+        if item >= n:
+            raise Problem(422, "Invalid parameter", f"item {item} out of range (0..{n - 1})", field="item")
+        return await _result_response(job, item)
+
+    @app.delete("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Cancel a job")
+    async def cancel_job(request: Request, job_id: str):
+        store = ctx["store"]
+        job = await run_in_threadpool(store.get_job, job_id)
+        if job is None:
+            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
+        ok = await run_in_threadpool(lambda: store.set_state(job_id, "cancelled", finished_at=time.time()))
+        if not ok:
+            raise Problem(409, "Conflict", f"the job is already {job['state']}", code="already_final")
+        ctx["dispatcher"].cancel(job_id)
+        return job_view(await run_in_threadpool(store.get_job, job_id), _base(request))
+
+    return _wrap(app, settings, metrics_ref)
+
+
+def _wrap(app: FastAPI, settings: Settings, metrics_ref: dict) -> FastAPI:
+    app.add_middleware(LimitsAndMetrics, settings=settings, metrics_ref=metrics_ref)
+    return app

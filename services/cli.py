@@ -1,0 +1,135 @@
+"""The ``himo`` command: the library's commands (:mod:`himo_lib.cli`) plus the service's
+``serve``, ``worker``, ``submit`` and ``stream``. himo_lib itself never imports the service.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+from typing import Optional
+
+import click
+
+from himo_lib.cli import _friendly, main
+
+__all__ = ["main"]
+
+
+@main.command()
+@click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind (0.0.0.0 in containers).")
+@click.option("--port", default=8000, show_default=True, type=int, help="HTTP port.")
+@click.option("--grpc-port", default=50051, show_default=True, type=int,
+              help="gRPC port (Undistort, StreamUndistort, health, reflection); -1 disables gRPC.")
+@click.option("--redis-url", default=None, envvar="HIMO_REDIS_URL",
+              help="Redis for the job store and the Celery broker [env HIMO_REDIS_URL]. "
+                   "Unset: embedded mode, jobs run in this process.")
+@click.option("--estimator", default=None, envvar="HIMO_ESTIMATOR", help="Default estimator [env HIMO_ESTIMATOR].")
+@click.option("--log-level", default="info", show_default=True)
+def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estimator: Optional[str],
+          log_level: str) -> None:
+    """Run the REST API (and the gRPC server) — embedded without --redis-url."""
+    import logging
+
+    import uvicorn
+
+    from services.api.app import create_app
+    from services.config import Settings
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = Settings.from_env(redis_url=redis_url, estimator=estimator)
+    mode = f"Celery workers on {redis_url}" if redis_url else "embedded (in-process jobs; no Redis)"
+    click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
+    app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)
+    uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=30,
+                access_log=False)
+
+
+@main.command()
+@click.option("--redis-url", required=True, envvar="HIMO_REDIS_URL", help="Redis broker [env HIMO_REDIS_URL].")
+@click.option("--queues", default="himo.cpu,himo.flow", show_default=True,
+              help="Queues to consume: himo.cpu (ground, compensation, metrics), himo.flow (scene flow).")
+@click.option("--concurrency", "-c", default=1, show_default=True, type=int, help="Pool processes.")
+@click.option("--estimator", default=None, envvar="HIMO_ESTIMATOR", help="Estimator loaded at start.")
+@click.option("--name", default=None, help="Worker node name (default himo-<queues>@<host>-<pid>).")
+@click.option("--log-level", default="info", show_default=True)
+def worker(redis_url: str, queues: str, concurrency: int, estimator: Optional[str], name: Optional[str],
+           log_level: str) -> None:
+    """Run a Celery worker (prefork pool; the estimator is loaded in each child)."""
+    os.environ["HIMO_REDIS_URL"] = redis_url
+    os.environ["HIMO_WORKER_QUEUES"] = queues
+    if estimator:
+        os.environ["HIMO_ESTIMATOR"] = estimator
+    from services.config import Settings
+    from services.worker.celery_app import configure
+
+    app = configure(Settings.from_env())
+    import socket
+
+    node = name or f"himo-{os.getpid()}@{socket.gethostname()}"
+    app.worker_main(["worker", "-Q", queues, "-c", str(concurrency), "-n", node, "-P", "prefork",
+                     "--loglevel", log_level, "--without-gossip", "--without-mingle"])
+
+
+@main.command()
+@click.argument("scene_path", type=click.Path(exists=True, path_type=Path))
+@click.option("--url", required=True, envvar="HIMO_URL", help="API base URL, e.g. http://localhost:8000.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Write the result HDF5 here (default: SCENE.result.h5).")
+@click.option("--estimator", default=None)
+@click.option("--sensor-hz", type=float, default=None)
+@click.option("--wait", type=float, default=600.0, show_default=True, help="Seconds the server may hold the request.")
+@click.option("--api-key", default=None, envvar="HIMO_API_KEY")
+@_friendly
+def submit(scene_path: Path, url: str, output: Optional[Path], estimator: Optional[str],
+           sensor_hz: Optional[float], wait: float, api_key: Optional[str]) -> None:
+    """Send a scene to a HiMo server and write the result (the CLI's result HDF5)."""
+    import json
+    import time
+
+    from himo_lib import wire
+    from services.client import HimoAPIError, HimoClient
+
+    t0 = time.perf_counter()
+    if scene_path.is_file() and scene_path.suffix.lower() in (".h5", ".hdf5"):
+        body, enc = scene_path.read_bytes(), wire.HDF5
+    else:
+        from himo_lib.io import load_scene
+
+        body, enc = wire.encode_scene(load_scene(scene_path), wire.ARRAYS), wire.ARRAYS
+    out = output or scene_path.with_name(scene_path.stem + ".result.h5")
+    try:
+        with HimoClient(url, api_key=api_key) as c:
+            data, headers = c.undistort(body, encoding=enc, accept=wire.HDF5, estimator=estimator,
+                                        sensor_hz=sensor_hz, wait=wait)
+    except HimoAPIError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except Exception as exc:  # connection refused, timeouts
+        click.echo(f"error: {url}: {type(exc).__name__}: {exc}", err=True)
+        sys.exit(2)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, out)
+    msg = f"wrote {out} ({len(data) / 1e6:.1f} MB) in {time.perf_counter() - t0:.2f} s, job {headers.get('x-himo-job-id')}"
+    if "x-himo-cde-total" in headers:
+        msg += f"; CDE {float(headers['x-himo-cde-total']):.3f} m, MPE {float(headers['x-himo-mpe-total']):.3f} m"
+    click.echo(msg)
+    _ = json
+
+
+def _register_stream() -> None:
+    try:
+        from services.grpc.stream_cli import stream
+    except ImportError as exc:  # grpc extras not installed
+        @main.command(name="stream")
+        def stream_missing() -> None:
+            """Replay a scene over gRPC (needs the 'service' extra)."""
+            click.echo(f"error: gRPC client unavailable ({exc}); pip install 'himo[service]'", err=True)
+            sys.exit(2)
+        return
+    main.add_command(stream, name="stream")
+
+
+_register_stream()

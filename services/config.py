@@ -1,0 +1,77 @@
+"""Service settings, from the environment (12-factor) with safe defaults; CLI flags override.
+
+=============================  ==============  ==================================================
+variable                       default         meaning
+=============================  ==============  ==================================================
+HIMO_REDIS_URL                 (unset)         broker + job store; unset = embedded mode (in-process)
+HIMO_API_KEYS                  (unset)         comma-separated API keys; set = /v1 needs X-API-Key
+HIMO_MAX_BODY_BYTES            536870912       request body limit (413 above it)
+HIMO_MAX_JSON_BYTES            8388608         JSON bodies are for small requests only
+HIMO_DATA_ROOTS                (unset)         colon-separated dirs batch jobs may read server-side
+HIMO_BLOB_TTL_S                3600            inputs and intermediate arrays in Redis
+HIMO_RESULT_TTL_S              86400           results and job records
+HIMO_ESTIMATOR                 rigid           default estimator (loaded by every worker at start)
+HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
+HIMO_TASK_TIME_LIMIT_S         3600            hard limit per stage task (soft limit 30 s earlier)
+HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> time limit)
+HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
+HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
+HIMO_WAIT_MAX_S                600             longest ?wait= on POST /v1/undistort
+HIMO_WORKER_READY_FILE         /tmp/himo-worker-ready   touched by a ready worker child
+=============================  ==============  ==================================================
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+QUEUE_CPU = "himo.cpu"
+QUEUE_FLOW = "himo.flow"
+QUEUES = (QUEUE_CPU, QUEUE_FLOW)
+
+
+def _int(name: str, default: int) -> int:
+    v = os.environ.get(name)
+    return int(v) if v not in (None, "") else default
+
+
+@dataclass(frozen=True)
+class Settings:
+    redis_url: Optional[str] = None
+    api_keys: tuple[str, ...] = ()
+    max_body_bytes: int = 512 << 20
+    max_json_bytes: int = 8 << 20
+    data_roots: tuple[str, ...] = ()
+    blob_ttl_s: int = 3600
+    result_ttl_s: int = 86400
+    estimator: str = "rigid"
+    max_attempts: int = 3
+    task_time_limit_s: int = 3600
+    visibility_timeout_s: int = 7200
+    embedded_workers: int = 2
+    max_queued: int = 256
+    wait_max_s: float = 600.0
+    worker_ready_file: str = "/tmp/himo-worker-ready"
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_env(cls, **overrides) -> "Settings":
+        keys = tuple(k.strip() for k in os.environ.get("HIMO_API_KEYS", "").split(",") if k.strip())
+        roots = tuple(r for r in os.environ.get("HIMO_DATA_ROOTS", "").split(":") if r)
+        s = cls(redis_url=os.environ.get("HIMO_REDIS_URL") or None, api_keys=keys,
+                max_body_bytes=_int("HIMO_MAX_BODY_BYTES", cls.max_body_bytes),
+                max_json_bytes=_int("HIMO_MAX_JSON_BYTES", cls.max_json_bytes),
+                data_roots=roots,
+                blob_ttl_s=_int("HIMO_BLOB_TTL_S", cls.blob_ttl_s),
+                result_ttl_s=_int("HIMO_RESULT_TTL_S", cls.result_ttl_s),
+                estimator=os.environ.get("HIMO_ESTIMATOR", cls.estimator),
+                max_attempts=_int("HIMO_MAX_ATTEMPTS", cls.max_attempts),
+                task_time_limit_s=_int("HIMO_TASK_TIME_LIMIT_S", cls.task_time_limit_s),
+                visibility_timeout_s=_int("HIMO_VISIBILITY_TIMEOUT_S", cls.visibility_timeout_s),
+                embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
+                max_queued=_int("HIMO_MAX_QUEUED", cls.max_queued),
+                wait_max_s=float(os.environ.get("HIMO_WAIT_MAX_S", cls.wait_max_s)),
+                worker_ready_file=os.environ.get("HIMO_WORKER_READY_FILE", cls.worker_ready_file))
+        return replace(s, **{k: v for k, v in overrides.items() if v is not None})

@@ -1,0 +1,465 @@
+"""Jobs and pipeline stages: the code that both the Celery tasks and the embedded runner execute.
+
+A job holds one or more *items* (scenes). Each item runs four stages, passing blob keys, never
+arrays (claim-check):
+
+    ground      ground masks for frames without one (:func:`himo_lib.ground.ensure_ground_mask`)
+    flow        residual flow per frame with the job's estimator (t−1, t, t+1 windows)
+    compensate  D = V·ΔT per point (:func:`himo_lib.compensation.compensate_points`)
+    metrics     CDE/MPE when the scene has ground truth, then the result in the requested encoding
+
+Every stage output is stored under a content-addressed key (sha256 of its inputs, the parameters
+and the code version), so a redelivered task finds its output and returns: execution is
+at-least-once, the effect exactly-once. Item completion is recorded with HSETNX, so an item is
+counted once however often its last stage runs.
+
+The composition is the library's: for the same scene and estimator the points equal
+``himo_lib.pipeline.undistort_scene`` (tests/test_service.py checks it).
+
+Job record fields (JSON values): ``id, kind (sync|batch), state (queued|running|succeeded|failed|
+cancelled), stage, params, items [{name, source, frames, points}], created_at, started_at,
+finished_at, error {code, field, problem, fix}, fingerprint``; per item ``item_progress:{i}``,
+``item_timings:{i}``, ``item_result:{i}`` ({key, content_type, bytes}), ``item_report:{i}``,
+``item_done:{i}``; counters ``items_done`` and ``attempts:{i}:{stage}``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+import uuid
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from himo_lib import __version__ as LIB_VERSION
+from himo_lib import wire
+from himo_lib.compensation import compensate_points
+from himo_lib.errors import ConfigError, HimoError, InputError
+from himo_lib.estimators import build_estimator, window
+from himo_lib.ground import ensure_ground_mask
+from himo_lib.types import FrameResult, Scene, SceneResult
+
+from .config import QUEUE_CPU, QUEUE_FLOW, Settings
+from .store import TERMINAL, Store
+
+log = logging.getLogger("himo.jobs")
+
+STAGES = ("ground", "flow", "compensate", "metrics")
+STAGE_QUEUE = {"ground": QUEUE_CPU, "flow": QUEUE_FLOW, "compensate": QUEUE_CPU, "metrics": QUEUE_CPU}
+CODE_VERSION = f"himo-{LIB_VERSION}"
+
+
+class Stop(Exception):
+    """The job was cancelled, failed or dead-lettered: later stages must not run."""
+
+
+def digest(*parts: Any) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(p if isinstance(p, (bytes, bytearray, memoryview)) else json.dumps(p, sort_keys=True).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def new_job(*, kind: str, items: list[dict], params: dict, fingerprint: str) -> dict:
+    now = time.time()
+    return {"id": uuid.uuid4().hex, "kind": kind, "state": "queued", "stage": "queued", "params": params,
+            "items": items, "created_at": now, "started_at": None, "finished_at": None, "error": None,
+            "fingerprint": fingerprint, "items_done": 0}
+
+
+def error_of(exc: BaseException) -> dict:
+    if isinstance(exc, InputError):
+        return {"code": "invalid_input", "field": exc.field, "problem": exc.problem, "fix": exc.fix}
+    if isinstance(exc, ConfigError):
+        return {"code": "invalid_config", "field": "params", "problem": str(exc), "fix": ""}
+    return {"code": "internal", "field": None, "problem": f"{type(exc).__name__}: {exc}", "fix": ""}
+
+
+# ------------------------------------------------------------------------------ per-process state
+
+class WorkerEnv:
+    """What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
+
+    def __init__(self, settings: Settings, store: Store) -> None:
+        self.settings = settings
+        self.store = store
+        self._estimators: dict[str, Any] = {}
+        self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
+        self._lock = threading.Lock()
+
+    def estimator(self, name: str):
+        with self._lock:
+            est = self._estimators.get(name)
+            if est is None:
+                est = self._estimators[name] = build_estimator(name)
+            return est
+
+    @property
+    def loaded_estimators(self) -> list[str]:
+        return sorted(self._estimators)
+
+    def input_bytes(self, item: dict) -> Optional[bytes]:
+        src = item["source"]
+        if "blob" in src:
+            data = self.store.get_blob(src["blob"])
+            if data is None:
+                raise InputError("input", "the uploaded scene expired before it was processed",
+                                 f"resubmit, or raise HIMO_BLOB_TTL_S (now {self.settings.blob_ttl_s} s)")
+            return data
+        p = Path(src["path"])
+        return p.read_bytes() if p.suffix.lower() in (".h5", ".hdf5") else None
+
+    def scene(self, job: dict, i: int) -> Scene:
+        item = job["items"][i]
+        key = item["digest"]
+        with self._lock:
+            if key in self._scenes:
+                self._scenes.move_to_end(key)
+                return self._scenes[key]
+        period = job["params"].get("sensor_period_s")
+        src = item["source"]
+        if "blob" in src:
+            scene = wire.decode_scene(self.input_bytes(item), src["encoding"], sensor_period_s=period,
+                                      scene_id=item["name"])
+        else:
+            from himo_lib.io import load_scene
+
+            scene = load_scene(src["path"], sensor_period_s=period)
+        scene.require_frames(2, "scene-flow-based undistortion")
+        with self._lock:
+            self._scenes[key] = scene
+            while len(self._scenes) > 2:
+                self._scenes.popitem(last=False)
+        return scene
+
+
+# ------------------------------------------------------------------------------ stages
+
+def _arrays_blob(env: WorkerEnv, key: str, scene: Scene, per_frame: list[dict]) -> None:
+    header = {"kind": "arrays", "frames": [{"key": f.key} for f in scene.frames]}
+    env.store.put_blob(key, wire.pack_arrays(header, per_frame), env.settings.blob_ttl_s)
+
+
+def _load_arrays(env: WorkerEnv, key: str) -> list[dict]:
+    data = env.store.get_blob(key)
+    if data is None:
+        raise KeyError(key)
+    return wire.unpack_arrays(data)[1]
+
+
+def _check_live(env: WorkerEnv, job_id: str) -> dict:
+    job = env.store.get_job(job_id)
+    if job is None:
+        raise Stop("job record expired")
+    if job["state"] in TERMINAL:
+        raise Stop(job["state"])
+    return job
+
+
+def _stage_ground(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
+    item = job["items"][i]
+    key = digest(item["digest"], "ground", CODE_VERSION)
+    if not env.store.has_blob(key):
+        scene = env.scene(job, i)
+        masks = [{"ground_mask": np.asarray(ensure_ground_mask(f), bool)} for f in scene.frames]
+        _arrays_blob(env, key, scene, masks)
+    return {**ctx, "ground": key}
+
+
+def _scene_with_ground(env: WorkerEnv, job: dict, i: int, ground_key: str) -> Scene:
+    scene = env.scene(job, i)
+    masks = _load_arrays(env, ground_key)
+    frames = tuple(f if f.ground_mask is not None else f.with_(ground_mask=m["ground_mask"].copy())
+                   for f, m in zip(scene.frames, masks))
+    return Scene(frames=frames, sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
+                 attrs=scene.attrs)
+
+
+def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
+    est_name = job["params"]["estimator"]
+    key = digest(ctx["ground"], "flow", est_name, CODE_VERSION)
+    if not env.store.has_blob(key):
+        scene = _scene_with_ground(env, job, i, ctx["ground"])
+        est = env.estimator(est_name)
+        out, per_frame = [], []
+        for t in range(len(scene)):
+            if t:
+                _check_live(env, job["id"])  # cancellation is honoured between frames
+            t0 = time.perf_counter()
+            fe = est.estimate(window(scene, t))
+            per_frame.append(time.perf_counter() - t0)
+            out.append({"flow_est": np.asarray(fe.residual_flow, np.float32),
+                        "dynamic_est": np.asarray(fe.dynamic, bool)})
+            env.store.update_job(job["id"], **{f"item_progress:{i}": {
+                "stage": "flow", "frames_done": t + 1, "frames_total": len(scene)}})
+        _arrays_blob(env, key, scene, out)
+        ctx = {**ctx, "flow_per_frame_s": per_frame}
+    return {**ctx, "flow": key}
+
+
+def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
+    key = digest(ctx["flow"], "compensate", CODE_VERSION)
+    if not env.store.has_blob(key):
+        scene = env.scene(job, i)
+        flows = _load_arrays(env, ctx["flow"])
+        out = []
+        for f, fl in zip(scene.frames, flows):
+            pts, d = compensate_points(f.points, fl["flow_est"], f.lidar_dt_s, scene.sensor_period_s)
+            out.append({"lidar_undistorted": pts, "comp_dis": d})
+        _arrays_blob(env, key, scene, out)
+    return {**ctx, "compensate": key}
+
+
+def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
+    params = job["params"]
+    enc = params["response_encoding"]
+    key = digest(ctx["compensate"], "result", enc, params.get("eval_preset"), CODE_VERSION)
+    scene = env.scene(job, i)
+    report = None
+    if any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
+        flows = _load_arrays(env, ctx["flow"])
+        comps = _load_arrays(env, ctx["compensate"])
+        from himo_lib.metrics import evaluate_scene, get_preset
+
+        cfg = get_preset(params.get("eval_preset"), scene)
+        rep = evaluate_scene(scene, {f.key: c["comp_dis"] for f, c in zip(scene.frames, comps)},
+                             {f.key: fl["flow_est"] for f, fl in zip(scene.frames, flows)}, cfg=cfg,
+                             label=params["estimator"])
+        base = evaluate_scene(scene, None, None, cfg=cfg, label="ego-motion only")
+        report = {"after": rep.to_json(), "before": base.to_json()}
+    if not env.store.has_blob(key):
+        flows = _load_arrays(env, ctx["flow"])
+        comps = _load_arrays(env, ctx["compensate"])
+        frames = tuple(FrameResult(key=f.key, points_undistorted=c["lidar_undistorted"], comp_dis=c["comp_dis"],
+                                   flow_est=fl["flow_est"], dynamic=fl["dynamic_est"])
+                       for f, c, fl in zip(scene.frames, comps, flows))
+        per_frame = ctx.get("flow_per_frame_s") or []
+        result = SceneResult(scene_id=scene.scene_id, estimator=params["estimator"],
+                             sensor_period_s=scene.sensor_period_s, frames=frames,
+                             timings_s={"flow_per_frame": per_frame, "flow_total": float(sum(per_frame))})
+        src = env.input_bytes(job["items"][i]) if enc == wire.HDF5 else None
+        data = wire.encode_result(result, enc, source=src, scene=scene, report=report)
+        env.store.put_blob(key, data, env.settings.result_ttl_s)
+        nbytes = len(data)
+    else:
+        env.store.touch_blob(key, env.settings.result_ttl_s)
+        nbytes = None
+    fields = {f"item_result:{i}": {"key": key, "content_type": enc, "bytes": nbytes}}
+    if report is not None:
+        fields[f"item_report:{i}"] = report
+    env.store.update_job(job["id"], **fields)
+    if env.store.setnx_field(job["id"], f"item_done:{i}", time.time()):
+        done = env.store.incr(job["id"], "items_done")
+        if done >= len(job["items"]):
+            env.store.set_state(job["id"], "succeeded", stage="done", finished_at=time.time())
+            env.store.inc_stat("jobs_kind_total", 1, kind=job["kind"], state="succeeded")
+            env.store.expire_job(job["id"], env.settings.result_ttl_s)
+    return {**ctx, "result": key}
+
+
+_STAGE_FNS = {"ground": _stage_ground, "flow": _stage_flow, "compensate": _stage_compensate,
+              "metrics": _stage_metrics}
+
+
+def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]:
+    """Run one stage of one item. Returns the context for the next stage, or None to stop the chain.
+
+    Input and configuration errors fail the job (never retried); transient store errors propagate
+    so the caller (Celery autoretry) retries; after ``max_attempts`` executions of the same stage
+    (e.g. an input that kills its worker) the job is failed and dead-lettered.
+    """
+    if ctx is None:  # an earlier stage stopped the chain
+        return None
+    job_id, i = ctx["job_id"], ctx["item"]
+    store = env.store
+    try:
+        job = _check_live(env, job_id)
+    except Stop:
+        return None
+    attempts = store.incr(job_id, f"attempts:{i}:{stage}")
+    if attempts > 1:
+        store.inc_stat("task_redeliveries_total", 1, stage=stage)
+    if attempts > env.settings.max_attempts:
+        reason = (f"stage '{stage}' was started {attempts - 1} times without finishing (its worker "
+                  f"died or timed out each time); the input is quarantined")
+        store.dead_letter({"job": job_id, "item": i, "stage": stage, "reason": reason, "ts": time.time()})
+        store.set_state(job_id, "failed", stage=stage, finished_at=time.time(),
+                        error={"code": "dead_letter", "field": f"items[{i}]", "problem": reason,
+                               "fix": "inspect the input; it may be too large for a worker"})
+        return None
+    if job["state"] == "queued":
+        store.set_state(job_id, "running", stage=stage, started_at=time.time())
+    else:
+        store.update_job(job_id, stage=stage)
+    t0 = time.perf_counter()
+    try:
+        out = _STAGE_FNS[stage](env, job, i, ctx)
+    except Stop:
+        return None
+    except HimoError as exc:
+        store.set_state(job_id, "failed", stage=stage, finished_at=time.time(), error=error_of(exc))
+        store.inc_stat("jobs_kind_total", 1, kind=job["kind"], state="failed")
+        return None
+    except KeyError as exc:  # an intermediate blob expired: fail clearly rather than loop
+        store.set_state(job_id, "failed", stage=stage, finished_at=time.time(), error={
+            "code": "expired", "field": None, "problem": f"intermediate result {exc} expired",
+            "fix": "resubmit; raise HIMO_BLOB_TTL_S for long queues"})
+        return None
+    dt = time.perf_counter() - t0
+    item = job["items"][i]
+    store.observe_stage(stage, dt, int(item.get("frames") or 0), int(item.get("points") or 0))
+    timings = (store.get_job(job_id) or {}).get(f"item_timings:{i}") or {}
+    timings[stage] = dt
+    store.update_job(job_id, **{f"item_timings:{i}": timings})
+    return out
+
+
+def run_item(env: WorkerEnv, job_id: str, i: int) -> None:
+    """All stages of one item in this process (embedded mode; the Celery chain does the same)."""
+    ctx: Optional[dict] = {"job_id": job_id, "item": i}
+    for stage in STAGES:
+        ctx = run_stage(stage, ctx, env)
+        if ctx is None:
+            return
+
+
+def fail_unexpected(store: Store, job_id: str, i: int, exc: BaseException | str) -> None:
+    err = error_of(exc) if isinstance(exc, BaseException) else {
+        "code": "internal", "field": None, "problem": str(exc), "fix": ""}
+    if store.set_state(job_id, "failed", finished_at=time.time(), error=err):
+        log.error("job %s item %d failed: %s", job_id, i, err["problem"])
+
+
+# ------------------------------------------------------------------------------ dispatchers
+
+class EmbeddedDispatcher:
+    """Runs items on a thread pool in this process (``himo serve`` without Redis)."""
+
+    mode = "embedded"
+
+    def __init__(self, settings: Settings, store: Store) -> None:
+        self.settings = settings
+        self.env = WorkerEnv(settings, store)
+        self.env.estimator(settings.estimator)  # loaded before we report ready
+        self._pool = ThreadPoolExecutor(max_workers=max(1, settings.embedded_workers),
+                                        thread_name_prefix="himo-job")
+        self._pending = 0
+        self._lock = threading.Lock()
+
+    def queue_depth(self) -> dict[str, int]:
+        return {"embedded": self._pending}
+
+    def ready(self) -> dict:
+        return {"workers": {"ok": True, "detail": f"embedded, {self.settings.embedded_workers} threads"},
+                "estimator": {"ok": self.settings.estimator in self.env.loaded_estimators,
+                              "detail": self.env.loaded_estimators}}
+
+    def submit(self, job: dict) -> None:
+        for i in range(len(job["items"])):
+            with self._lock:
+                self._pending += 1
+            self._pool.submit(self._run, job["id"], i)
+
+    def _run(self, job_id: str, i: int) -> None:
+        with self._lock:
+            self._pending -= 1
+        try:
+            run_item(self.env, job_id, i)
+        except Exception as exc:  # a bug: fail the job visibly, keep the pool alive
+            log.exception("embedded job %s crashed", job_id)
+            fail_unexpected(self.env.store, job_id, i, exc)
+
+    def cancel(self, job_id: str) -> None:
+        pass  # cooperative: stages check the job state
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+class CeleryDispatcher:
+    """Sends each item as a Celery chain of the four stage tasks."""
+
+    mode = "celery"
+
+    def __init__(self, settings: Settings, store: Store) -> None:
+        from .worker.celery_app import configure
+
+        self.settings = settings
+        self.store = store
+        self.app = configure(settings)
+
+    def queue_depth(self) -> dict[str, int]:
+        from .config import QUEUES
+
+        return self.store.queue_depths(QUEUES)
+
+    def ready(self) -> dict:
+        from .config import QUEUES
+
+        ws = self.store.workers()
+        per_q = {q: [w for w in ws if q in w.get("queues", [])] for q in QUEUES}
+        est = [w for w in per_q[QUEUE_FLOW] if self.settings.estimator in w.get("estimators", [])]
+        return {"workers": {"ok": all(per_q.values()),
+                            "detail": {q: len(v) for q, v in per_q.items()}},
+                "estimator": {"ok": bool(est), "detail": f"{len(est)} flow workers have "
+                                                         f"'{self.settings.estimator}' loaded"}}
+
+    def submit(self, job: dict) -> None:
+        from .worker.celery_app import chain_for
+
+        for i in range(len(job["items"])):
+            chain_for(job["id"], i).apply_async()
+
+    def cancel(self, job_id: str) -> None:
+        pass
+
+    def shutdown(self) -> None:
+        pass
+
+
+def make_dispatcher(settings: Settings, store: Store):
+    return CeleryDispatcher(settings, store) if settings.redis_url else EmbeddedDispatcher(settings, store)
+
+
+def job_view(job: dict, base_url: str = "") -> dict:
+    """The public JSON of a job (GET /v1/jobs/{id})."""
+    items = []
+    frames_total = frames_done = 0
+    for i, it in enumerate(job["items"]):
+        prog = job.get(f"item_progress:{i}") or {}
+        res = job.get(f"item_result:{i}")
+        n = int(it.get("frames") or prog.get("frames_total") or 0)
+        done = n if job.get(f"item_done:{i}") else int(prog.get("frames_done") or 0)
+        frames_total += n
+        frames_done += done
+        entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points"),
+                 "done": bool(job.get(f"item_done:{i}")), "timings_s": job.get(f"item_timings:{i}") or {},
+                 "result_url": (f"{base_url}/v1/jobs/{job['id']}/result?item={i}" if res else None)}
+        rep = job.get(f"item_report:{i}")
+        if rep:
+            entry["metrics"] = {"before": rep["before"]["reference"], "after": rep["after"]["reference"]}
+        items.append(entry)
+    started, finished = job.get("started_at"), job.get("finished_at")
+    timings = {"queued_s": (started - job["created_at"]) if started else None,
+               "running_s": (finished - started) if (started and finished) else None}
+    return {"id": job["id"], "kind": job["kind"], "state": job["state"], "stage": job.get("stage"),
+            "progress": {"items_done": int(job.get("items_done") or 0), "items_total": len(job["items"]),
+                         "frames_done": frames_done, "frames_total": frames_total,
+                         "fraction": (frames_done / frames_total) if frames_total else None},
+            "params": job["params"], "timings": timings, "error": job.get("error"),
+            "created_at": job["created_at"], "started_at": started, "finished_at": finished,
+            "items": items, "url": f"{base_url}/v1/jobs/{job['id']}"}
+
+
+def env_float(name: str, default: float) -> float:
+    v = os.environ.get(name)
+    return float(v) if v else default
