@@ -14,6 +14,7 @@ HIMO_ESTIMATOR                 rigid           default estimator (loaded by ever
 HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
 HIMO_TASK_TIME_LIMIT_S         3600            hard limit per stage task (soft limit 30 s earlier)
 HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> time limit)
+HIMO_RESTORE_INTERVAL_S        10              how often workers sweep for unacked tasks to redeliver
 HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
 HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
 HIMO_WAIT_MAX_S                600             longest ?wait= on POST /v1/undistort
@@ -50,6 +51,7 @@ class Settings:
     max_attempts: int = 3
     task_time_limit_s: int = 3600
     visibility_timeout_s: int = 7200
+    restore_interval_s: int = 10
     embedded_workers: int = 2
     max_queued: int = 256
     wait_max_s: float = 600.0
@@ -70,6 +72,7 @@ class Settings:
                 max_attempts=_int("HIMO_MAX_ATTEMPTS", cls.max_attempts),
                 task_time_limit_s=_int("HIMO_TASK_TIME_LIMIT_S", cls.task_time_limit_s),
                 visibility_timeout_s=_int("HIMO_VISIBILITY_TIMEOUT_S", cls.visibility_timeout_s),
+                restore_interval_s=_int("HIMO_RESTORE_INTERVAL_S", cls.restore_interval_s),
                 embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
                 max_queued=_int("HIMO_MAX_QUEUED", cls.max_queued),
                 wait_max_s=float(os.environ.get("HIMO_WAIT_MAX_S", cls.wait_max_s)),

@@ -95,6 +95,9 @@ class WorkerEnv:
         self._estimators: dict[str, Any] = {}
         self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
         self._lock = threading.Lock()
+        import socket
+
+        self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
 
     def estimator(self, name: str):
         with self._lock:
@@ -297,9 +300,9 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]
                                "fix": "inspect the input; it may be too large for a worker"})
         return None
     if job["state"] == "queued":
-        store.set_state(job_id, "running", stage=stage, started_at=time.time())
+        store.set_state(job_id, "running", stage=stage, started_at=time.time(), worker=env.worker_id)
     else:
-        store.update_job(job_id, stage=stage)
+        store.update_job(job_id, stage=stage, worker=env.worker_id)
     t0 = time.perf_counter()
     try:
         out = _STAGE_FNS[stage](env, job, i, ctx)
@@ -443,6 +446,7 @@ def job_view(job: dict, base_url: str = "") -> dict:
         frames_done += done
         entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points"),
                  "done": bool(job.get(f"item_done:{i}")), "timings_s": job.get(f"item_timings:{i}") or {},
+                 "attempts": {s: int(job[f"attempts:{i}:{s}"]) for s in STAGES if f"attempts:{i}:{s}" in job},
                  "result_url": (f"{base_url}/v1/jobs/{job['id']}/result?item={i}" if res else None)}
         rep = job.get(f"item_report:{i}")
         if rep:
@@ -456,6 +460,7 @@ def job_view(job: dict, base_url: str = "") -> dict:
                          "frames_done": frames_done, "frames_total": frames_total,
                          "fraction": (frames_done / frames_total) if frames_total else None},
             "params": job["params"], "timings": timings, "error": job.get("error"),
+            "worker": job.get("worker"),
             "created_at": job["created_at"], "started_at": started, "finished_at": finished,
             "items": items, "url": f"{base_url}/v1/jobs/{job['id']}"}
 

@@ -52,11 +52,8 @@ from .metrics import ApiMetrics
 
 log = logging.getLogger("himo.api")
 
-try:
-    from redis.exceptions import RedisError as _StoreDown
-except ImportError:  # pragma: no cover
-    class _StoreDown(Exception):
-        pass
+from kombu.exceptions import OperationalError as _BrokerDown
+from redis.exceptions import RedisError as _StoreDown
 
 
 class Problem(Exception):
@@ -229,6 +226,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                 fix="see /docs for the accepted values", code="invalid_parameter"))
 
     @app.exception_handler(_StoreDown)
+    @app.exception_handler(_BrokerDown)
     async def _on_store_down(request: Request, exc: Exception):
         return _problem(Problem(503, "Service unavailable", f"the job store is unreachable ({type(exc).__name__})",
                                 fix="retry after the Retry-After delay", code="store_unavailable",
@@ -362,7 +360,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             if job is None or job["state"] in TERMINAL or time.monotonic() >= deadline:
                 return job
             await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
-            delay = min(delay * 1.5, 0.1)
+            delay = min(delay * 1.5, 0.05)
 
     def _accepted(request: Request, job: dict, created: bool) -> JSONResponse:
         view = job_view(job, _base(request))

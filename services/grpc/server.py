@@ -183,6 +183,7 @@ class _Attachment:
         self.wake = asyncio.Event()
         self.taken_over = False
         self.sent_upto = -1
+        self.last_client = time.monotonic()
 
     def notify(self) -> None:
         self.wake.set()
@@ -256,6 +257,8 @@ class _Session:
         self.acked = seq
         while self.results and next(iter(self.results)) <= seq:
             self.results.popitem(last=False)
+        for s in [s for s in self.received_at if s <= seq]:
+            del self.received_at[s]
 
     def accept(self, att: _Attachment, seq: int, frame: Frame, now: float) -> None:
         """A complete, validated frame (sequence and credit were checked at its first chunk)."""
@@ -310,7 +313,6 @@ class _Session:
         self.results[res.seq] = res
         self.highest_result = res.seq
         self.n_results += 1
-        self.received_at.pop(res.seq - 2, None)
 
 
 class _SessionStore:
@@ -560,8 +562,6 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                          f"header: the first message of a stream must be a StreamHeader (got {kind or 'nothing'})")
         s, resumed = self._open_session(first.header, att)
         reader = asyncio.get_running_loop().create_task(self._read(it, s, att))
-        last_client = [time.monotonic()]
-        reader.last_client = last_client  # type: ignore[attr-defined]
         try:
             await context.write(s.credit_msg(resumed=resumed))
             last_credit = (s.highest_received, s.credit_until)
@@ -570,7 +570,11 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 if att.taken_over:
                     raise _Abort(grpc.StatusCode.ABORTED, f"session {s.sid!r} was taken over by a newer stream")
                 if reader.done() and reader.exception() is not None:
-                    raise reader.exception()
+                    exc = reader.exception()
+                    if isinstance(exc, _Abort):
+                        raise exc
+                    log.info("session %s: stream read failed (%r)", s.sid, exc)
+                    return  # the connection is gone; the session stays resumable
                 for seq in [q for q in s.results if q > att.sent_upto]:
                     res = s.results.get(seq)
                     if res is None:
@@ -598,7 +602,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 try:
                     await asyncio.wait_for(att.wake.wait(), timeout=self._poll_s())
                 except asyncio.TimeoutError:
-                    idle = time.monotonic() - last_client[0]
+                    idle = time.monotonic() - att.last_client
                     if idle > self.limits.stream_idle_timeout_s and s.busy == 0 and not reader.done():
                         raise _Abort(grpc.StatusCode.DEADLINE_EXCEEDED,
                                      f"stream idle for {idle:.0f} s; the session stays resumable") from None
@@ -614,12 +618,17 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         return max(0.05, min(1.0, self.limits.stream_idle_timeout_s / 4))
 
     async def _read(self, it, s: _Session, att: _Attachment) -> None:
+        try:
+            await self._read_loop(it, s, att)
+        finally:
+            att.notify()
+
+    async def _read_loop(self, it, s: _Session, att: _Attachment) -> None:
         """Receive loop: acks, chunks → frames (validated), half-close → end of input."""
-        last_client = asyncio.current_task().last_client  # type: ignore[attr-defined]
         buf: Optional[bytearray] = None
         cur: Optional[pb.FrameChunk] = None
         async for req in it:
-            last_client[0] = time.monotonic()
+            att.last_client = time.monotonic()
             s.touch()
             kind = req.WhichOneof("msg")
             if kind == "ack":
@@ -757,11 +766,6 @@ class GrpcHandle:
 
     async def wait_for_termination(self) -> None:
         await self.server.wait_for_termination()
-
-    def compute_busy(self) -> bool:
-        """True while compute threads are still running library code."""
-        return any(t.is_alive() for t in getattr(self._pool, "_threads", ())) and \
-            self._pool._work_queue.qsize() > 0  # noqa: SLF001
 
 
 async def _poll_readiness(health: HealthServicer, readiness: Callable[[], bool], interval: float,

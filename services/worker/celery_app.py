@@ -56,6 +56,10 @@ def configure(settings: Settings) -> Celery:
         task_default_queue=QUEUE_CPU,
         task_routes={f"himo.{s}": {"queue": q} for s, q in STAGE_QUEUE.items()},
         broker_transport_options={"visibility_timeout": settings.visibility_timeout_s,
+                                  # sweep for tasks of dead workers every interval (kombu's default
+                                  # throttle of 10 would make it 10x slower)
+                                  "unacked_restore_interval": settings.restore_interval_s,
+                                  "unacked_restore_throttle": 1,
                                   "socket_timeout": 5, "socket_connect_timeout": 2,
                                   "retry_on_timeout": True},
         broker_connection_retry_on_startup=True,

@@ -1,0 +1,289 @@
+"""A small synchronous Python client of the HiMo gRPC service.
+
+* :func:`undistort` — unary: a whole scene in one call (small scenes: one message ≤ 64 MiB).
+* :func:`stream_scene` — replay a scene over ``StreamUndistort`` as a vehicle would: yields one
+  :class:`StreamedFrame` per frame, in order, honouring the server's credit window, and resumes
+  automatically (same session id, last acknowledged seq) when the connection breaks
+  (UNAVAILABLE).
+
+Both use :func:`services.grpc.wire.client_channel_options` (64 MiB messages, 20 s keepalive).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import threading
+import time
+import uuid
+from typing import Iterator, Optional, Sequence
+
+import grpc
+
+from himo_lib.errors import InputError
+from himo_lib.types import FrameResult, Scene, SceneResult
+
+from . import wire
+from ._gen.himo.v1 import himo_pb2_grpc
+from .wire import pb
+
+__all__ = ["undistort", "stream_scene", "StreamedFrame", "ProtocolError", "make_channel",
+           "RETRYABLE"]
+
+log = logging.getLogger("himo.grpc.client")
+
+#: Status codes after which :func:`stream_scene` reconnects and resumes.
+RETRYABLE = (grpc.StatusCode.UNAVAILABLE,)
+_MODES = {"centred": pb.MODE_CENTRED, "centered": pb.MODE_CENTRED, "causal": pb.MODE_CAUSAL}
+
+
+class ProtocolError(RuntimeError):
+    """The server broke the stream contract (a gap or duplicate in the results)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StreamedFrame:
+    """One streamed result.
+
+    Attributes:
+        seq: frame sequence number (index in the scene).
+        result: the library's FrameResult for this frame, as computed by the server.
+        timestamp_ns: the frame's timestamp.
+        latency_s: client-measured time from the frame's first send to its result.
+        capture_latency_s: with ``realtime``: time from when the frame was due (captured) to its
+            result, so it also counts the time the frame waited on the vehicle for credit.
+        compute_s / queue_s / server_s: server timings (library compute, queue wait, receive→send).
+        prev_seq / next_seq: neighbours used by the server's window (-1 = none).
+        attempt: 0 for the first connection, +1 per reconnect.
+    """
+
+    seq: int
+    result: FrameResult
+    timestamp_ns: int
+    latency_s: float
+    capture_latency_s: float
+    compute_s: float
+    queue_s: float
+    server_s: float
+    prev_seq: int
+    next_seq: int
+    attempt: int
+
+
+def make_channel(target: str, options: Optional[Sequence[tuple[str, int]]] = None) -> grpc.Channel:
+    """An insecure channel with the HiMo client settings (message size, keepalive)."""
+    return grpc.insecure_channel(target, options=list(options or wire.client_channel_options()))
+
+
+# ------------------------------------------------------------------------------------ unary
+def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[float] = 60.0, *,
+              metadata: Optional[Sequence[tuple[str, str]]] = None,
+              channel: Optional[grpc.Channel] = None) -> SceneResult:
+    """Undistort a whole scene with one ``Undistort`` call; equals ``undistort_scene`` on the server.
+
+    Raises:
+        InputError: the request would exceed the 64 MiB message limit (use :func:`stream_scene`).
+        grpc.RpcError: INVALID_ARGUMENT (bad frames, unknown estimator), DEADLINE_EXCEEDED,
+            RESOURCE_EXHAUSTED (server busy), UNAVAILABLE.
+    """
+    req = pb.UndistortRequest(frames=[wire.frame_to_proto(f) for f in scene.frames],
+                              estimator=estimator, sensor_hz=1.0 / scene.sensor_period_s,
+                              sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id)
+    size = req.ByteSize()
+    if size > wire.MAX_MESSAGE_BYTES:
+        raise InputError("frames", f"the request is {size / 2**20:.1f} MiB, over the "
+                         f"{wire.MAX_MESSAGE_BYTES // 2**20} MiB message limit",
+                         "send fewer frames per call or use stream_scene")
+    own = channel is None
+    ch = channel or make_channel(target)
+    try:
+        resp = himo_pb2_grpc.HimoStub(ch).Undistort(req, timeout=timeout, metadata=metadata)
+    finally:
+        if own:
+            ch.close()
+    frames = tuple(wire.output_from_proto(o) for o in resp.frames)
+    per_frame = [o.compute_s for o in resp.frames]
+    return SceneResult(scene_id=resp.scene_id, estimator=resp.estimator,
+                       sensor_period_s=resp.sensor_period_s, frames=frames,
+                       timings_s={"per_frame": per_frame, "total": resp.compute_s})
+
+
+# ------------------------------------------------------------------------------------ stream
+class _Sender:
+    """Feeds the request iterator: frames when credit (and, in realtime, the clock) allows, and
+    result acks as soon as the consumer took a result."""
+
+    _END = object()
+
+    def __init__(self, header: pb.StreamHeader) -> None:
+        self.header = header
+        self.out: queue.Queue = queue.Queue()
+        self.cond = threading.Condition()
+        self.grant = -1
+        self.stopped = False
+
+    def requests(self) -> Iterator[pb.StreamRequest]:
+        yield pb.StreamRequest(header=self.header)
+        while True:
+            try:
+                item = self.out.get(timeout=0.1)
+            except queue.Empty:
+                if self.stopped:
+                    return
+                continue
+            if item is self._END:
+                return  # half-close: end of input
+            yield item
+
+    def set_grant(self, until: int) -> None:
+        with self.cond:
+            if until > self.grant:
+                self.grant = until
+                self.cond.notify_all()
+
+    def wait_credit(self, seq: int) -> bool:
+        with self.cond:
+            while not self.stopped and seq > self.grant:
+                self.cond.wait(0.5)
+            return not self.stopped
+
+    def stop(self) -> None:
+        with self.cond:
+            self.stopped = True
+            self.cond.notify_all()
+
+
+def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: bool = False,
+                 session_id: Optional[str] = None, *, estimator: str = "", rig: str = "",
+                 last_acked_seq: int = -1, resume: Optional[bool] = None,
+                 chunk_bytes: int = wire.DEFAULT_CHUNK_BYTES, crc: bool = True, speed: float = 1.0,
+                 max_reconnects: int = 5, reconnect_delay_s: float = 0.2,
+                 connect_timeout_s: float = 10.0,
+                 metadata: Optional[Sequence[tuple[str, str]]] = None) -> Iterator[StreamedFrame]:
+    """Stream ``scene`` frame by frame and yield every result once, in order.
+
+    Args:
+        scene: frames in time order; frame i is sent with seq i.
+        target: ``host:port``.
+        mode: ``"centred"`` (result t after frame t+1 arrived; window t−1, t, t+1) or ``"causal"``
+            (result t immediately; window t−1, t).
+        realtime: send frame i when it is due, ``(ts_i − ts_0) / speed`` after the start (a
+            vehicle replay); otherwise as fast as credit allows.
+        session_id: reuse to resume an earlier session (with ``resume=True`` and
+            ``last_acked_seq``); default a new UUID.
+        estimator: empty = the server's default.
+        last_acked_seq: the last result the caller already holds (resume only).
+        resume: None = ``last_acked_seq >= 0``; True continues an existing session.
+        chunk_bytes / crc: chunk size of serialized frames and their crc32 check.
+        max_reconnects: reconnect-and-resume attempts after UNAVAILABLE before giving up.
+    Raises:
+        grpc.RpcError: a non-retryable status (INVALID_ARGUMENT, RESOURCE_EXHAUSTED, NOT_FOUND,
+            ...), or UNAVAILABLE after ``max_reconnects`` reconnects.
+        ProtocolError: the server sent a duplicate or skipped a result.
+    """
+    if mode not in _MODES:
+        raise ValueError(f"mode must be 'centred' or 'causal', not {mode!r}")
+    sid = session_id or uuid.uuid4().hex
+    state = {"last": int(last_acked_seq), "confirmed": bool(last_acked_seq >= 0 if resume is None else resume)}
+    n = len(scene.frames)
+    payloads: dict[int, bytes] = {}
+    first_send: dict[int, float] = {}
+    ts0 = scene.frames[0].timestamp_ns
+    t_start = time.perf_counter()
+
+    def due(seq: int) -> float:
+        return t_start + (scene.frames[seq].timestamp_ns - ts0) * 1e-9 / max(speed, 1e-9)
+
+    def payload(seq: int) -> bytes:
+        if seq not in payloads:
+            payloads[seq] = wire.frame_to_proto(scene.frames[seq]).SerializeToString()
+            for old in [s for s in payloads if s < seq - 8]:
+                del payloads[old]
+        return payloads[seq]
+
+    attempt = 0
+    while True:
+        header = pb.StreamHeader(
+            session_id=sid, rig=rig or str(scene.attrs.get("rig", "")),
+            sensor_hz=1.0 / scene.sensor_period_s, sensor_period_s=scene.sensor_period_s,
+            estimator=estimator, encoding=pb.ENCODING_RAW_LE, mode=_MODES[mode],
+            resume=state["confirmed"], last_acked_seq=state["last"] if state["confirmed"] else -1)
+        sender = _Sender(header)
+        channel = make_channel(target)
+        call = None
+        thread = None
+        try:
+            try:
+                grpc.channel_ready_future(channel).result(timeout=connect_timeout_s)
+            except grpc.FutureTimeoutError:
+                raise _Unavailable(f"cannot connect to {target} within {connect_timeout_s} s") from None
+            call = himo_pb2_grpc.HimoStub(channel).StreamUndistort(sender.requests(), metadata=metadata)
+
+            def send_frames(start: int) -> None:
+                for seq in range(start, n):
+                    if not sender.wait_credit(seq):
+                        return
+                    if realtime:
+                        delay = due(seq) - time.perf_counter()
+                        if delay > 0:
+                            time.sleep(delay)
+                    for chunk in wire.chunk_frame(seq, payload(seq), chunk_bytes, crc=crc):
+                        sender.out.put(pb.StreamRequest(chunk=chunk))
+                    first_send.setdefault(seq, time.perf_counter())
+                sender.out.put(_Sender._END)
+
+            for resp in call:
+                kind = resp.WhichOneof("msg")
+                if kind == "credit":
+                    c = resp.credit
+                    sender.set_grant(c.credit_until_seq)
+                    if thread is None:
+                        state["confirmed"] = True
+                        thread = threading.Thread(target=send_frames, args=(c.next_expected_seq,),
+                                                  name=f"himo-send-{sid[:8]}", daemon=True)
+                        thread.start()
+                elif kind == "result":
+                    r = resp.result
+                    if r.seq != state["last"] + 1:
+                        raise ProtocolError(f"result seq {r.seq} after {state['last']} "
+                                            f"({'duplicate' if r.seq <= state['last'] else 'gap'})")
+                    now = time.perf_counter()
+                    t_sent = first_send.get(r.seq)
+                    item = StreamedFrame(
+                        seq=r.seq, result=wire.output_from_proto(r.frame), timestamp_ns=r.frame.timestamp_ns,
+                        latency_s=(now - t_sent) if t_sent is not None else float("nan"),
+                        capture_latency_s=(now - due(r.seq)) if realtime else float("nan"),
+                        compute_s=r.timings.compute_s, queue_s=r.timings.queue_s,
+                        server_s=r.timings.server_s, prev_seq=r.prev_seq, next_seq=r.next_seq,
+                        attempt=attempt)
+                    state["last"] = r.seq
+                    first_send.pop(r.seq - 1, None)
+                    yield item
+                    sender.out.put(pb.StreamRequest(ack=pb.ResultAck(seq=r.seq)))
+                elif kind == "end":
+                    if state["last"] != n - 1:
+                        raise ProtocolError(f"end of stream after result {state['last']} of {n}")
+                    return
+            raise ProtocolError("the stream ended without EndOfStream")
+        except (grpc.RpcError, _Unavailable) as exc:
+            code = exc.code() if isinstance(exc, grpc.RpcError) else grpc.StatusCode.UNAVAILABLE
+            if code == grpc.StatusCode.ALREADY_EXISTS and not state["confirmed"] and attempt > 0:
+                state["confirmed"] = True  # our header did arrive before the connection broke
+            elif code not in RETRYABLE or attempt >= max_reconnects:
+                raise
+            attempt += 1
+            detail = exc.details() if isinstance(exc, grpc.RpcError) else str(exc)
+            log.warning("stream %s: %s (%s); reconnect %d/%d after result %d", sid, code.name,
+                        detail, attempt, max_reconnects, state["last"])
+            time.sleep(reconnect_delay_s * min(2 ** (attempt - 1), 16))
+        finally:
+            sender.stop()
+            if call is not None:
+                call.cancel()
+            channel.close()
+
+
+class _Unavailable(Exception):
+    def code(self) -> grpc.StatusCode:  # pragma: no cover - mirrors grpc.RpcError
+        return grpc.StatusCode.UNAVAILABLE
