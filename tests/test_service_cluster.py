@@ -1,0 +1,252 @@
+"""The distributed service for real: our own redis-server (AOF on), real `himo worker` Celery
+processes and the API under uvicorn (`himo serve`), all as subprocesses on loopback.
+
+Shows: results equal the library (POST /v1/undistort and a batch job of several scenes); a worker
+SIGKILLed mid-job → the job completes on the other worker with one result; Redis down → /readyz
+503, API 503 + Retry-After, /healthz 200, and every accepted job completes once Redis returns.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from himo_lib import wire
+from himo_lib.io.h5 import write_scene
+from himo_lib.pipeline import undistort_scene
+from himo_lib.sim import simulate
+
+pytestmark = pytest.mark.slow
+
+REDIS = shutil.which("redis-server")
+if REDIS is None:
+    pytest.skip("redis-server not installed", allow_module_level=True)
+BIN = Path(sys.executable).parent
+HIMO = str(BIN / "himo")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Redis:
+    def __init__(self, d: Path) -> None:
+        self.dir, self.port, self.proc = d, _free_port(), None
+        self.url = f"redis://127.0.0.1:{self.port}/0"
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen([REDIS, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.dir),
+                                      "--appendonly", "yes", "--appendfsync", "always", "--save", "",
+                                      "--maxmemory-policy", "noeviction"],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        _until(lambda: subprocess.run(["redis-cli", "-p", str(self.port), "ping"], capture_output=True,
+                                      text=True).stdout.strip() == "PONG", 10, "redis up")
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
+def _until(pred, timeout: float, what: str, every: float = 0.1):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            v = pred()
+            if v:
+                return v
+        except Exception:
+            pass
+        time.sleep(every)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+ENV = {"HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
+       "HIMO_TASK_TIME_LIMIT_S": "300"}
+
+
+class Cluster:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        (tmp / "redis").mkdir()
+        (tmp / "data").mkdir()
+        self.redis = Redis(tmp / "redis")
+        self.workers: dict[str, subprocess.Popen] = {}
+        self.api = None
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def env(self) -> dict:
+        return {**os.environ, **ENV, "HIMO_DATA_ROOTS": str(self.tmp / "data"), "PYTHONUNBUFFERED": "1"}
+
+    def start_worker(self, name: str) -> subprocess.Popen:
+        log = open(self.tmp / f"worker-{name}.log", "w")
+        p = subprocess.Popen([HIMO, "worker", "--redis-url", self.redis.url, "-c", "1", "--name", f"{name}@test",
+                              "--log-level", "info"], env={**self.env(), "HIMO_WORKER_READY_FILE": str(self.tmp / f"ready-{name}")},
+                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        self.workers[name] = p
+        return p
+
+    def kill_worker(self, name: str) -> None:
+        p = self.workers.pop(name)
+        os.killpg(p.pid, signal.SIGKILL)  # the whole worker: parent and pool child, as a machine loss
+        p.wait()
+
+    def start_api(self) -> None:
+        log = open(self.tmp / "api.log", "w")
+        self.api = subprocess.Popen([HIMO, "serve", "--port", str(self.port), "--grpc-port", "-1",
+                                     "--redis-url", self.redis.url], env=self.env(), stdout=log,
+                                    stderr=subprocess.STDOUT, start_new_session=True)
+        _until(lambda: httpx.get(self.url + "/healthz").status_code == 200, 30, "api up")
+
+    def ready(self, n_workers: int) -> None:
+        def ok():
+            r = httpx.get(self.url + "/readyz", timeout=5)
+            return r.status_code == 200 and sum(r.json()["checks"]["workers"]["detail"].values()) >= 2 * n_workers
+        _until(ok, 60, f"{n_workers} workers ready", every=0.3)
+
+    def stop(self) -> None:
+        for name in list(self.workers):
+            self.kill_worker(name)
+        if self.api is not None:
+            self.api.send_signal(signal.SIGTERM)
+            try:
+                self.api.wait(20)
+            except subprocess.TimeoutExpired:
+                self.api.kill()
+        if self.redis.proc is not None:
+            self.redis.kill()
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.tmp.glob("*.log")))
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    c = Cluster(tmp_path_factory.mktemp("cluster"))
+    c.redis.start()
+    c.start_api()
+    c.start_worker("a")
+    c.start_worker("b")
+    try:
+        c.ready(2)
+        yield c
+    except BaseException:
+        print(c.logs())
+        raise
+    finally:
+        c.stop()
+
+
+def _wait_job(url: str, jid: str, timeout: float = 180) -> dict:
+    return _until(lambda: (lambda j: j if j["state"] in ("succeeded", "failed", "cancelled") else None)(
+        httpx.get(f"{url}/v1/jobs/{jid}", timeout=10).json()), timeout, f"job {jid}", every=0.2)
+
+
+def test_readyz_reports_redis_and_workers(cluster):
+    r = httpx.get(cluster.url + "/readyz").json()
+    assert r["mode"] == "celery" and r["checks"]["store"]["ok"] and r["checks"]["estimator"]["ok"]
+    assert r["checks"]["workers"]["detail"] == {"himo.cpu": 2, "himo.flow": 2}
+
+
+def test_undistort_through_celery_equals_library(cluster):
+    scene = simulate("av2", frames=3, seed=11, column_scale=0.3)
+    r = httpx.post(cluster.url + "/v1/undistort", params={"wait": 120}, content=wire.encode_scene(scene, wire.HDF5),
+                   headers={"content-type": wire.HDF5}, timeout=150)
+    assert r.status_code == 200, r.text
+    arrays, meta = wire.decode_result(r.content, wire.HDF5)
+    lib = undistort_scene(scene, "rigid")
+    for fr in lib.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+    assert meta["report"]["after"]["reference"]["Total"]["cde"] is not None
+    m = httpx.get(cluster.url + "/metrics").text
+    assert 'himo_frames_processed_total{stage="flow"}' in m and 'himo_workers_ready{queue="himo.flow"} 2.0' in m
+
+
+def test_batch_job_of_several_scenes(cluster):
+    scenes = [simulate("av2", frames=2, seed=20 + k, column_scale=0.15) for k in range(3)]
+    batch = cluster.tmp / "data" / "batch"
+    batch.mkdir()
+    for k, s in enumerate(scenes):
+        write_scene(s, batch / f"log{k}.h5")
+    r = httpx.post(cluster.url + "/v1/jobs", json={"source": str(batch)}, headers={"idempotency-key": "batch-1"})
+    assert r.status_code == 202, r.text
+    again = httpx.post(cluster.url + "/v1/jobs", json={"source": str(batch)}, headers={"idempotency-key": "batch-1"})
+    assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
+    j = _wait_job(cluster.url, r.json()["id"])
+    assert j["state"] == "succeeded", j
+    assert j["progress"]["items_done"] == 3 and j["progress"]["frames_done"] == 6
+    for k, s in enumerate(scenes):
+        res = httpx.get(f"{cluster.url}/v1/jobs/{j['id']}/result", params={"item": k})
+        arrays, _ = wire.decode_result(res.content, wire.HDF5)
+        for fr in undistort_scene(s, "rigid").frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+
+
+def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
+    scene = simulate("av2", frames=5, seed=31)  # ~100k points/frame: a flow stage of several seconds
+    r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
+                   headers={"content-type": wire.ARRAYS}, timeout=30)
+    jid = r.json()["id"]
+    job = _until(lambda: (lambda j: j if j["stage"] == "flow" and j["progress"]["frames_done"] >= 1 else None)(
+        httpx.get(f"{cluster.url}/v1/jobs/{jid}").json()), 120, "flow stage running", every=0.1)
+    victim = job["worker"]
+    name = next(n for n, p in cluster.workers.items() if victim.endswith(":" + str(_child_pid(p.pid))))
+    cluster.kill_worker(name)
+    survivor = next(iter(cluster.workers))
+    j = _wait_job(cluster.url, jid, timeout=240)
+    assert j["state"] == "succeeded", (j, cluster.logs())
+    assert j["items"][0]["attempts"]["flow"] == 2  # redelivered exactly once
+    assert j["progress"]["items_done"] == 1  # one result, counted once
+    assert j["worker"] != victim
+    arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+    for fr in undistort_scene(scene, "rigid").frames:
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
+    cluster.start_worker(name)  # back to two workers for the next test
+    cluster.ready(2)
+    assert survivor in cluster.workers
+
+
+def _child_pid(parent: int) -> int:
+    out = subprocess.run(["pgrep", "-P", str(parent)], capture_output=True, text=True).stdout.split()
+    return int(out[0]) if out else -1
+
+
+def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
+    scenes = [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
+    ids = []
+    for s in scenes:
+        r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(s, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        assert r.status_code == 202
+        ids.append(r.json()["id"])
+    cluster.redis.kill()  # appendfsync always: everything acknowledged is on disk
+    r = httpx.get(cluster.url + "/readyz", timeout=10)
+    assert r.status_code == 503 and r.headers["retry-after"]
+    assert httpx.get(cluster.url + "/healthz").status_code == 200
+    r = httpx.post(cluster.url + "/v1/undistort", content=wire.encode_scene(scenes[0], wire.ARRAYS),
+                   headers={"content-type": wire.ARRAYS}, timeout=30)
+    assert r.status_code == 503 and r.headers["retry-after"], r.text
+    assert httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").status_code == 503
+    time.sleep(2)
+    cluster.redis.start()
+    _until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
+    for jid, s in zip(ids, scenes):
+        j = _wait_job(cluster.url, jid, timeout=240)
+        assert j["state"] == "succeeded", (j, cluster.logs())
+        assert j["progress"]["items_done"] == 1
+        arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+        for fr in undistort_scene(s, "rigid").frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
