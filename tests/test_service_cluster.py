@@ -8,14 +8,7 @@ SIGKILLed mid-job → the job completes on the other worker with one result; Red
 
 from __future__ import annotations
 
-import os
-import shutil
-import signal
-import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import httpx
 import numpy as np
@@ -25,116 +18,19 @@ from himo_lib import wire
 from himo_lib.io.h5 import write_scene
 from himo_lib.pipeline import undistort_scene
 from himo_lib.sim import simulate
+from services.devcluster import REDIS, Cluster, child_pid, until
 
 pytestmark = pytest.mark.slow
-
-REDIS = shutil.which("redis-server")
 if REDIS is None:
     pytest.skip("redis-server not installed", allow_module_level=True)
-BIN = Path(sys.executable).parent
-HIMO = str(BIN / "himo")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Redis:
-    def __init__(self, d: Path) -> None:
-        self.dir, self.port, self.proc = d, _free_port(), None
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-
-    def start(self) -> None:
-        self.proc = subprocess.Popen([REDIS, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.dir),
-                                      "--appendonly", "yes", "--appendfsync", "always", "--save", "",
-                                      "--maxmemory-policy", "noeviction"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _until(lambda: subprocess.run(["redis-cli", "-p", str(self.port), "ping"], capture_output=True,
-                                      text=True).stdout.strip() == "PONG", 10, "redis up")
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait()
-
-
-def _until(pred, timeout: float, what: str, every: float = 0.1):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        try:
-            v = pred()
-            if v:
-                return v
-        except Exception:
-            pass
-        time.sleep(every)
-    raise AssertionError(f"timed out waiting for {what}")
-
 
 ENV = {"HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
        "HIMO_TASK_TIME_LIMIT_S": "300"}
 
 
-class Cluster:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        (tmp / "redis").mkdir()
-        (tmp / "data").mkdir()
-        self.redis = Redis(tmp / "redis")
-        self.workers: dict[str, subprocess.Popen] = {}
-        self.api = None
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-
-    def env(self) -> dict:
-        return {**os.environ, **ENV, "HIMO_DATA_ROOTS": str(self.tmp / "data"), "PYTHONUNBUFFERED": "1"}
-
-    def start_worker(self, name: str) -> subprocess.Popen:
-        log = open(self.tmp / f"worker-{name}.log", "w")
-        p = subprocess.Popen([HIMO, "worker", "--redis-url", self.redis.url, "-c", "1", "--name", f"{name}@test",
-                              "--log-level", "info"], env={**self.env(), "HIMO_WORKER_READY_FILE": str(self.tmp / f"ready-{name}")},
-                             stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        self.workers[name] = p
-        return p
-
-    def kill_worker(self, name: str) -> None:
-        p = self.workers.pop(name)
-        os.killpg(p.pid, signal.SIGKILL)  # the whole worker: parent and pool child, as a machine loss
-        p.wait()
-
-    def start_api(self) -> None:
-        log = open(self.tmp / "api.log", "w")
-        self.api = subprocess.Popen([HIMO, "serve", "--port", str(self.port), "--grpc-port", "-1",
-                                     "--redis-url", self.redis.url], env=self.env(), stdout=log,
-                                    stderr=subprocess.STDOUT, start_new_session=True)
-        _until(lambda: httpx.get(self.url + "/healthz").status_code == 200, 30, "api up")
-
-    def ready(self, n_workers: int) -> None:
-        def ok():
-            r = httpx.get(self.url + "/readyz", timeout=5)
-            return r.status_code == 200 and sum(r.json()["checks"]["workers"]["detail"].values()) >= 2 * n_workers
-        _until(ok, 60, f"{n_workers} workers ready", every=0.3)
-
-    def stop(self) -> None:
-        for name in list(self.workers):
-            self.kill_worker(name)
-        if self.api is not None:
-            self.api.send_signal(signal.SIGTERM)
-            try:
-                self.api.wait(20)
-            except subprocess.TimeoutExpired:
-                self.api.kill()
-        if self.redis.proc is not None:
-            self.redis.kill()
-
-    def logs(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.tmp.glob("*.log")))
-
-
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory):
-    c = Cluster(tmp_path_factory.mktemp("cluster"))
+    c = Cluster(tmp_path_factory.mktemp("cluster"), env=ENV)
     c.redis.start()
     c.start_api()
     c.start_worker("a")
@@ -150,7 +46,7 @@ def cluster(tmp_path_factory):
 
 
 def _wait_job(url: str, jid: str, timeout: float = 180) -> dict:
-    return _until(lambda: (lambda j: j if j["state"] in ("succeeded", "failed", "cancelled") else None)(
+    return until(lambda: (lambda j: j if j["state"] in ("succeeded", "failed", "cancelled") else None)(
         httpx.get(f"{url}/v1/jobs/{jid}", timeout=10).json()), timeout, f"job {jid}", every=0.2)
 
 
@@ -200,10 +96,10 @@ def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
     r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
                    headers={"content-type": wire.ARRAYS}, timeout=30)
     jid = r.json()["id"]
-    job = _until(lambda: (lambda j: j if j["stage"] == "flow" and j["progress"]["frames_done"] >= 1 else None)(
+    job = until(lambda: (lambda j: j if j["stage"] == "flow" and j["progress"]["frames_done"] >= 1 else None)(
         httpx.get(f"{cluster.url}/v1/jobs/{jid}").json()), 120, "flow stage running", every=0.1)
     victim = job["worker"]
-    name = next(n for n, p in cluster.workers.items() if victim.endswith(":" + str(_child_pid(p.pid))))
+    name = next(n for n, p in cluster.workers.items() if victim.endswith(":" + str(child_pid(p.pid))))
     cluster.kill_worker(name)
     survivor = next(iter(cluster.workers))
     j = _wait_job(cluster.url, jid, timeout=240)
@@ -217,11 +113,6 @@ def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
     cluster.start_worker(name)  # back to two workers for the next test
     cluster.ready(2)
     assert survivor in cluster.workers
-
-
-def _child_pid(parent: int) -> int:
-    out = subprocess.run(["pgrep", "-P", str(parent)], capture_output=True, text=True).stdout.split()
-    return int(out[0]) if out else -1
 
 
 def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
@@ -242,7 +133,7 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
     assert httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").status_code == 503
     time.sleep(2)
     cluster.redis.start()
-    _until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
+    until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
     for jid, s in zip(ids, scenes):
         j = _wait_job(cluster.url, jid, timeout=240)
         assert j["state"] == "succeeded", (j, cluster.logs())

@@ -1,0 +1,152 @@
+"""REST service benchmark: latency and throughput of POST /v1/undistort, and the service overhead.
+
+Two parts, one run (all processes real, on loopback, on this machine):
+
+1. **Overhead ratio**: one ~120k-point, 5-frame scene (simulated truck rig), HDF5 in and out,
+   1 client, ``--repeats`` times. Library time = ``undistort_scene`` + ``evaluate_scene`` (after and
+   before: the service computes both when the input has GT), in this process; the REST round trip
+   includes upload, validation, the stage pipeline, the result file and the download. Also
+   reported against ``undistort_scene`` alone. Target ≤ 1.3.
+2. **Concurrency**: smaller scenes (``--small-frames`` frames at ``--small-scale`` of the columns)
+   with 1, 4 and 16 concurrent clients; throughput (frames/s over the wall time) and p50/p99
+   latency per request, for the embedded server and for Celery with 2 workers (1 process each).
+
+    python benchmarks/service.py [--repeats 3] [--markdown docs/RESULTS.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from himo_lib import wire  # noqa: E402
+from himo_lib.metrics import evaluate_scene, get_preset  # noqa: E402
+from himo_lib.pipeline import undistort_scene  # noqa: E402
+from himo_lib.sim import simulate  # noqa: E402
+from services.devcluster import Cluster  # noqa: E402
+
+
+def pct(xs, q):
+    return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
+
+
+def post(url: str, body: bytes, enc: str) -> tuple[float, bytes]:
+    t0 = time.perf_counter()
+    r = httpx.post(url + "/v1/undistort", params={"wait": 600}, content=body,
+                   headers={"content-type": enc, "accept": enc}, timeout=900)
+    dt = time.perf_counter() - t0
+    if r.status_code != 200:
+        raise RuntimeError(f"{r.status_code}: {r.text[:300]}")
+    return dt, r.content
+
+
+def library_time(scene) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    res = undistort_scene(scene, "rigid")
+    t1 = time.perf_counter()
+    cfg = get_preset(None, scene)
+    evaluate_scene(scene, {f.key: f.comp_dis for f in res.frames}, {f.key: f.flow_est for f in res.frames}, cfg=cfg)
+    evaluate_scene(scene, None, None, cfg=cfg)
+    return t1 - t0, time.perf_counter() - t0
+
+
+def concurrency(url: str, body: bytes, frames: int, clients: int, requests: int) -> dict:
+    lat = []
+
+    def one(_):
+        dt, _c = post(url, body, wire.ARRAYS)
+        lat.append(dt)
+
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(clients) as ex:
+        list(ex.map(one, range(requests)))
+    wall = time.perf_counter() - t0
+    return {"clients": clients, "requests": requests, "fps": requests * frames / wall,
+            "p50": pct(lat, 50), "p99": pct(lat, 99), "wall": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--small-frames", type=int, default=2)
+    ap.add_argument("--small-scale", type=float, default=0.25)
+    ap.add_argument("--clients", default="1,4,16")
+    ap.add_argument("--markdown", type=Path, default=None)
+    args = ap.parse_args()
+    clients = [int(c) for c in args.clients.split(",")]
+
+    big = simulate("truck", frames=5, seed=0)
+    big_h5 = wire.encode_scene(big, wire.HDF5)
+    npts = int(np.mean([f.num_points for f in big.frames]))
+    small = simulate("av2", frames=args.small_frames, seed=1, column_scale=args.small_scale)
+    small_body = wire.encode_scene(small, wire.ARRAYS)
+    spts = int(np.mean([f.num_points for f in small.frames]))
+    print(f"big scene: 5 frames × {npts} points, HDF5 {len(big_h5) / 1e6:.1f} MB; "
+          f"small scene: {args.small_frames} frames × {spts} points", flush=True)
+
+    lib_u, lib_ue = [], []
+    rows_over, rows_conc = [], []
+    tmp = Path(tempfile.mkdtemp(prefix="himo-bench-"))
+    for mode in ("embedded", "celery-2-workers"):
+        c = Cluster(tmp / mode, env={"HIMO_ESTIMATOR": "rigid", "HIMO_EMBEDDED_WORKERS": "2"},
+                    embedded=(mode == "embedded"))
+        try:
+            if mode != "embedded":
+                c.redis.start()
+            c.start_api()
+            if mode != "embedded":
+                c.start_worker("a")
+                c.start_worker("b")
+            c.ready(2)
+            post(c.url, small_body, wire.ARRAYS)  # warm-up (imports, first-call caches)
+            rt = []
+            for k in range(args.repeats):
+                u, ue = library_time(big)  # interleaved with the REST runs: same machine state
+                lib_u.append(u)
+                lib_ue.append(ue)
+                dt, content = post(c.url, big_h5, wire.HDF5)
+                rt.append(dt)
+                print(f"  {mode} repeat {k}: REST {dt:.2f} s, library {u:.2f} s (+eval {ue:.2f} s)", flush=True)
+            rows_over.append((mode, statistics.median(rt), statistics.median(lib_u[-args.repeats:]),
+                              statistics.median(lib_ue[-args.repeats:])))
+            for n in clients:
+                res = concurrency(c.url, small_body, args.small_frames, n, max(8, 2 * n))
+                res["mode"] = mode
+                rows_conc.append(res)
+                print(f"  {mode} {n} clients: {res['fps']:.2f} frames/s, p50 {res['p50']:.2f} s, "
+                      f"p99 {res['p99']:.2f} s", flush=True)
+        finally:
+            c.stop()
+
+    lines = ["", f"### REST service (`python benchmarks/service.py --repeats {args.repeats}`), "
+                 f"{time.strftime('%Y-%m-%d')}, 2-core CPU, estimator rigid", "",
+             f"Overhead: 5-frame truck-rig scene, {npts} points/frame, HDF5 {len(big_h5) / 1e6:.1f} MB in; "
+             f"medians of {args.repeats}; library runs interleaved with the REST runs.", "",
+             "| server | REST round trip (s) | library undistort (s) | library undistort + eval (s) | "
+             "ratio vs undistort | ratio vs undistort + eval |", "|---|---|---|---|---|---|"]
+    for mode, rt, u, ue in rows_over:
+        lines.append(f"| {mode} | {rt:.2f} | {u:.2f} | {ue:.2f} | {rt / u:.2f} | {rt / ue:.2f} |")
+    lines += ["", f"Concurrency: {args.small_frames}-frame scenes of {spts} points/frame (binary arrays), "
+                  "each client sends its requests back to back.", "",
+              "| server | clients | requests | frames/s | p50 latency (s) | p99 latency (s) |", "|---|---|---|---|---|---|"]
+    for r in rows_conc:
+        lines.append(f"| {r['mode']} | {r['clients']} | {r['requests']} | {r['fps']:.2f} | {r['p50']:.2f} | {r['p99']:.2f} |")
+    text = "\n".join(lines) + "\n"
+    print(text)
+    if args.markdown:
+        with open(args.markdown, "a") as f:
+            f.write(text)
+
+
+if __name__ == "__main__":
+    main()
