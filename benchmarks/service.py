@@ -33,6 +33,7 @@ from himo_lib import wire  # noqa: E402
 from himo_lib.metrics import evaluate_scene, get_preset  # noqa: E402
 from himo_lib.pipeline import undistort_scene  # noqa: E402
 from himo_lib.sim import simulate  # noqa: E402
+from himo_lib.types import Scene  # noqa: E402
 from services.devcluster import Cluster  # noqa: E402
 
 
@@ -40,9 +41,9 @@ def pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
-def post(url: str, body: bytes, enc: str) -> tuple[float, bytes]:
+def post(url: str, body: bytes, enc: str, metrics: bool = True) -> tuple[float, bytes]:
     t0 = time.perf_counter()
-    r = httpx.post(url + "/v1/undistort", params={"wait": 600}, content=body,
+    r = httpx.post(url + "/v1/undistort", params={"wait": 600, "metrics": metrics}, content=body,
                    headers={"content-type": enc, "accept": enc}, timeout=900)
     dt = time.perf_counter() - t0
     if r.status_code != 200:
@@ -60,11 +61,19 @@ def library_time(scene) -> tuple[float, float]:
     return t1 - t0, time.perf_counter() - t0
 
 
-def concurrency(url: str, body: bytes, frames: int, clients: int, requests: int) -> dict:
-    lat = []
+def unique(scene, tag: str, enc: str) -> bytes:
+    """The scene with a distinct attribute: identical bytes would be answered from the result cache
+    (outputs are content-addressed), which is a feature, not what we time here."""
+    return wire.encode_scene(Scene(frames=scene.frames, sensor_period_s=scene.sensor_period_s,
+                                   scene_id=scene.scene_id, attrs={**scene.attrs, "request": tag}), enc)
 
-    def one(_):
-        dt, _c = post(url, body, wire.ARRAYS)
+
+def concurrency(url: str, scene, frames: int, clients: int, requests: int) -> dict:
+    lat = []
+    bodies = [unique(scene, f"c{clients}-{k}-{time.time()}", wire.ARRAYS) for k in range(requests)]
+
+    def one(k):
+        dt, _c = post(url, bodies[k], wire.ARRAYS)
         lat.append(dt)
 
     t0 = time.perf_counter()
@@ -89,12 +98,10 @@ def main() -> None:
     big_h5 = wire.encode_scene(big, wire.HDF5)
     npts = int(np.mean([f.num_points for f in big.frames]))
     small = simulate("av2", frames=args.small_frames, seed=1, column_scale=args.small_scale)
-    small_body = wire.encode_scene(small, wire.ARRAYS)
     spts = int(np.mean([f.num_points for f in small.frames]))
     print(f"big scene: 5 frames × {npts} points, HDF5 {len(big_h5) / 1e6:.1f} MB; "
           f"small scene: {args.small_frames} frames × {spts} points", flush=True)
 
-    lib_u, lib_ue = [], []
     rows_over, rows_conc = [], []
     tmp = Path(tempfile.mkdtemp(prefix="himo-bench-"))
     for mode in ("embedded", "celery-2-workers"):
@@ -108,19 +115,22 @@ def main() -> None:
                 c.start_worker("a")
                 c.start_worker("b")
             c.ready(2)
-            post(c.url, small_body, wire.ARRAYS)  # warm-up (imports, first-call caches)
-            rt = []
+            post(c.url, unique(small, f"warm-{mode}", wire.ARRAYS), wire.ARRAYS)  # warm-up (imports, first-call caches)
+            rt, rtm, lu, lue = [], [], [], []
             for k in range(args.repeats):
                 u, ue = library_time(big)  # interleaved with the REST runs: same machine state
-                lib_u.append(u)
-                lib_ue.append(ue)
-                dt, content = post(c.url, big_h5, wire.HDF5)
+                lu.append(u)
+                lue.append(ue)
+                dt, _ = post(c.url, unique(big, f"{mode}-{k}", wire.HDF5), wire.HDF5, metrics=False)
+                dtm, _ = post(c.url, unique(big, f"{mode}-m{k}", wire.HDF5), wire.HDF5, metrics=True)
                 rt.append(dt)
-                print(f"  {mode} repeat {k}: REST {dt:.2f} s, library {u:.2f} s (+eval {ue:.2f} s)", flush=True)
-            rows_over.append((mode, statistics.median(rt), statistics.median(lib_u[-args.repeats:]),
-                              statistics.median(lib_ue[-args.repeats:])))
+                rtm.append(dtm)
+                print(f"  {mode} repeat {k}: REST {dt:.2f} s (with metrics {dtm:.2f} s), library {u:.2f} s "
+                      f"(+eval {ue:.2f} s)", flush=True)
+            med = statistics.median
+            rows_over.append((mode, med(rt), med(lu), med(rtm), med(lue)))
             for n in clients:
-                res = concurrency(c.url, small_body, args.small_frames, n, max(8, 2 * n))
+                res = concurrency(c.url, small, args.small_frames, n, max(8, 2 * n))
                 res["mode"] = mode
                 rows_conc.append(res)
                 print(f"  {mode} {n} clients: {res['fps']:.2f} frames/s, p50 {res['p50']:.2f} s, "
@@ -132,10 +142,10 @@ def main() -> None:
                  f"{time.strftime('%Y-%m-%d')}, 2-core CPU, estimator rigid", "",
              f"Overhead: 5-frame truck-rig scene, {npts} points/frame, HDF5 {len(big_h5) / 1e6:.1f} MB in; "
              f"medians of {args.repeats}; library runs interleaved with the REST runs.", "",
-             "| server | REST round trip (s) | library undistort (s) | library undistort + eval (s) | "
-             "ratio vs undistort | ratio vs undistort + eval |", "|---|---|---|---|---|---|"]
-    for mode, rt, u, ue in rows_over:
-        lines.append(f"| {mode} | {rt:.2f} | {u:.2f} | {ue:.2f} | {rt / u:.2f} | {rt / ue:.2f} |")
+             "| server | REST, metrics=false (s) | library undistort_scene (s) | **ratio** | "
+             "REST with CDE/MPE (s) | library undistort + 2× evaluate (s) | ratio |", "|---|---|---|---|---|---|---|"]
+    for mode, rt, u, rtm, ue in rows_over:
+        lines.append(f"| {mode} | {rt:.2f} | {u:.2f} | **{rt / u:.2f}** | {rtm:.2f} | {ue:.2f} | {rtm / ue:.2f} |")
     lines += ["", f"Concurrency: {args.small_frames}-frame scenes of {spts} points/frame (binary arrays), "
                   "each client sends its requests back to back.", "",
               "| server | clients | requests | frames/s | p50 latency (s) | p99 latency (s) |", "|---|---|---|---|---|---|"]

@@ -12,6 +12,8 @@ from typing import Optional
 import click
 
 from himo_lib.cli import _friendly, main
+from himo_lib.cli import demo as _library_demo
+from himo_lib.estimators import DEFAULT_ESTIMATOR
 
 __all__ = ["main"]
 
@@ -117,6 +119,101 @@ def submit(scene_path: Path, url: str, output: Optional[Path], estimator: Option
         msg += f"; CDE {float(headers['x-himo-cde-total']):.3f} m, MPE {float(headers['x-himo-mpe-total']):.3f} m"
     click.echo(msg)
     _ = json
+
+
+@click.command(name="demo")
+@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), default=Path("out/demo"),
+              show_default=True, help="Folder for the scene, the result, the JSON report and the plots.")
+@click.option("--rig", type=click.Choice(["av2", "truck"]), default="truck", show_default=True)
+@click.option("--frames", type=click.IntRange(2, 100), default=5, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True)
+@click.option("--in-process", is_flag=True, help="Call the library directly instead of the embedded service.")
+@click.pass_context
+@_friendly
+def demo(ctx, output: Path, rig: str, frames: int, seed: int, estimator: str, in_process: bool) -> None:
+    """The main job on the embedded default: simulate a highway sequence, send it to an embedded
+    HiMo service (the REST API with in-process jobs, no Redis) over HTTP, and print the CDE/MPE table
+    before and after, with plots. Needs nothing running."""
+    if in_process:
+        return ctx.invoke(_library_demo, output=output, rig=rig, frames=frames, seed=seed, estimator=estimator)
+    import json
+    import socket
+    import threading
+    import time
+
+    import uvicorn
+
+    from himo_lib import wire
+    from himo_lib.io.h5 import write_scene
+    from himo_lib.metrics import evaluate_scene, format_table
+    from himo_lib.pipeline import undistort_scene
+    from himo_lib.plots import plot_result
+    from himo_lib.sim import simulate
+    from himo_lib.types import FrameResult, SceneResult
+    from services.api.app import create_app
+    from services.client import HimoClient
+    from services.config import Settings
+
+    output.mkdir(parents=True, exist_ok=True)
+    click.echo(f"simulating {frames} sweeps of the {rig} rig (seed {seed}) ...")
+    scene = simulate(rig=rig, frames=frames, seed=seed, progress=True)
+    write_scene(scene, output / "scene.h5")
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    import dataclasses
+
+    settings = dataclasses.replace(Settings.from_env(estimator=estimator), redis_url=None)  # embedded
+    server = uvicorn.Server(uvicorn.Config(create_app(settings, grpc_port=None), host="127.0.0.1", port=port,
+                                           log_level="warning"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    while not server.started:
+        if not th.is_alive():
+            raise click.ClickException("the embedded server did not start")
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{port}"
+    click.echo(f"embedded HiMo service at {url} (docs {url}/docs); POST /v1/undistort ...")
+    try:
+        t0 = time.perf_counter()
+        with HimoClient(url) as c:
+            data, headers = c.undistort((output / "scene.h5").read_bytes(), encoding=wire.HDF5,
+                                        accept=wire.HDF5, estimator=estimator)
+            rt = time.perf_counter() - t0
+            job = c.job(headers["x-himo-job-id"])
+    finally:
+        server.should_exit = True
+        th.join(10)
+    (output / "result.h5").write_bytes(data)
+    arrays, meta = wire.decode_result(data, wire.HDF5)
+    result = SceneResult(scene_id=scene.scene_id, estimator=estimator, sensor_period_s=scene.sensor_period_s,
+                         frames=tuple(FrameResult(key=f.key, points_undistorted=arrays[f.key]["lidar_undistorted"],
+                                                  comp_dis=arrays[f.key]["comp_dis"], flow_est=arrays[f.key]["flow_est"],
+                                                  dynamic=arrays[f.key].get("dynamic_est"))
+                                      for f in scene.frames))
+    before = evaluate_scene(scene, label="ego-motion compensation only")
+    after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
+                           {f.key: f.flow_est for f in result.frames}, label=f"HiMo ({estimator}, via the service)")
+    reports = [before, after]
+    if estimator != "gt":
+        gt = undistort_scene(scene, "gt")
+        reports.append(evaluate_scene(scene, {f.key: f.comp_dis for f in gt.frames},
+                                      label="ground-truth oracle (upper bound)"))
+    click.echo("")
+    click.echo(format_table(reports))
+    click.echo("")
+    click.echo(format_table(reports, "per_object"))
+    (output / "report.json").write_text(json.dumps({**(meta.get("report") or {}), "job": job}, indent=2))
+    paths = plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
+    n = sum(f.num_points for f in scene.frames) // len(scene)
+    st = job["items"][0]["timings_s"]
+    click.echo(f"\nservice round trip {rt:.2f} s for {len(scene)} frames of ~{n} points "
+               f"(stages: " + ", ".join(f"{k} {v:.2f} s" for k, v in st.items()) + ")")
+    click.echo(f"wrote {output}/scene.h5, result.h5, report.json and {len(paths)} plots in {output}/plots")
+
+
+main.add_command(demo, name="demo")
 
 
 def _register_stream() -> None:

@@ -69,8 +69,8 @@ class Cluster:
         self.tmp = tmp
         self.extra_env = dict(env or {})
         self.embedded = embedded
-        (tmp / "redis").mkdir()
-        (tmp / "data").mkdir()
+        (tmp / "redis").mkdir(parents=True, exist_ok=True)
+        (tmp / "data").mkdir(exist_ok=True)
         self.redis = Redis(tmp / "redis")
         self.workers: dict[str, subprocess.Popen] = {}
         self.api = None

@@ -110,6 +110,13 @@ class WorkerEnv:
     def loaded_estimators(self) -> list[str]:
         return sorted(self._estimators)
 
+    def remember(self, key: str, scene: Scene) -> None:
+        """Seed the scene cache (embedded mode: the API already decoded and validated it)."""
+        with self._lock:
+            self._scenes[key] = scene
+            while len(self._scenes) > 2:
+                self._scenes.popitem(last=False)
+
     def input_bytes(self, item: dict) -> Optional[bytes]:
         src = item["source"]
         if "blob" in src:
@@ -138,10 +145,7 @@ class WorkerEnv:
 
             scene = load_scene(src["path"], sensor_period_s=period)
         scene.require_frames(2, "scene-flow-based undistortion")
-        with self._lock:
-            self._scenes[key] = scene
-            while len(self._scenes) > 2:
-                self._scenes.popitem(last=False)
+        self.remember(key, scene)
         return scene
 
 
@@ -225,10 +229,11 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
 def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     params = job["params"]
     enc = params["response_encoding"]
-    key = digest(ctx["compensate"], "result", enc, params.get("eval_preset"), CODE_VERSION)
+    key = digest(ctx["compensate"], "result", enc, params.get("eval_preset"), params.get("metrics", True),
+                 CODE_VERSION)
     scene = env.scene(job, i)
     report = None
-    if any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
+    if params.get("metrics", True) and any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
         flows = _load_arrays(env, ctx["flow"])
         comps = _load_arrays(env, ctx["compensate"])
         from himo_lib.metrics import evaluate_scene, get_preset

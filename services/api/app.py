@@ -278,7 +278,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     # ------------------------------------------------------------------ submission
     def _params(estimator: Optional[str], sensor_hz: Optional[float], eval_preset: Optional[str],
-                response_encoding: str) -> dict:
+                response_encoding: str, metrics: bool = True) -> dict:
         est = estimator or settings.estimator
         if est not in REGISTRY:
             raise Problem(422, "Invalid parameter", f"unknown estimator '{est}'", field="estimator",
@@ -287,7 +287,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(422, "Invalid parameter", f"unknown eval_preset '{eval_preset}'", field="eval_preset",
                           fix=f"use one of {', '.join(PRESETS)}", code="invalid_parameter")
         return {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
-                "eval_preset": eval_preset, "response_encoding": response_encoding}
+                "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
 
     def _encoding(request: Request) -> str:
         try:
@@ -344,6 +344,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
         store = ctx["store"]
         await run_in_threadpool(store.put_blob, key, body, settings.blob_ttl_s)
+        env = getattr(ctx["dispatcher"], "env", None)
+        if env is not None:  # embedded: hand the validated scene to the in-process stages
+            env.remember(item["digest"], scene)
         fingerprint = digest(key, params)
         idem = request.headers.get("idempotency-key")
         return await run_in_threadpool(_create, kind, [item], params, fingerprint, idem)
@@ -405,11 +408,12 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                         estimator: Optional[str] = Query(None, description=f"one of {', '.join(REGISTRY)}"),
                         sensor_hz: Optional[float] = Query(None, gt=0, le=100, description="LiDAR rate; default from the scene"),
                         wait: float = Query(30.0, ge=0, description="seconds to wait for the result"),
-                        eval_preset: Optional[str] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}")):
+                        eval_preset: Optional[str] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}"),
+                        metrics: bool = Query(True, description="compute CDE/MPE when the scene has ground truth")):
         enc = _encoding(request)
         if wait > settings.wait_max_s:
             raise Problem(422, "Invalid parameter", f"wait must be ≤ {settings.wait_max_s} s", field="wait")
-        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc))
+        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc), metrics)
         body = await request.body()
         job, created = await _accept_upload(request, "sync", params, body, enc)
         job = await _wait_done(job["id"], wait)
@@ -422,7 +426,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     async def submit_job(request: Request,
                          estimator: Optional[str] = Query(None),
                          sensor_hz: Optional[float] = Query(None, gt=0, le=100),
-                         eval_preset: Optional[str] = Query(None)):
+                         eval_preset: Optional[str] = Query(None),
+                         metrics: bool = Query(True)):
         enc = _encoding(request)
         body = await request.body()
         if enc == wire.JSON:
@@ -432,7 +437,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 raise Problem(422, "Invalid input", f"body is not valid JSON ({exc})", field="body") from exc
             if isinstance(doc, dict) and "source" in doc:
                 return await _submit_path(request, doc)
-        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc))
+        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc), metrics)
         job, created = await _accept_upload(request, "batch", params, body, enc)
         return _accepted(request, job, created)
 
