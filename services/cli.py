@@ -43,7 +43,7 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
     mode = f"Celery workers on {redis_url}" if redis_url else "embedded (in-process jobs; no Redis)"
     click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
     app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)
-    uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=30,
+    uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=30, loop="asyncio",
                 access_log=False)
 
 

@@ -92,7 +92,8 @@ class WorkerEnv:
     def __init__(self, settings: Settings, store: Store) -> None:
         self.settings = settings
         self.store = store
-        self._estimators: dict[str, Any] = {}
+        self._local = threading.local()  # one estimator instance per thread: their caches are not thread-safe
+        self._loaded: set[str] = set()
         self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
         self._lock = threading.Lock()
         import socket
@@ -100,15 +101,19 @@ class WorkerEnv:
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
 
     def estimator(self, name: str):
-        with self._lock:
-            est = self._estimators.get(name)
-            if est is None:
-                est = self._estimators[name] = build_estimator(name)
-            return est
+        ests = getattr(self._local, "estimators", None)
+        if ests is None:
+            ests = self._local.estimators = {}
+        est = ests.get(name)
+        if est is None:
+            est = ests[name] = build_estimator(name)
+            with self._lock:
+                self._loaded.add(name)
+        return est
 
     @property
     def loaded_estimators(self) -> list[str]:
-        return sorted(self._estimators)
+        return sorted(self._loaded)
 
     def remember(self, key: str, scene: Scene) -> None:
         """Seed the scene cache (embedded mode: the API already decoded and validated it)."""
