@@ -78,16 +78,19 @@ def make_channel(target: str, options: Optional[Sequence[tuple[str, int]]] = Non
 
 # ------------------------------------------------------------------------------------ unary
 def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[float] = 60.0, *,
-              metadata: Optional[Sequence[tuple[str, str]]] = None,
+              send_gt: Optional[bool] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
               channel: Optional[grpc.Channel] = None) -> SceneResult:
     """Undistort a whole scene with one ``Undistort`` call; equals ``undistort_scene`` on the server.
+
+    ``send_gt``: also send the ground-truth flow (None = only for the ``gt`` estimator).
 
     Raises:
         InputError: the request would exceed the 64 MiB message limit (use :func:`stream_scene`).
         grpc.RpcError: INVALID_ARGUMENT (bad frames, unknown estimator), DEADLINE_EXCEEDED,
             RESOURCE_EXHAUSTED (server busy), UNAVAILABLE.
     """
-    req = pb.UndistortRequest(frames=[wire.frame_to_proto(f) for f in scene.frames],
+    gt = (estimator == "gt") if send_gt is None else send_gt
+    req = pb.UndistortRequest(frames=[wire.frame_to_proto(f, with_gt=gt) for f in scene.frames],
                               estimator=estimator, sensor_hz=1.0 / scene.sensor_period_s,
                               sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id)
     size = req.ByteSize()
@@ -159,7 +162,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                  last_acked_seq: int = -1, resume: Optional[bool] = None,
                  chunk_bytes: int = wire.DEFAULT_CHUNK_BYTES, crc: bool = True, speed: float = 1.0,
                  max_reconnects: int = 5, reconnect_delay_s: float = 0.2,
-                 connect_timeout_s: float = 10.0,
+                 connect_timeout_s: float = 10.0, send_gt: Optional[bool] = None,
                  metadata: Optional[Sequence[tuple[str, str]]] = None) -> Iterator[StreamedFrame]:
     """Stream ``scene`` frame by frame and yield every result once, in order.
 
@@ -177,6 +180,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         resume: None = ``last_acked_seq >= 0``; True continues an existing session.
         chunk_bytes / crc: chunk size of serialized frames and their crc32 check.
         max_reconnects: reconnect-and-resume attempts after UNAVAILABLE before giving up.
+        send_gt: also send the ground-truth flow (None = only for the ``gt`` estimator).
     Raises:
         grpc.RpcError: a non-retryable status (INVALID_ARGUMENT, RESOURCE_EXHAUSTED, NOT_FOUND,
             ...), or UNAVAILABLE after ``max_reconnects`` reconnects.
@@ -185,6 +189,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
     if mode not in _MODES:
         raise ValueError(f"mode must be 'centred' or 'causal', not {mode!r}")
     sid = session_id or uuid.uuid4().hex
+    gt = (estimator == "gt") if send_gt is None else send_gt
     state = {"last": int(last_acked_seq), "confirmed": bool(last_acked_seq >= 0 if resume is None else resume)}
     n = len(scene.frames)
     payloads: dict[int, bytes] = {}
@@ -197,7 +202,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
 
     def payload(seq: int) -> bytes:
         if seq not in payloads:
-            payloads[seq] = wire.frame_to_proto(scene.frames[seq]).SerializeToString()
+            payloads[seq] = wire.frame_to_proto(scene.frames[seq], with_gt=gt).SerializeToString()
             for old in [s for s in payloads if s < seq - 8]:
                 del payloads[old]
         return payloads[seq]
@@ -213,12 +218,14 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         channel = make_channel(target)
         call = None
         thread = None
+        got_end = False
         try:
             try:
                 grpc.channel_ready_future(channel).result(timeout=connect_timeout_s)
             except grpc.FutureTimeoutError:
                 raise _Unavailable(f"cannot connect to {target} within {connect_timeout_s} s") from None
-            call = himo_pb2_grpc.HimoStub(channel).StreamUndistort(sender.requests(), metadata=metadata)
+            md = [*(metadata or ()), ("x-himo-session", sid)]  # for session-affine load balancers
+            call = himo_pb2_grpc.HimoStub(channel).StreamUndistort(sender.requests(), metadata=md)
 
             def send_frames(start: int) -> None:
                 for seq in range(start, n):
@@ -231,6 +238,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                     for chunk in wire.chunk_frame(seq, payload(seq), chunk_bytes, crc=crc):
                         sender.out.put(pb.StreamRequest(chunk=chunk))
                     first_send.setdefault(seq, time.perf_counter())
+                sender.out.put(pb.StreamRequest(end=pb.EndOfInput()))
                 sender.out.put(_Sender._END)
 
             for resp in call:
@@ -264,26 +272,40 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                 elif kind == "end":
                     if state["last"] != n - 1:
                         raise ProtocolError(f"end of stream after result {state['last']} of {n}")
-                    return
-            raise ProtocolError("the stream ended without EndOfStream")
-        except (grpc.RpcError, _Unavailable) as exc:
-            code = exc.code() if isinstance(exc, grpc.RpcError) else grpc.StatusCode.UNAVAILABLE
+                    got_end = True  # keep reading: the call then completes with status OK
+            if not got_end:
+                raise ProtocolError("the stream ended without EndOfStream")
+            call = None  # completed normally: nothing to cancel
+            return
+        except grpc.RpcError as exc:
+            code = exc.code()
             if code == grpc.StatusCode.ALREADY_EXISTS and not state["confirmed"] and attempt > 0:
                 state["confirmed"] = True  # our header did arrive before the connection broke
             elif code not in RETRYABLE or attempt >= max_reconnects:
                 raise
             attempt += 1
-            detail = exc.details() if isinstance(exc, grpc.RpcError) else str(exc)
+            detail = exc.details()
             log.warning("stream %s: %s (%s); reconnect %d/%d after result %d", sid, code.name,
                         detail, attempt, max_reconnects, state["last"])
             time.sleep(reconnect_delay_s * min(2 ** (attempt - 1), 16))
         finally:
-            sender.stop()
+            # cancel first: a request iterator that simply ended would half-close the stream,
+            # which the server takes as "no more frames" (end of the session's input)
             if call is not None:
                 call.cancel()
+            sender.stop()
             channel.close()
 
 
-class _Unavailable(Exception):
-    def code(self) -> grpc.StatusCode:  # pragma: no cover - mirrors grpc.RpcError
+class _Unavailable(grpc.RpcError):
+    """The server could not be reached (raised like the RpcError gRPC would give)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self._message = message
+
+    def code(self) -> grpc.StatusCode:
         return grpc.StatusCode.UNAVAILABLE
+
+    def details(self) -> str:
+        return self._message

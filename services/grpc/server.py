@@ -81,6 +81,8 @@ class Limits:
         readiness_poll_s: how often the readiness callable is polled.
         keepalive_time_ms ... max_connection_age_grace_ms: HTTP/2 settings (see wire.py).
         max_concurrent_streams: HTTP/2 streams per connection.
+        bare_eof_wait_s: a half-close without EndOfInput counts as end of input only if the
+            stream is not cancelled within this time.
     """
 
     credit_window: int = wire.DEFAULT_CREDIT_WINDOW
@@ -101,6 +103,7 @@ class Limits:
     max_connection_age_ms: int = wire.MAX_CONNECTION_AGE_MS
     max_connection_age_grace_ms: int = wire.MAX_CONNECTION_AGE_GRACE_MS
     max_concurrent_streams: int = 100
+    bare_eof_wait_s: float = 0.25
 
     def check(self) -> None:
         if self.credit_window < 2:
@@ -287,6 +290,8 @@ class _Session:
 
     def close_input(self, att: _Attachment) -> None:
         self.check_owner(att)
+        if self.input_done:
+            return
         self.input_done = True
         if self.highest_received >= 0 and self.scheduled_upto < self.highest_received:
             self._schedule(self.highest_received, with_next=False)
@@ -470,7 +475,8 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 raise _Abort(grpc.StatusCode.NOT_FOUND,
                              f"header.session_id: session {sid!r} is not held by this server (expired, "
                              "evicted, or opened on another server process); start a new session")
-            for field, want, got in (("mode", s.mode, mode), ("estimator", s.estimator_name, name)):
+            for field, want, got in (("mode", wire.MODE_NAMES[s.mode], wire.MODE_NAMES[mode]),
+                                     ("estimator", s.estimator_name, name)):
                 if want != got:
                     raise _Abort(grpc.StatusCode.FAILED_PRECONDITION,
                                  f"header.{field}: session {sid!r} was opened with {want!r}, resume sent {got!r}")
@@ -521,7 +527,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             job = await s.jobs.get()
             t_start = time.perf_counter()
             try:
-                res, dt = await loop.run_in_executor(self.pool, self._compute, s, job)
+                out, dt = await loop.run_in_executor(self.pool, self._compute, s, job)
             except asyncio.CancelledError:
                 raise
             except HimoError as exc:
@@ -533,8 +539,6 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 s.busy -= 1
                 s.notify()
                 return
-            cur = job.frames[job.index]
-            out = wire.output_to_proto(res, cur.timestamp_ns, dt)
             s.add_result(pb.StreamResult(
                 seq=job.seq, mode=s.mode, frame=out, prev_seq=job.prev_seq, next_seq=job.next_seq,
                 timings=pb.Timings(queue_s=t_start - job.ready_at, compute_s=dt)))
@@ -546,7 +550,8 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         t0 = time.perf_counter()
         scene = Scene(frames=job.frames, sensor_period_s=s.period, scene_id=s.sid)
         res = undistort_frame(scene, job.index, s.estimator)
-        return res, time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        return wire.output_to_proto(res, job.frames[job.index].timestamp_ns, dt), dt
 
     async def _stream(self, request_iterator, context, att: _Attachment) -> None:
         it = request_iterator.__aiter__()
@@ -660,11 +665,23 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 if cur.chunk_index + 1 == cur.chunk_count:
                     payload, buf = bytes(buf), None
                     self._complete_frame(s, att, cur, payload)
+            elif kind == "end":
+                if buf is not None:
+                    raise _Abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                 f"end: sent inside frame seq={cur.seq} ({cur.chunk_index + 1} of "
+                                 f"{cur.chunk_count} chunks)")
+                s.close_input(att)
             elif kind == "header":
                 raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "header: sent twice on one stream")
             else:
                 raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "StreamRequest: empty message (no header/chunk/ack)")
             att.notify()
+        if s.input_done:
+            return
+        # A bare half-close. grpc.aio reports a client cancel or a cut connection as end of
+        # stream first and cancels the handler a moment later; wait so that a broken stream is
+        # not taken for the end of the session's input (this task is cancelled with the handler).
+        await asyncio.sleep(self.limits.bare_eof_wait_s)
         if buf is not None:
             raise _Abort(grpc.StatusCode.INVALID_ARGUMENT,
                          f"chunk: the stream ended inside frame seq={cur.seq} "

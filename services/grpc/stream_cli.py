@@ -38,8 +38,13 @@ def _pct(values: list[float], q: float) -> float:
               help="Chunk size of serialized frames.")
 @click.option("--sensor-hz", type=float, default=None,
               help="LiDAR rotation rate when the file does not say (T = 1/rate).")
+@click.option("--connect-timeout", type=click.FloatRange(0.1, 600), default=10.0, show_default=True,
+              help="Seconds to wait for the server on each (re)connect.")
+@click.option("--reconnects", type=click.IntRange(0, 100), default=5, show_default=True,
+              help="Reconnect-and-resume attempts after UNAVAILABLE.")
 def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: bool, estimator: str,
-           session_id: Optional[str], chunk_kib: int, sensor_hz: Optional[float]) -> None:
+           session_id: Optional[str], chunk_kib: int, sensor_hz: Optional[float],
+           connect_timeout: float, reconnects: int) -> None:
     """Stream SCENE to a HiMo gRPC server and write the undistorted result to -o."""
     import grpc
 
@@ -57,7 +62,8 @@ def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: boo
         t0 = time.perf_counter()
         items = []
         for it in stream_scene(scene, target, mode=mode, realtime=realtime, session_id=session_id,
-                               estimator=estimator, chunk_bytes=chunk_kib * 1024):
+                               estimator=estimator, chunk_bytes=chunk_kib * 1024,
+                               connect_timeout_s=connect_timeout, max_reconnects=reconnects):
             items.append(it)
         wall = time.perf_counter() - t0
         result = SceneResult(scene_id=scene.scene_id, estimator=estimator or "server-default",

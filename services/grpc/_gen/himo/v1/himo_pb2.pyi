@@ -143,15 +143,21 @@ class ResultAck(_message.Message):
     seq: int
     def __init__(self, seq: _Optional[int] = ...) -> None: ...
 
+class EndOfInput(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
 class StreamRequest(_message.Message):
-    __slots__ = ("header", "chunk", "ack")
+    __slots__ = ("header", "chunk", "ack", "end")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     CHUNK_FIELD_NUMBER: _ClassVar[int]
     ACK_FIELD_NUMBER: _ClassVar[int]
+    END_FIELD_NUMBER: _ClassVar[int]
     header: StreamHeader
     chunk: FrameChunk
     ack: ResultAck
-    def __init__(self, header: _Optional[_Union[StreamHeader, _Mapping]] = ..., chunk: _Optional[_Union[FrameChunk, _Mapping]] = ..., ack: _Optional[_Union[ResultAck, _Mapping]] = ...) -> None: ...
+    end: EndOfInput
+    def __init__(self, header: _Optional[_Union[StreamHeader, _Mapping]] = ..., chunk: _Optional[_Union[FrameChunk, _Mapping]] = ..., ack: _Optional[_Union[ResultAck, _Mapping]] = ..., end: _Optional[_Union[EndOfInput, _Mapping]] = ...) -> None: ...
 
 class Credit(_message.Message):
     __slots__ = ("session_id", "highest_received_seq", "next_expected_seq", "acked_result_seq", "credit_until_seq", "credit_window", "resumed")
