@@ -1,6 +1,6 @@
 """``himo stream``: replay a scene over the gRPC stream as a vehicle would, write the results.
 
-This module only defines the click command :data:`stream`; ``himo_lib.cli`` registers it
+This module only defines the click command :data:`stream`; ``services/cli.py`` registers it
 (``main.add_command(stream)``). Usable on its own too: ``python -m services.grpc.stream_cli``.
 """
 
