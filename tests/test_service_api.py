@@ -270,3 +270,29 @@ def test_a_stage_started_too_often_is_dead_lettered(scene):
     ctx = run_stage("ground", {"job_id": "j1", "item": 0}, env2)
     store2.incr("j1", "attempts:0:flow")
     assert run_stage("flow", ctx, env2) is not None
+
+
+def test_serve_starts_grpc_with_health_tied_to_readiness(scene, library):
+    """`himo serve` runs the gRPC server in the API's event loop; its health follows /readyz."""
+    import grpc
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from services.grpc.client import undistort as grpc_undistort
+
+    app = create_app(Settings(estimator="rigid"), grpc_port=0, grpc_host="127.0.0.1")
+    with TestClient(app) as c:
+        port = app.state.ctx["grpc"].port
+        target = f"127.0.0.1:{port}"
+        with grpc.insecure_channel(target) as ch:
+            stub = health_pb2_grpc.HealthStub(ch)
+            deadline = time.monotonic() + 10
+            while True:
+                st = stub.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status
+                if st == health_pb2.HealthCheckResponse.SERVING or time.monotonic() > deadline:
+                    break
+                time.sleep(0.2)
+            assert st == health_pb2.HealthCheckResponse.SERVING
+        assert c.get("/readyz").status_code == 200
+        res = grpc_undistort(scene, target, estimator="rigid", timeout=120)
+        for got, want in zip(res.frames, library.frames):
+            np.testing.assert_array_equal(got.points_undistorted, want.points_undistorted)
