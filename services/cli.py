@@ -86,7 +86,6 @@ def worker(redis_url: str, queues: str, concurrency: int, estimator: Optional[st
 def submit(scene_path: Path, url: str, output: Optional[Path], estimator: Optional[str],
            sensor_hz: Optional[float], wait: float, api_key: Optional[str]) -> None:
     """Send a scene to a HiMo server and write the result (the CLI's result HDF5)."""
-    import json
     import time
 
     from himo_lib import wire
@@ -118,7 +117,6 @@ def submit(scene_path: Path, url: str, output: Optional[Path], estimator: Option
     if "x-himo-cde-total" in headers:
         msg += f"; CDE {float(headers['x-himo-cde-total']):.3f} m, MPE {float(headers['x-himo-mpe-total']):.3f} m"
     click.echo(msg)
-    _ = json
 
 
 @click.command(name="demo")

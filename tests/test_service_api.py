@@ -237,7 +237,7 @@ def test_batch_job_over_a_directory(tmp_path, scene):
 
 def test_metrics_exposes_the_operator_series(client):
     text = client.get("/metrics").text
-    for name in ("himo_http_requests_total", "himo_request_duration_seconds_bucket", "himo_jobs{",
+    for name in ("himo_http_requests_total", "himo_requests_in_flight", "himo_request_duration_seconds_bucket", "himo_jobs{",
                  "himo_queue_depth", "himo_frames_processed_total", "himo_points_processed_total",
                  "himo_stage_duration_seconds_bucket", "himo_model_info"):
         assert name in text, name

@@ -122,7 +122,9 @@ class LimitsAndMetrics:
             return msg
 
         route = "unmatched"
-        gauge = None
+        gauge = m.in_flight.labels("all") if m is not None else None  # the route is known only after routing
+        if gauge is not None:
+            gauge.inc()
         try:
             await self.app(scope, receive_wrapper, send_wrapper)
         except _BodyTooLarge:
