@@ -124,8 +124,9 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
         assert r.status_code == 202
         ids.append(r.json()["id"])
     cluster.redis.kill()  # appendfsync always: everything acknowledged is on disk
-    r = httpx.get(cluster.url + "/readyz", timeout=10)
-    assert r.status_code == 503 and r.headers["retry-after"]
+    r = until(lambda: (lambda r: r if r.status_code == 503 else None)(httpx.get(cluster.url + "/readyz", timeout=10)),
+              5, "readyz to fail")  # readiness is cached for 1 s
+    assert r.headers["retry-after"]
     assert httpx.get(cluster.url + "/healthz").status_code == 200
     r = httpx.post(cluster.url + "/v1/undistort", content=wire.encode_scene(scenes[0], wire.ARRAYS),
                    headers={"content-type": wire.ARRAYS}, timeout=30)
