@@ -152,7 +152,7 @@ def test_last_frame_uses_the_previous_frame_with_constant_velocity(box):
     scene, obj, bg, _ = box
     win = window(scene, 1)
     assert win.next is None
-    est = nsfp(**FAST)
+    est = nsfp(**{**FAST, "max_iters": 400, "patience": 400})  # the backward fit converges more slowly
     r = est.estimate(win).residual_flow
     assert est.last_info["direction"] == "backward"
     mean_obj = r[obj].mean(axis=0)
