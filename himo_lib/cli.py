@@ -227,6 +227,30 @@ def _load_result(path: Path):
     return scene, SceneResult(scene.scene_id, _result_estimator(path), scene.sensor_period_s, frames)
 
 
+def demo_report(scene, result, output: Path, *, label: str, extra: Optional[dict] = None) -> list:
+    """The demo's tail, shared with the service demo: the CDE/MPE tables (before, after, and the
+    ground-truth oracle), ``report.json`` and the plots. Returns the plot paths."""
+    from .metrics import evaluate_scene, format_table
+    from .pipeline import undistort_scene
+    from .plots import plot_result
+
+    before = evaluate_scene(scene, label="ego-motion compensation only")
+    after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
+                           {f.key: f.flow_est for f in result.frames}, label=label)
+    reports = [before, after]
+    if result.estimator != "gt":
+        gt = undistort_scene(scene, "gt")
+        reports.append(evaluate_scene(scene, {f.key: f.comp_dis for f in gt.frames},
+                                      label="ground-truth oracle (upper bound)"))
+    click.echo("")
+    click.echo(format_table(reports))
+    click.echo("")
+    click.echo(format_table(reports, "per_object"))
+    doc = {"before": before.to_json(), "after": after.to_json(), **(extra or {})}
+    (output / "report.json").write_text(json.dumps(doc, indent=2))
+    return plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
+
+
 @main.command()
 @click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), default=Path("out/demo"),
               show_default=True, help="Folder for the scene, the result, the JSON report and the plots.")
@@ -242,9 +266,7 @@ def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None
     CDE/MPE table before and after, and write before/after plots. Needs nothing running."""
     from .estimators import build_estimator
     from .io.h5 import write_result, write_scene
-    from .metrics import evaluate_scene, format_table
     from .pipeline import undistort_scene
-    from .plots import plot_result
     from .sim import simulate as run_sim
 
     est = build_estimator(estimator)
@@ -254,21 +276,7 @@ def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None
     write_scene(scene, output / "scene.h5")
     result = undistort_scene(scene, est, progress=True)
     write_result(result, output / "result.h5", source=output / "scene.h5")
-    before = evaluate_scene(scene, label="ego-motion compensation only")
-    after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
-                           {f.key: f.flow_est for f in result.frames},
-                           label=f"HiMo ({est.name}{', oracle' if est.name == 'gt' else ''})")
-    reports = [before, after]
-    if est.name != "gt":
-        gt = undistort_scene(scene, "gt")
-        reports.append(evaluate_scene(scene, {f.key: f.comp_dis for f in gt.frames},
-                                      label="ground-truth oracle (upper bound)"))
-    click.echo("")
-    click.echo(format_table(reports))
-    click.echo("")
-    click.echo(format_table(reports, "per_object"))
-    (output / "report.json").write_text(json.dumps({"before": before.to_json(), "after": after.to_json()}, indent=2))
-    paths = plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
+    paths = demo_report(scene, result, output, label=f"HiMo ({est.name}{', oracle' if est.name == 'gt' else ''})")
     if est.name == "gt":
         click.echo("\nnote: 'gt' is the ground-truth oracle (an upper bound for testing), not an estimator.")
     t = sorted(result.timings_s["per_frame"])

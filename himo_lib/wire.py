@@ -310,17 +310,22 @@ def encode_scene(scene: Scene, encoding: str = ARRAYS) -> bytes:
     header = {"kind": "scene", "sensor_period_s": scene.sensor_period_s, "scene_id": scene.scene_id,
               "attrs": _jsonable_attrs(scene.attrs),
               "frames": [{"key": f.key, "timestamp_ns": f.timestamp_ns} for f in scene.frames]}
-    if encoding == ARRAYS:
-        return pack_arrays(header, [frame_arrays(f) for f in scene.frames])
-    if encoding == JSON:
-        for meta, f in zip(header["frames"], scene.frames):
-            meta.update({k: v.tolist() for k, v in frame_arrays(f).items()})
-        return json.dumps(header).encode()
+    if encoding in (ARRAYS, JSON):
+        return _encode_named(header, [frame_arrays(f) for f in scene.frames], encoding)
     from .io.h5 import write_scene
 
     with tempfile.TemporaryDirectory(prefix="himo-enc-") as d:
         path = write_scene(scene, os.path.join(d, "scene.h5"))
         return path.read_bytes()
+
+
+def _encode_named(header: dict, per_frame: list[dict[str, np.ndarray]], encoding: str) -> bytes:
+    """Header + per-frame named arrays as the binary container, or as JSON lists."""
+    if encoding == ARRAYS:
+        return pack_arrays(header, per_frame)
+    for meta, arrs in zip(header["frames"], per_frame):
+        meta.update({k: v.tolist() for k, v in arrs.items()})
+    return json.dumps(header).encode()
 
 
 def _jsonable_attrs(attrs: Mapping[str, Any]) -> dict:
@@ -351,12 +356,8 @@ def encode_result(result: SceneResult, encoding: str, *, source: Optional[bytes]
     meta = {"kind": "result", "scene_id": result.scene_id, "estimator": result.estimator,
             "sensor_period_s": result.sensor_period_s, "timings_s": result.timings_s, "report": report,
             "frames": [{"key": fr.key} for fr in result.frames]}
-    if encoding == ARRAYS:
-        return pack_arrays(meta, [result_frame_arrays(fr) for fr in result.frames])
-    if encoding == JSON:
-        for m, fr in zip(meta["frames"], result.frames):
-            m.update({k: v.tolist() for k, v in result_frame_arrays(fr).items()})
-        return json.dumps(meta).encode()
+    if encoding in (ARRAYS, JSON):
+        return _encode_named(meta, [result_frame_arrays(fr) for fr in result.frames], encoding)
     from .io.h5 import _h5py, write_result
 
     with tempfile.TemporaryDirectory(prefix="himo-res-") as d:

@@ -13,6 +13,7 @@ import click
 
 from himo_lib.cli import _friendly, main
 from himo_lib.cli import demo as _library_demo
+from himo_lib.cli import demo_report
 from himo_lib.estimators import DEFAULT_ESTIMATOR
 
 __all__ = ["main"]
@@ -135,7 +136,6 @@ def demo(ctx, output: Path, rig: str, frames: int, seed: int, estimator: str, in
     before and after, with plots. Needs nothing running."""
     if in_process:
         return ctx.invoke(_library_demo, output=output, rig=rig, frames=frames, seed=seed, estimator=estimator)
-    import json
     import socket
     import threading
     import time
@@ -144,9 +144,6 @@ def demo(ctx, output: Path, rig: str, frames: int, seed: int, estimator: str, in
 
     from himo_lib import wire
     from himo_lib.io.h5 import write_scene
-    from himo_lib.metrics import evaluate_scene, format_table
-    from himo_lib.pipeline import undistort_scene
-    from himo_lib.plots import plot_result
     from himo_lib.sim import simulate
     from himo_lib.types import FrameResult, SceneResult
     from services.api.app import create_app
@@ -190,20 +187,7 @@ def demo(ctx, output: Path, rig: str, frames: int, seed: int, estimator: str, in
                                                   comp_dis=arrays[f.key]["comp_dis"], flow_est=arrays[f.key]["flow_est"],
                                                   dynamic=arrays[f.key].get("dynamic_est"))
                                       for f in scene.frames))
-    before = evaluate_scene(scene, label="ego-motion compensation only")
-    after = evaluate_scene(scene, {f.key: f.comp_dis for f in result.frames},
-                           {f.key: f.flow_est for f in result.frames}, label=f"HiMo ({estimator}, via the service)")
-    reports = [before, after]
-    if estimator != "gt":
-        gt = undistort_scene(scene, "gt")
-        reports.append(evaluate_scene(scene, {f.key: f.comp_dis for f in gt.frames},
-                                      label="ground-truth oracle (upper bound)"))
-    click.echo("")
-    click.echo(format_table(reports))
-    click.echo("")
-    click.echo(format_table(reports, "per_object"))
-    (output / "report.json").write_text(json.dumps({**(meta.get("report") or {}), "job": job}, indent=2))
-    paths = plot_result(scene, result, output / "plots", frames=[len(scene) // 2])
+    paths = demo_report(scene, result, output, label=f"HiMo ({estimator}, via the service)", extra={"job": job})
     n = sum(f.num_points for f in scene.frames) // len(scene)
     st = job["items"][0]["timings_s"]
     click.echo(f"\nservice round trip {rt:.2f} s for {len(scene)} frames of ~{n} points "

@@ -19,7 +19,7 @@ The composition is the library's: for the same scene and estimator the points eq
 Job record fields (JSON values): ``id, kind (sync|batch), state (queued|running|succeeded|failed|
 cancelled), stage, params, items [{name, source, frames, points}], created_at, started_at,
 finished_at, error {code, field, problem, fix}, fingerprint``; per item ``item_progress:{i}``,
-``item_timings:{i}``, ``item_result:{i}`` ({key, content_type, bytes}), ``item_report:{i}``,
+``item_timing:{i}:{stage}`` (seconds), ``item_size:{i}`` ({frames, points}), ``item_result:{i}`` ({key, content_type, bytes}), ``item_report:{i}``,
 ``item_done:{i}``; counters ``items_done`` and ``attempts:{i}:{stage}``.
 """
 
@@ -168,13 +168,13 @@ def _load_arrays(env: WorkerEnv, key: str) -> list[dict]:
     return wire.unpack_arrays(data)[1]
 
 
-def _check_live(env: WorkerEnv, job_id: str) -> dict:
-    job = env.store.get_job(job_id)
-    if job is None:
+def _check_live(env: WorkerEnv, job_id: str) -> None:
+    """Stop unless the job is still queued or running (one field read: cheap between frames)."""
+    state = env.store.job_state(job_id)
+    if state is None:
         raise Stop("job record expired")
-    if job["state"] in TERMINAL:
-        raise Stop(job["state"])
-    return job
+    if state in TERMINAL:
+        raise Stop(state)
 
 
 def _stage_ground(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
@@ -236,22 +236,26 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     enc = params["response_encoding"]
     key = digest(ctx["compensate"], "result", enc, params.get("eval_preset"), params.get("metrics", True),
                  CODE_VERSION)
-    scene = env.scene(job, i)
-    report = None
-    if params.get("metrics", True) and any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
+    report_key = key + ".report"
+    report, nbytes = None, None
+    if env.store.has_blob(key):  # a redelivery, or the same request before: reuse both
+        env.store.touch_blob(key, env.settings.result_ttl_s)
+        raw = env.store.get_blob(report_key)
+        report = json.loads(raw) if raw else None
+    else:
+        scene = env.scene(job, i)
         flows = _load_arrays(env, ctx["flow"])
         comps = _load_arrays(env, ctx["compensate"])
-        from himo_lib.metrics import evaluate_scene, get_preset
+        if params.get("metrics", True) and any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
+            from himo_lib.metrics import evaluate_scene, get_preset
 
-        cfg = get_preset(params.get("eval_preset"), scene)
-        rep = evaluate_scene(scene, {f.key: c["comp_dis"] for f, c in zip(scene.frames, comps)},
-                             {f.key: fl["flow_est"] for f, fl in zip(scene.frames, flows)}, cfg=cfg,
-                             label=params["estimator"])
-        base = evaluate_scene(scene, None, None, cfg=cfg, label="ego-motion only")
-        report = {"after": rep.to_json(), "before": base.to_json()}
-    if not env.store.has_blob(key):
-        flows = _load_arrays(env, ctx["flow"])
-        comps = _load_arrays(env, ctx["compensate"])
+            cfg = get_preset(params.get("eval_preset"), scene)
+            rep = evaluate_scene(scene, {f.key: c["comp_dis"] for f, c in zip(scene.frames, comps)},
+                                 {f.key: fl["flow_est"] for f, fl in zip(scene.frames, flows)}, cfg=cfg,
+                                 label=params["estimator"])
+            base = evaluate_scene(scene, None, None, cfg=cfg, label="ego-motion only")
+            report = {"after": rep.to_json(), "before": base.to_json()}
+            env.store.put_blob(report_key, json.dumps(report).encode(), env.settings.result_ttl_s)
         frames = tuple(FrameResult(key=f.key, points_undistorted=c["lidar_undistorted"], comp_dis=c["comp_dis"],
                                    flow_est=fl["flow_est"], dynamic=fl["dynamic_est"])
                        for f, c, fl in zip(scene.frames, comps, flows))
@@ -263,9 +267,6 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         data = wire.encode_result(result, enc, source=src, scene=scene, report=report)
         env.store.put_blob(key, data, env.settings.result_ttl_s)
         nbytes = len(data)
-    else:
-        env.store.touch_blob(key, env.settings.result_ttl_s)
-        nbytes = None
     fields = {f"item_result:{i}": {"key": key, "content_type": enc, "bytes": nbytes}}
     if report is not None:
         fields[f"item_report:{i}"] = report
@@ -294,9 +295,8 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]
         return None
     job_id, i = ctx["job_id"], ctx["item"]
     store = env.store
-    try:
-        job = _check_live(env, job_id)
-    except Stop:
+    job = store.get_job(job_id)
+    if job is None or job["state"] in TERMINAL:
         return None
     attempts = store.incr(job_id, f"attempts:{i}:{stage}")
     if attempts > 1:
@@ -328,12 +328,24 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]
             "fix": "resubmit; raise HIMO_BLOB_TTL_S for long queues"})
         return None
     dt = time.perf_counter() - t0
-    item = job["items"][i]
-    store.observe_stage(stage, dt, int(item.get("frames") or 0), int(item.get("points") or 0))
-    timings = (store.get_job(job_id) or {}).get(f"item_timings:{i}") or {}
-    timings[stage] = dt
-    store.update_job(job_id, **{f"item_timings:{i}": timings})
+    frames, points = _size(env, job, i)
+    store.observe_stage(stage, dt, frames, points)
+    store.update_job(job_id, **{f"item_timing:{i}:{stage}": dt})
     return out
+
+
+def _size(env: WorkerEnv, job: dict, i: int) -> tuple[int, int]:
+    """Frames and points of item ``i``: known at upload; for server-side files from the scene."""
+    item = job["items"][i]
+    if item.get("frames"):
+        return int(item["frames"]), int(item["points"])
+    size = job.get(f"item_size:{i}")
+    if size is None:
+        scene = env.scene(job, i)
+        size = {"frames": len(scene), "points": int(sum(f.num_points for f in scene.frames))}
+        env.store.update_job(job["id"], **{f"item_size:{i}": size})
+        job[f"item_size:{i}"] = size
+    return int(size["frames"]), int(size["points"])
 
 
 def run_item(env: WorkerEnv, job_id: str, i: int) -> None:
@@ -391,9 +403,6 @@ class EmbeddedDispatcher:
             log.exception("embedded job %s crashed", job_id)
             fail_unexpected(self.env.store, job_id, i, exc)
 
-    def cancel(self, job_id: str) -> None:
-        pass  # cooperative: stages check the job state
-
     def shutdown(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
 
@@ -432,9 +441,6 @@ class CeleryDispatcher:
         for i in range(len(job["items"])):
             chain_for(job["id"], i).apply_async()
 
-    def cancel(self, job_id: str) -> None:
-        pass
-
     def shutdown(self) -> None:
         pass
 
@@ -450,12 +456,14 @@ def job_view(job: dict, base_url: str = "") -> dict:
     for i, it in enumerate(job["items"]):
         prog = job.get(f"item_progress:{i}") or {}
         res = job.get(f"item_result:{i}")
-        n = int(it.get("frames") or prog.get("frames_total") or 0)
+        size = job.get(f"item_size:{i}") or {}
+        n = int(it.get("frames") or size.get("frames") or prog.get("frames_total") or 0)
         done = n if job.get(f"item_done:{i}") else int(prog.get("frames_done") or 0)
         frames_total += n
         frames_done += done
-        entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points"),
-                 "done": bool(job.get(f"item_done:{i}")), "timings_s": job.get(f"item_timings:{i}") or {},
+        entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points") or size.get("points"),
+                 "done": bool(job.get(f"item_done:{i}")),
+                 "timings_s": {s: job[f"item_timing:{i}:{s}"] for s in STAGES if f"item_timing:{i}:{s}" in job},
                  "attempts": {s: int(job[f"attempts:{i}:{s}"]) for s in STAGES if f"attempts:{i}:{s}" in job},
                  "result_url": (f"{base_url}/v1/jobs/{job['id']}/result?item={i}" if res else None)}
         rep = job.get(f"item_report:{i}")
@@ -474,7 +482,3 @@ def job_view(job: dict, base_url: str = "") -> dict:
             "created_at": job["created_at"], "started_at": started, "finished_at": finished,
             "items": items, "url": f"{base_url}/v1/jobs/{job['id']}"}
 
-
-def env_float(name: str, default: float) -> float:
-    v = os.environ.get(name)
-    return float(v) if v else default

@@ -69,6 +69,7 @@ class Store:
     def create_job(self, job: dict, ttl_s: int, idem: Optional[tuple[str, str]] = None) -> tuple[dict, bool]:
         raise NotImplementedError
     def get_job(self, job_id: str) -> Optional[dict]: raise NotImplementedError
+    def job_state(self, job_id: str) -> Optional[str]: raise NotImplementedError
     def update_job(self, job_id: str, **fields) -> None: raise NotImplementedError
     def set_state(self, job_id: str, state: str, **fields) -> bool: raise NotImplementedError
     def incr(self, job_id: str, field: str, n: int = 1) -> int: raise NotImplementedError
@@ -163,6 +164,10 @@ class RedisStore(Store):
         if not raw:
             return None
         return {k.decode(): json.loads(v) for k, v in raw.items()}
+
+    def job_state(self, job_id):
+        v = self.r.hget(f"himo:job:{job_id}", "state")
+        return json.loads(v) if v is not None else None
 
     def update_job(self, job_id, **fields):
         if fields:
@@ -306,6 +311,11 @@ class MemoryStore(Store):
         with self._lock:
             v = self._jobs.get(job_id)
             return json.loads(json.dumps(v[0])) if v and v[1] >= time.monotonic() else None
+
+    def job_state(self, job_id):
+        with self._lock:
+            v = self._jobs.get(job_id)
+            return v[0]["state"] if v and v[1] >= time.monotonic() else None
 
     def update_job(self, job_id, **fields):
         with self._lock:

@@ -77,7 +77,10 @@ def test_accept_header_converts_the_result(client, scene, library):
 
 
 def test_wait_zero_gives_202_then_the_job_completes(client, scene, library):
-    r = _post(client, wire.encode_scene(scene, wire.ARRAYS), wire.ARRAYS, wait=0)
+    # a distinct attribute: the identical scene of an earlier test would be answered from the cache
+    fresh = type(scene)(frames=scene.frames, sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
+                        attrs={**scene.attrs, "request": "wait-0"})
+    r = _post(client, wire.encode_scene(fresh, wire.ARRAYS), wire.ARRAYS, wait=0)
     assert r.status_code == 202
     loc = r.headers["location"]
     for _ in range(600):
@@ -296,3 +299,19 @@ def test_serve_starts_grpc_with_health_tied_to_readiness(scene, library):
         res = grpc_undistort(scene, target, estimator="rigid", timeout=120)
         for got, want in zip(res.frames, library.frames):
             np.testing.assert_array_equal(got.points_undistorted, want.points_undistorted)
+
+
+def test_identical_resubmission_reuses_the_stage_outputs(client, scene):
+    """Outputs are content-addressed: the same request again recomputes nothing and answers the same bytes."""
+    fresh = type(scene)(frames=scene.frames, sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
+                        attrs={**scene.attrs, "request": "cache"})
+    body = wire.encode_scene(fresh, wire.ARRAYS)
+    first = _post(client, body, wire.ARRAYS, wait=120)
+    second = _post(client, body, wire.ARRAYS, wait=120)
+    assert first.status_code == second.status_code == 200
+    assert first.content == second.content
+    assert first.headers["x-himo-job-id"] != second.headers["x-himo-job-id"]
+    t1 = client.get(f"/v1/jobs/{first.headers['x-himo-job-id']}").json()["items"][0]["timings_s"]
+    t2 = client.get(f"/v1/jobs/{second.headers['x-himo-job-id']}").json()["items"][0]["timings_s"]
+    assert t2["flow"] < 0.2 * t1["flow"]
+    assert second.headers["x-himo-cde-total"] == first.headers["x-himo-cde-total"]  # report reused too

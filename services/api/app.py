@@ -121,7 +121,6 @@ class LimitsAndMetrics:
                     raise _BodyTooLarge()
             return msg
 
-        route = "unmatched"
         gauge = m.in_flight.labels("all") if m is not None else None  # the route is known only after routing
         if gauge is not None:
             gauge.inc()
@@ -133,8 +132,7 @@ class LimitsAndMetrics:
             if not state["started"]:
                 await _problem(too_large)(scope, receive, send_wrapper)
         finally:
-            r = scope.get("route")
-            route = getattr(r, "path", route)
+            route = getattr(scope.get("route"), "path", "unmatched")
             if gauge is not None:
                 gauge.dec()
             await finish(route)
@@ -356,14 +354,14 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     def _base(request: Request) -> str:
         return str(request.base_url).rstrip("/")
 
-    async def _wait_done(job_id: str, wait: float) -> dict:
+    async def _wait_done(job_id: str, wait: float) -> Optional[dict]:
         store = ctx["store"]
         deadline = time.monotonic() + wait
         delay = 0.01
-        while True:
-            job = await run_in_threadpool(store.get_job, job_id)
-            if job is None or job["state"] in TERMINAL or time.monotonic() >= deadline:
-                return job
+        while True:  # poll the state field only; read the whole record once at the end
+            state = await run_in_threadpool(store.job_state, job_id)
+            if state is None or state in TERMINAL or time.monotonic() >= deadline:
+                return await run_in_threadpool(store.get_job, job_id)
             await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
             delay = min(delay * 1.5, 0.05)
 
@@ -539,12 +537,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         ok = await run_in_threadpool(lambda: store.set_state(job_id, "cancelled", finished_at=time.time()))
         if not ok:
             raise Problem(409, "Conflict", f"the job is already {job['state']}", code="already_final")
-        ctx["dispatcher"].cancel(job_id)
         return job_view(await run_in_threadpool(store.get_job, job_id), _base(request))
 
-    return _wrap(app, settings, metrics_ref)
-
-
-def _wrap(app: FastAPI, settings: Settings, metrics_ref: dict) -> FastAPI:
     app.add_middleware(LimitsAndMetrics, settings=settings, metrics_ref=metrics_ref)
     return app

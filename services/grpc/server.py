@@ -364,14 +364,17 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         self.streams_idle = asyncio.Event()
         self.streams_idle.set()
 
-    # ------------------------------------------------------------------------- unary
-    async def Undistort(self, request: pb.UndistortRequest, context: grpc.aio.ServicerContext):
+    async def _admit(self, context, in_use: int, limit: int, what: str) -> None:
+        """Application-level admission (grpc.aio's maximum_concurrent_rpcs queues instead of refusing)."""
         if self.draining:
             await context.abort(grpc.StatusCode.UNAVAILABLE, "server draining; retry on another replica")
-        if self.unary >= self.limits.max_unary:
+        if in_use >= limit:
             await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                                f"too many concurrent Undistort calls (limit {self.limits.max_unary}); "
-                                "retry with backoff")
+                                f"too many concurrent {what} (limit {limit}); retry with backoff")
+
+    # ------------------------------------------------------------------------- unary
+    async def Undistort(self, request: pb.UndistortRequest, context: grpc.aio.ServicerContext):
+        await self._admit(context, self.unary, self.limits.max_unary, "Undistort calls")
         self.unary += 1
         cancel = threading.Event()
         try:
@@ -431,12 +434,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
 
     # ------------------------------------------------------------------------- streaming
     async def StreamUndistort(self, request_iterator, context: grpc.aio.ServicerContext):
-        if self.draining:
-            await context.abort(grpc.StatusCode.UNAVAILABLE, "server draining; reconnect later")
-        if self.streams >= self.limits.max_streams:
-            await context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                                f"too many concurrent streams (limit {self.limits.max_streams}); "
-                                "retry with backoff")
+        await self._admit(context, self.streams, self.limits.max_streams, "streams")
         self.streams += 1
         self.streams_idle.clear()
         att = _Attachment()

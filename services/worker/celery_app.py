@@ -24,6 +24,8 @@ from typing import Optional
 
 from celery import Celery, chain, signals
 from celery.exceptions import SoftTimeLimitExceeded
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from ..config import QUEUE_CPU, QUEUE_FLOW, QUEUES, Settings
 from ..jobs import STAGE_QUEUE, WorkerEnv, fail_unexpected, run_stage
@@ -82,8 +84,7 @@ def _ensure_configured() -> Settings:
     return _settings  # type: ignore[return-value]
 
 
-_ensure_configured_at_import = os.environ.get("HIMO_REDIS_URL")
-if _ensure_configured_at_import:  # `celery -A services.worker.celery_app worker` works too
+if os.environ.get("HIMO_REDIS_URL"):  # so that `celery -A services.worker.celery_app worker` works too
     configure(Settings.from_env())
 
 
@@ -123,15 +124,9 @@ def _child_start(**_):
     threading.Thread(target=beat, name="himo-heartbeat", daemon=True).start()
 
 
-_RETRY = {}
-try:
-    from redis.exceptions import ConnectionError as _RConnErr
-    from redis.exceptions import TimeoutError as _RTimeout
-
-    _RETRY = dict(autoretry_for=(_RConnErr, _RTimeout), max_retries=2, retry_backoff=1,
-                  retry_backoff_max=10, retry_jitter=True)
-except ImportError:  # pragma: no cover
-    pass
+# transient store errors are retried (bounded, with backoff); input errors never (run_stage fails the job)
+_RETRY = dict(autoretry_for=(RedisConnectionError, RedisTimeoutError), max_retries=2, retry_backoff=1,
+              retry_backoff_max=10, retry_jitter=True)
 
 
 def _task(stage: str):
