@@ -24,7 +24,6 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -34,6 +33,7 @@ from himo_lib.metrics import evaluate_scene, get_preset  # noqa: E402
 from himo_lib.pipeline import undistort_scene  # noqa: E402
 from himo_lib.sim import simulate  # noqa: E402
 from himo_lib.types import Scene  # noqa: E402
+from services.client import HimoClient  # noqa: E402
 from services.devcluster import Cluster  # noqa: E402
 
 
@@ -41,14 +41,15 @@ def pct(xs, q):
     return float(np.percentile(np.asarray(xs), q)) if xs else float("nan")
 
 
+_CLIENTS: dict[str, HimoClient] = {}
+
+
 def post(url: str, body: bytes, enc: str, metrics: bool = True) -> tuple[float, bytes]:
+    """One POST /v1/undistort with the project's client (one pooled client per server, thread-safe)."""
+    c = _CLIENTS.setdefault(url, HimoClient(url, timeout=900))
     t0 = time.perf_counter()
-    r = httpx.post(url + "/v1/undistort", params={"wait": 600, "metrics": metrics}, content=body,
-                   headers={"content-type": enc, "accept": enc}, timeout=900)
-    dt = time.perf_counter() - t0
-    if r.status_code != 200:
-        raise RuntimeError(f"{r.status_code}: {r.text[:300]}")
-    return dt, r.content
+    data, _ = c.undistort(body, encoding=enc, accept=enc, wait=600, metrics=metrics)
+    return time.perf_counter() - t0, data
 
 
 def library_time(scene) -> tuple[float, float]:

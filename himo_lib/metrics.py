@@ -130,8 +130,8 @@ def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
     b = np.asarray(b, dtype=np.float64)
     if len(a) == 0 or len(b) == 0:
         return float("nan")
-    d_ab, _ = cKDTree(b).query(a, k=1, workers=-1)
-    d_ba, _ = cKDTree(a).query(b, k=1, workers=-1)
+    d_ab, _ = cKDTree(b).query(a, k=1)
+    d_ba, _ = cKDTree(a).query(b, k=1)
     return 0.5 * (float(d_ab.mean()) + float(d_ba.mean()))
 
 

@@ -9,10 +9,12 @@
 
 from __future__ import annotations
 
+import json
 import time
 from typing import Optional
+from urllib.parse import urlencode
 
-import httpx
+import urllib3
 
 from himo_lib import wire
 from himo_lib.types import Scene
@@ -30,15 +32,31 @@ class HimoAPIError(Exception):
         super().__init__(msg)
 
 
+class Response:
+    """Status, headers (lower-case keys) and body of one answer."""
+
+    def __init__(self, r: urllib3.BaseHTTPResponse) -> None:
+        self.status_code = r.status
+        self.headers = {k.lower(): v for k, v in r.headers.items()}
+        self.content = r.data
+
+    def json(self):
+        return json.loads(self.content)
+
+
 class HimoClient:
+    """Thread-safe (a connection pool). urllib3 rather than httpx: it moves the 30–45 MB bodies of
+    a 5-frame scene in about half the time (measured on loopback)."""
+
     def __init__(self, url: str, *, api_key: Optional[str] = None, timeout: float = 660.0,
-                 client: Optional[httpx.Client] = None) -> None:
+                 pool_size: int = 16) -> None:
         self.url = url.rstrip("/")
-        headers = {"X-API-Key": api_key} if api_key else {}
-        self.http = client or httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+        self.headers = {"X-API-Key": api_key} if api_key else {}
+        self.http = urllib3.PoolManager(maxsize=pool_size, timeout=urllib3.Timeout(connect=10, read=timeout),
+                                        retries=False)
 
     def close(self) -> None:
-        self.http.close()
+        self.http.clear()
 
     def __enter__(self):
         return self
@@ -46,14 +64,18 @@ class HimoClient:
     def __exit__(self, *exc):
         self.close()
 
-    @staticmethod
-    def _check(r: httpx.Response) -> httpx.Response:
+    def request(self, method: str, path: str, *, params: Optional[dict] = None, body: Optional[bytes] = None,
+                headers: Optional[dict] = None) -> Response:
+        url = self.url + path
+        if params:
+            url += "?" + urlencode({k: (str(v).lower() if isinstance(v, bool) else v) for k, v in params.items()})
+        r = Response(self.http.request(method, url, body=body, headers={**self.headers, **(headers or {})}))
         if r.status_code >= 400:
             try:
-                body = r.json()
+                problem = r.json()
             except ValueError:
-                body = {"detail": r.text[:500]}
-            raise HimoAPIError(r.status_code, body if isinstance(body, dict) else {"detail": body})
+                problem = {"detail": r.content[:500].decode(errors="replace")}
+            raise HimoAPIError(r.status_code, problem if isinstance(problem, dict) else {"detail": problem})
         return r
 
     @staticmethod
@@ -65,18 +87,19 @@ class HimoClient:
 
     def undistort(self, scene_or_bytes, *, encoding: Optional[str] = None, accept: Optional[str] = None,
                   estimator: Optional[str] = None, sensor_hz: Optional[float] = None, wait: float = 600.0,
-                  poll_s: float = 0.2, eval_preset: Optional[str] = None) -> tuple[bytes, dict]:
+                  poll_s: float = 0.2, eval_preset: Optional[str] = None,
+                  metrics: Optional[bool] = None) -> tuple[bytes, dict]:
         """POST /v1/undistort; follows a 202 until the job finishes. Returns (result bytes, headers)."""
         body, enc = self._body(scene_or_bytes, encoding)
         params = {k: v for k, v in {"estimator": estimator, "sensor_hz": sensor_hz, "wait": wait,
-                                    "eval_preset": eval_preset}.items() if v is not None}
-        headers = {"Content-Type": enc, "Accept": accept or enc}
-        r = self._check(self.http.post("/v1/undistort", content=body, params=params, headers=headers))
+                                    "eval_preset": eval_preset, "metrics": metrics}.items() if v is not None}
+        r = self.request("POST", "/v1/undistort", params=params, body=body,
+                         headers={"Content-Type": enc, "Accept": accept or enc})
         if r.status_code == 202:
             job_id = r.json()["id"]
             self.wait(job_id, poll_s=poll_s)
-            r = self._check(self.http.get(f"/v1/jobs/{job_id}/result"))
-        return r.content, dict(r.headers)
+            r = self.request("GET", f"/v1/jobs/{job_id}/result")
+        return r.content, r.headers
 
     def submit(self, scene_or_bytes, *, encoding: Optional[str] = None, estimator: Optional[str] = None,
                sensor_hz: Optional[float] = None, idempotency_key: Optional[str] = None,
@@ -86,14 +109,17 @@ class HimoClient:
         if idempotency_key:
             headers["Idempotency-Key"] = idempotency_key
         params = {k: v for k, v in {"estimator": estimator, "sensor_hz": sensor_hz}.items() if v is not None}
-        return self._check(self.http.post("/v1/jobs", content=body, params=params, headers=headers)).json()
+        return self.request("POST", "/v1/jobs", params=params, body=body, headers=headers).json()
 
     def submit_path(self, source: str, *, idempotency_key: Optional[str] = None, **params) -> dict:
-        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-        return self._check(self.http.post("/v1/jobs", json={"source": source, **params}, headers=headers)).json()
+        headers = {"Content-Type": "application/json"}
+        if idempotency_key:
+            headers["Idempotency-Key"] = idempotency_key
+        return self.request("POST", "/v1/jobs", body=json.dumps({"source": source, **params}).encode(),
+                            headers=headers).json()
 
     def job(self, job_id: str) -> dict:
-        return self._check(self.http.get(f"/v1/jobs/{job_id}")).json()
+        return self.request("GET", f"/v1/jobs/{job_id}").json()
 
     def wait(self, job_id: str, *, timeout: float = 3600.0, poll_s: float = 0.2) -> dict:
         deadline = time.monotonic() + timeout
@@ -106,12 +132,12 @@ class HimoClient:
             time.sleep(poll_s)
 
     def result(self, job_id: str, item: Optional[int] = None) -> bytes:
-        params = {"item": item} if item is not None else {}
-        return self._check(self.http.get(f"/v1/jobs/{job_id}/result", params=params)).content
+        params = {"item": item} if item is not None else None
+        return self.request("GET", f"/v1/jobs/{job_id}/result", params=params).content
 
     def cancel(self, job_id: str) -> dict:
-        return self._check(self.http.delete(f"/v1/jobs/{job_id}")).json()
+        return self.request("DELETE", f"/v1/jobs/{job_id}").json()
 
     def ready(self) -> tuple[bool, dict]:
-        r = self.http.get("/readyz")
+        r = Response(self.http.request("GET", self.url + "/readyz", headers=self.headers))
         return r.status_code == 200, r.json()

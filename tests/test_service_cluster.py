@@ -115,6 +115,41 @@ def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
     assert survivor in cluster.workers
 
 
+def test_python_client_and_himo_submit(cluster, tmp_path):
+    """The shipped client and `himo submit` against the real server: same file as `himo undistort`."""
+    import subprocess
+
+    from himo_lib.io.h5 import read_result_arrays
+    from services.client import HimoAPIError, HimoClient
+    from services.devcluster import HIMO
+
+    scene = simulate("av2", frames=2, seed=50, column_scale=0.2)
+    src = tmp_path / "s.h5"
+    write_scene(scene, src)
+    lib = undistort_scene(scene, "rigid")
+    out = tmp_path / "r.h5"
+    p = subprocess.run([HIMO, "submit", str(src), "--url", cluster.url, "-o", str(out)], capture_output=True,
+                       text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    assert "CDE" in p.stdout
+    got = read_result_arrays(out, "lidar_undistorted")
+    for fr in lib.frames:
+        np.testing.assert_array_equal(got[fr.key], fr.points_undistorted)
+    with HimoClient(cluster.url) as c:
+        assert c.ready()[0]
+        job = c.submit(scene, estimator="rigid", idempotency_key="client-1")
+        assert c.submit(scene, estimator="rigid", idempotency_key="client-1")["id"] == job["id"]
+        assert c.wait(job["id"])["state"] == "succeeded"
+        arrays, _ = wire.decode_result(c.result(job["id"]), wire.ARRAYS)
+        np.testing.assert_array_equal(arrays[lib.frames[0].key]["comp_dis"], lib.frames[0].comp_dis)
+        with pytest.raises(HimoAPIError) as err:
+            c.undistort(scene, estimator="magic")
+        assert err.value.status == 422 and err.value.problem["field"] == "estimator"
+    p = subprocess.run([HIMO, "submit", str(src), "--url", cluster.url, "--estimator", "magic"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "estimator" in p.stderr and "Traceback" not in p.stderr
+
+
 def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
     scenes = [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
     ids = []
@@ -142,3 +177,4 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
         arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
         for fr in undistort_scene(s, "rigid").frames:
             np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+
