@@ -12,6 +12,7 @@ key                             type   content
 ``himo:dead``                   list   dead-lettered {job, item, stage, reason} (capped at 10 000)
 ``himo:worker:{id}``            str    worker child heartbeat JSON (TTL 15 s)
 ``himo:stats``                  hash   counters and stage-duration histogram buckets
+``himo:done:{id}``              chan   published when the job reaches a final state
 ==============================  =====  ===========================================================
 
 The in-memory store mirrors it for embedded mode (one process, nothing persisted).
@@ -103,6 +104,7 @@ if new == 'queued' or new == 'running' then
   redis.call('SADD', 'himo:jobs:' .. new, KEYS[2])
 else
   redis.call('HINCRBY', 'himo:stats', 'jobs_total|state=' .. new, 1)
+  redis.call('PUBLISH', 'himo:done:' .. KEYS[2], new)
 end
 return 1
 """
@@ -168,6 +170,33 @@ class RedisStore(Store):
     def job_state(self, job_id):
         v = self.r.hget(f"himo:job:{job_id}", "state")
         return json.loads(v) if v is not None else None
+
+    async def wait_final(self, job_id: str, timeout: float) -> None:
+        """Wait for the job's final-state notification (pub/sub), at most ``timeout`` s, without
+        polling at a high rate (the state is re-read once a second in case a message is missed)."""
+        import asyncio
+
+        import redis.asyncio as aioredis
+
+        loop = asyncio.get_running_loop()
+        if getattr(self, "_aio_loop", None) is not loop:
+            self._aio = aioredis.Redis.from_url(self.url, socket_timeout=5, socket_connect_timeout=2)
+            self._aio_loop = loop
+        deadline = loop.time() + timeout
+        ps = self._aio.pubsub()
+        try:
+            await ps.subscribe(f"himo:done:{job_id}")
+            while True:
+                v = await self._aio.hget(f"himo:job:{job_id}", "state")
+                if v is None or json.loads(v) in TERMINAL:
+                    return
+                left = deadline - loop.time()
+                if left <= 0:
+                    return
+                if await ps.get_message(ignore_subscribe_messages=True, timeout=min(1.0, left)):
+                    return
+        finally:
+            await ps.aclose()
 
     def update_job(self, job_id, **fields):
         if fields:

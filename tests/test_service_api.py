@@ -315,3 +315,36 @@ def test_identical_resubmission_reuses_the_stage_outputs(client, scene):
     t2 = client.get(f"/v1/jobs/{second.headers['x-himo-job-id']}").json()["items"][0]["timings_s"]
     assert t2["flow"] < 0.2 * t1["flow"]
     assert second.headers["x-himo-cde-total"] == first.headers["x-himo-cde-total"]  # report reused too
+
+
+def test_a_bad_scene_in_a_batch_fails_only_its_item(tmp_path):
+    from himo_lib.io.h5 import write_scene
+
+    good = simulate("av2", frames=2, seed=9, column_scale=0.1)
+    write_scene(good, tmp_path / "a_good.h5")
+    (tmp_path / "b_truncated.h5").write_bytes((tmp_path / "a_good.h5").read_bytes()[:5000])
+    app = create_app(Settings(estimator="rigid", data_roots=(str(tmp_path),)), grpc_port=None)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"source": str(tmp_path)}).json()["id"]
+        for _ in range(600):
+            j = c.get(f"/v1/jobs/{jid}").json()
+            if j["state"] in ("succeeded", "failed"):
+                break
+            time.sleep(0.05)
+        assert j["state"] == "succeeded", j
+        assert j["progress"]["items_done"] == 2 and j["progress"]["items_failed"] == 1
+        assert j["items"][1]["error"]["code"] == "invalid_input" and j["items"][0].get("error") is None
+        assert c.get(f"/v1/jobs/{jid}/result", params={"item": 0}).status_code == 200
+        bad = c.get(f"/v1/jobs/{jid}/result", params={"item": 1})
+        assert bad.status_code == 422 and bad.json()["detail"]
+        # a batch where every scene is bad fails as a whole
+        only_bad = tmp_path / "bad"
+        only_bad.mkdir()
+        (only_bad / "x.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+        jid = c.post("/v1/jobs", json={"source": str(only_bad)}).json()["id"]
+        for _ in range(200):
+            j = c.get(f"/v1/jobs/{jid}").json()
+            if j["state"] in ("succeeded", "failed"):
+                break
+            time.sleep(0.05)
+        assert j["state"] == "failed" and j["error"]["code"] == "invalid_input"

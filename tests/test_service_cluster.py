@@ -178,3 +178,28 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
         for fr in undistort_scene(s, "rigid").frames:
             np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
 
+
+
+def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
+    """service-notes test 15: past the soft limit the job fails `timeout`; the worker goes on."""
+    c = Cluster(tmp_path, env={**ENV, "HIMO_TASK_TIME_LIMIT_S": "3"})  # soft limit 2 s
+    c.redis.start()
+    c.start_api()
+    c.start_worker("slow")
+    try:
+        c.ready(1)
+        big = simulate("av2", frames=6, seed=60)  # flow takes several seconds here
+        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(big, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        j = _wait_job(c.url, r.json()["id"], timeout=120)
+        assert j["state"] == "failed" and j["error"]["code"] == "timeout", j
+        assert "time limit" in j["error"]["problem"]
+        small = simulate("av2", frames=2, seed=61, column_scale=0.05)
+        r = httpx.post(c.url + "/v1/undistort", params={"wait": 60}, content=wire.encode_scene(small, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=90)
+        assert r.status_code == 200, r.text
+    except BaseException:
+        print(c.logs())
+        raise
+    finally:
+        c.stop()

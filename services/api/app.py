@@ -22,7 +22,6 @@ store is down or the queue is full. Bad input never yields a 500.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import hashlib
 import hmac
@@ -356,14 +355,10 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     async def _wait_done(job_id: str, wait: float) -> Optional[dict]:
         store = ctx["store"]
-        deadline = time.monotonic() + wait
-        delay = 0.01
-        while True:  # poll the state field only; read the whole record once at the end
-            state = await run_in_threadpool(store.job_state, job_id)
-            if state is None or state in TERMINAL or time.monotonic() >= deadline:
-                return await run_in_threadpool(store.get_job, job_id)
-            await asyncio.sleep(min(delay, max(0.0, deadline - time.monotonic())))
-            delay = min(delay * 1.5, 0.05)
+        # woken by the job thread (embedded) or by the store's final-state message (Redis): a
+        # poller that wakes every few ms slowed the job ~20 % on this 2-core machine (measured)
+        await ctx["dispatcher"].wait_final(job_id, wait)
+        return await run_in_threadpool(store.get_job, job_id)
 
     def _accepted(request: Request, job: dict, created: bool) -> JSONResponse:
         view = job_view(job, _base(request))
@@ -383,6 +378,10 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                           fix=f"poll GET /v1/jobs/{job['id']} until state is succeeded", code="not_ready",
                           headers={"Retry-After": "1"})
         res = job.get(f"item_result:{item}")
+        err = job.get(f"item_error:{item}")
+        if not res and err:  # one bad scene of a batch
+            raise Problem(500 if err.get("code") == "internal" else 422, "Scene failed", err.get("problem", ""),
+                          field=err.get("field"), fix=err.get("fix", ""), code=err.get("code", "item_failed"))
         if not res:
             raise Problem(404, "Not found", f"item {item} has no result", field="item")
         data = await run_in_threadpool(ctx["store"].get_blob, res["key"])
@@ -537,6 +536,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         ok = await run_in_threadpool(lambda: store.set_state(job_id, "cancelled", finished_at=time.time()))
         if not ok:
             raise Problem(409, "Conflict", f"the job is already {job['state']}", code="already_final")
+        notify = getattr(ctx["dispatcher"], "notify", None)
+        if notify is not None:
+            notify(job_id)  # a request waiting on it answers now
         return job_view(await run_in_threadpool(store.get_job, job_id), _base(request))
 
     app.add_middleware(LimitsAndMetrics, settings=settings, metrics_ref=metrics_ref)

@@ -136,9 +136,9 @@ def _task(stage: str):
             return run_stage(stage, ctx, env())
         except SoftTimeLimitExceeded:
             if ctx:
-                fail_unexpected(env().store, ctx["job_id"], ctx["item"],
+                fail_unexpected(env(), ctx["job_id"], ctx["item"],
                                 f"stage '{stage}' exceeded its time limit "
-                                f"({env().settings.task_time_limit_s} s)")
+                                f"({env().settings.task_time_limit_s} s)", code="timeout")
             return None
 
     return _run
@@ -153,7 +153,7 @@ metrics = _task("metrics")
 @app.task(name="himo.on_error", acks_late=True)
 def on_error(task_id, job_id, item):
     """Errback (hard time limit, unexpected exception): the job fails visibly instead of hanging."""
-    fail_unexpected(env().store, job_id, item, f"task {task_id} failed or exceeded its hard time limit")
+    fail_unexpected(env(), job_id, item, f"task {task_id} failed or exceeded its hard time limit")
 
 
 def chain_for(job_id: str, item: int):
