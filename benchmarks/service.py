@@ -129,7 +129,9 @@ def main() -> None:
                 print(f"  {mode} repeat {k}: REST {dt:.2f} s (with metrics {dtm:.2f} s), library {u:.2f} s "
                       f"(+eval {ue:.2f} s)", flush=True)
             med = statistics.median
-            rows_over.append((mode, med(rt), med(lu), med(rtm), med(lue)))
+            # the ratio of each interleaved pair, then the median: robust to the machine's drift
+            rows_over.append((mode, med(rt), med(lu), med([a / b for a, b in zip(rt, lu)]),
+                              med(rtm), med(lue), med([a / b for a, b in zip(rtm, lue)])))
             for n in clients:
                 res = concurrency(c.url, small, args.small_frames, n, max(8, 2 * n))
                 res["mode"] = mode
@@ -142,11 +144,12 @@ def main() -> None:
     lines = ["", f"### REST service (`python benchmarks/service.py --repeats {args.repeats}`), "
                  f"{time.strftime('%Y-%m-%d')}, 2-core CPU, estimator rigid", "",
              f"Overhead: 5-frame truck-rig scene, {npts} points/frame, HDF5 {len(big_h5) / 1e6:.1f} MB in; "
-             f"medians of {args.repeats}; library runs interleaved with the REST runs.", "",
+             f"medians of {args.repeats}; each repeat runs the library, then the REST calls.", "",
+             "Ratios are the median over repeats of REST ÷ library of the same repeat.", "",
              "| server | REST, metrics=false (s) | library undistort_scene (s) | **ratio** | "
              "REST with CDE/MPE (s) | library undistort + 2× evaluate (s) | ratio |", "|---|---|---|---|---|---|---|"]
-    for mode, rt, u, rtm, ue in rows_over:
-        lines.append(f"| {mode} | {rt:.2f} | {u:.2f} | **{rt / u:.2f}** | {rtm:.2f} | {ue:.2f} | {rtm / ue:.2f} |")
+    for mode, rt, u, ratio, rtm, ue, ratio_m in rows_over:
+        lines.append(f"| {mode} | {rt:.2f} | {u:.2f} | **{ratio:.2f}** | {rtm:.2f} | {ue:.2f} | {ratio_m:.2f} |")
     lines += ["", f"Concurrency: {args.small_frames}-frame scenes of {spts} points/frame (binary arrays), "
                   "each client sends its requests back to back.", "",
               "| server | clients | requests | frames/s | p50 latency (s) | p99 latency (s) |", "|---|---|---|---|---|---|"]

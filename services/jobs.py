@@ -101,6 +101,9 @@ class WorkerEnv:
         self._local = threading.local()  # one estimator instance per thread: their caches are not thread-safe
         self._loaded: set[str] = set()
         self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
+        # blobs this process wrote or read recently (inputs, stage arrays): when the next stage of a
+        # chain lands on the same worker it skips the Redis round trip; bounded by count
+        self._blobs: "OrderedDict[str, Any]" = OrderedDict()
         self._lock = threading.Lock()
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
 
@@ -126,13 +129,29 @@ class WorkerEnv:
             while len(self._scenes) > 2:
                 self._scenes.popitem(last=False)
 
+    def cached(self, key: str, value: Any = None) -> Any:
+        """Get (``value`` None) or put an entry of the per-process blob cache (8 entries, LRU)."""
+        with self._lock:
+            if value is None:
+                v = self._blobs.get(key)
+                if v is not None:
+                    self._blobs.move_to_end(key)
+                return v
+            self._blobs[key] = value
+            while len(self._blobs) > 8:
+                self._blobs.popitem(last=False)
+            return value
+
     def input_bytes(self, item: dict) -> Optional[bytes]:
         src = item["source"]
         if "blob" in src:
-            data = self.store.get_blob(src["blob"])
+            data = self.cached(src["blob"])
             if data is None:
-                raise InputError("input", "the uploaded scene expired before it was processed",
-                                 f"resubmit, or raise HIMO_BLOB_TTL_S (now {self.settings.blob_ttl_s} s)")
+                data = self.store.get_blob(src["blob"])
+                if data is None:
+                    raise InputError("input", "the uploaded scene expired before it was processed",
+                                     f"resubmit, or raise HIMO_BLOB_TTL_S (now {self.settings.blob_ttl_s} s)")
+                self.cached(src["blob"], data)
             return data
         p = Path(src["path"])
         return p.read_bytes() if p.suffix.lower() in (".h5", ".hdf5") else None
@@ -163,13 +182,17 @@ class WorkerEnv:
 def _arrays_blob(env: WorkerEnv, key: str, scene: Scene, per_frame: list[dict]) -> None:
     header = {"kind": "arrays", "frames": [{"key": f.key} for f in scene.frames]}
     env.store.put_blob(key, wire.pack_arrays(header, per_frame), env.settings.blob_ttl_s)
+    env.cached(key, per_frame)
 
 
 def _load_arrays(env: WorkerEnv, key: str) -> list[dict]:
+    hit = env.cached(key)
+    if hit is not None:
+        return hit
     data = env.store.get_blob(key)
     if data is None:
         raise Expired(key)
-    return wire.unpack_arrays(data)[1]
+    return env.cached(key, wire.unpack_arrays(data)[1])
 
 
 def _check_live(env: WorkerEnv, job_id: str) -> None:
