@@ -202,10 +202,12 @@ def _register_stream() -> None:
     try:
         from services.grpc.stream_cli import stream
     except ImportError as exc:  # grpc extras not installed
+        why = str(exc)  # `exc` itself is unbound once the except block ends
+
         @main.command(name="stream")
         def stream_missing() -> None:
             """Replay a scene over gRPC (needs the 'service' extra)."""
-            click.echo(f"error: gRPC client unavailable ({exc}); pip install 'himo[service]'", err=True)
+            click.echo(f"error: gRPC client unavailable ({why}); pip install 'himo[service]'", err=True)
             sys.exit(2)
         return
     main.add_command(stream, name="stream")
