@@ -19,6 +19,18 @@ HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
 HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
 HIMO_WAIT_MAX_S                600             longest ?wait= on POST /v1/undistort
 HIMO_WORKER_READY_FILE         /tmp/himo-worker-ready   touched by a ready worker child
+HIMO_PROTECT_OPS               0               1 = /metrics, /docs, /openapi.json also need an API key
+HIMO_RATE_PER_KEY              0               requests per second per API key on /v1 (0 = unlimited)
+HIMO_RATE_BURST                20              token-bucket burst of the per-key rate limit
+HIMO_MAX_ACTIVE_PER_KEY        0               jobs a key may have queued/running at once (0 = unlimited)
+HIMO_MAX_BLOB_BYTES_PER_JOB    1073741824      claim-check bytes one job may hold in Redis (413 above it)
+HIMO_DECODE_TIMEOUT_S          60              wall-clock limit of one upload's decoding (sandbox process)
+HIMO_DECODE_MEMORY_BYTES       8589934592      address-space limit of the decoding sandbox process
+HIMO_HEADER_TIMEOUT_S          15              slow clients: seconds to send request headers / between body reads
+HIMO_GRPC_TLS_CERT             (unset)         PEM server certificate chain; set with _KEY = gRPC over TLS
+HIMO_GRPC_TLS_KEY              (unset)         PEM private key of that certificate
+HIMO_GRPC_TLS_CLIENT_CA        (unset)         PEM CA bundle; set = mutual TLS (client certificates required)
+HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
 =============================  ==============  ==================================================
 """
 
@@ -36,6 +48,13 @@ QUEUES = (QUEUE_CPU, QUEUE_FLOW)
 def _int(name: str, default: int) -> int:
     v = os.environ.get(name)
     return int(v) if v not in (None, "") else default
+
+
+def _bool(name: str, default: bool) -> bool:
+    v = os.environ.get(name)
+    if v in (None, ""):
+        return default
+    return v.strip().lower() in ("1", "true", "yes", "on")
 
 
 @dataclass(frozen=True)
@@ -56,6 +75,18 @@ class Settings:
     max_queued: int = 256
     wait_max_s: float = 600.0
     worker_ready_file: str = "/tmp/himo-worker-ready"
+    protect_ops: bool = False
+    rate_per_key: float = 0.0
+    rate_burst: int = 20
+    max_active_per_key: int = 0
+    max_blob_bytes_per_job: int = 1 << 30
+    decode_timeout_s: float = 60.0
+    decode_memory_bytes: int = 8 << 30
+    header_timeout_s: float = 15.0
+    grpc_tls_cert: Optional[str] = None
+    grpc_tls_key: Optional[str] = None
+    grpc_tls_client_ca: Optional[str] = None
+    grpc_reflection: bool = False
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -76,5 +107,17 @@ class Settings:
                 embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
                 max_queued=_int("HIMO_MAX_QUEUED", cls.max_queued),
                 wait_max_s=float(os.environ.get("HIMO_WAIT_MAX_S", cls.wait_max_s)),
-                worker_ready_file=os.environ.get("HIMO_WORKER_READY_FILE", cls.worker_ready_file))
+                worker_ready_file=os.environ.get("HIMO_WORKER_READY_FILE", cls.worker_ready_file),
+                protect_ops=_bool("HIMO_PROTECT_OPS", cls.protect_ops),
+                rate_per_key=float(os.environ.get("HIMO_RATE_PER_KEY") or cls.rate_per_key),
+                rate_burst=_int("HIMO_RATE_BURST", cls.rate_burst),
+                max_active_per_key=_int("HIMO_MAX_ACTIVE_PER_KEY", cls.max_active_per_key),
+                max_blob_bytes_per_job=_int("HIMO_MAX_BLOB_BYTES_PER_JOB", cls.max_blob_bytes_per_job),
+                decode_timeout_s=float(os.environ.get("HIMO_DECODE_TIMEOUT_S") or cls.decode_timeout_s),
+                decode_memory_bytes=_int("HIMO_DECODE_MEMORY_BYTES", cls.decode_memory_bytes),
+                header_timeout_s=float(os.environ.get("HIMO_HEADER_TIMEOUT_S") or cls.header_timeout_s),
+                grpc_tls_cert=os.environ.get("HIMO_GRPC_TLS_CERT") or None,
+                grpc_tls_key=os.environ.get("HIMO_GRPC_TLS_KEY") or None,
+                grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
+                grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection))
         return replace(s, **{k: v for k, v in overrides.items() if v is not None})
