@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import FormatError, InputError
 from ..types import Frame, FrameGT, Scene, SceneResult
 
-__all__ = ["read_scene", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
+__all__ = ["read_scene", "check_file", "MAX_EXPANSION", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
            "RESULT_DATASETS"]
 
 log = logging.getLogger(__name__)
@@ -67,17 +67,124 @@ def infer_sensor_period(timestamps_ns: Iterable[int]) -> Optional[float]:
     return None
 
 
+#: Read budget of one file: the datasets HiMo reads may declare at most this many times the file's
+#: size in (decompressed) bytes, with a floor for small files. Real scenes: lidar float32 compresses
+#: 1.1-2x with gzip, masks more but they are small; a filter bomb (716 KB -> GBs) or a declared,
+#: never-written chunked dataset (5 KB -> 7 GB) is refused before a byte of it is read.
+MAX_EXPANSION = 16
+MIN_READ_BUDGET = 64 << 20
+#: HDF5 filters HiMo decodes: built into libhdf5/h5py, no plugin loading (an unknown filter id
+#: would make libhdf5 search HDF5_PLUGIN_PATH for a shared library).
+SAFE_FILTERS = {1: "deflate", 2: "shuffle", 3: "fletcher32", 32000: "lzf"}
+_MAX_OBJECTS = 200_000
+_MAX_ATTR_BYTES = 64 << 10
+_READ = ("lidar", "intensity", "pose", "lidar_dt", "lidar_id", "ground_mask", "ego_motion", "flow",
+         "flow_is_valid", "flow_category_indices", "flow_instance_id", "gt_undistorted")
+
+
+def _refuse(where: str, problem: str, fix: str) -> InputError:
+    return InputError(where, problem, fix)
+
+
+def _check_dataset(h5py, ds, where: str) -> int:
+    """Refuse what would make libhdf5 open another file or expand without bound; return the bytes."""
+    dcpl = ds.id.get_create_plist()
+    layout = dcpl.get_layout()
+    if layout == h5py.h5d.VIRTUAL:
+        raise _refuse(where, "is a virtual dataset (its data lives in other files)",
+                      "send the data itself: h5repack the file, or write the dataset plainly")
+    if dcpl.get_external_count() > 0:
+        raise _refuse(where, "uses external storage (its data lives in another file)",
+                      "write the dataset into the file itself (h5repack, or h5py without external=)")
+    for i in range(dcpl.get_nfilters()):
+        code = dcpl.get_filter(i)[0]
+        if code not in SAFE_FILTERS:
+            raise _refuse(where, f"uses HDF5 filter {code}, which this server does not decode",
+                          f"use one of {sorted(SAFE_FILTERS.values())} (or none)")
+    dt = ds.dtype
+    if dt.kind not in "biuf" or dt.fields is not None or dt.subdtype is not None or dt.itemsize > 8:
+        raise _refuse(where, f"has dtype {dt} (references, strings, compound and object types are refused)",
+                      "store plain numeric arrays (float32 points, float64 poses, integer ids, bool masks)")
+    shape = ds.shape
+    if shape is None:
+        raise _refuse(where, "has no dataspace (null dataset)", "store an array")
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n * dt.itemsize
+
+
+def _check_attrs(h5py, obj, where: str) -> None:
+    for name in obj.attrs.keys():
+        aid = obj.attrs.get_id(name)
+        dt = aid.dtype
+        field = f"{where}@{name}" if where else f"@{name}"
+        if aid.shape not in ((), None) and aid.shape != (1,):
+            raise _refuse(field, f"attribute has shape {aid.shape}; HiMo reads scalar attributes only",
+                          "store it as a scalar (or remove it)")
+        if h5py.check_dtype(ref=dt) is not None or dt.fields is not None:
+            raise _refuse(field, f"attribute has dtype {dt} (references and compound types are refused)",
+                          "store a number or a string")
+        if dt.kind not in "biufSUO" or (dt.kind == "O" and h5py.check_string_dtype(dt) is None):
+            raise _refuse(field, f"attribute has dtype {dt}", "store a number or a string")
+        if aid.get_storage_size() > _MAX_ATTR_BYTES:
+            raise _refuse(field, f"attribute is over {_MAX_ATTR_BYTES} bytes", "store large data as a dataset")
+
+
+def check_file(h5file, *, budget: Optional[int]) -> None:
+    """Walk every link of ``h5file`` without following any, before a byte of data is read.
+
+    Refused (InputError naming the object): soft, external and user-defined links; virtual
+    datasets; external storage; filters other than :data:`SAFE_FILTERS`; non-numeric dtypes of
+    the datasets HiMo reads; root attributes that are not scalars; datasets HiMo reads that
+    together declare more than ``budget`` bytes (checked on the declared shape, so chunked or
+    compressed data cannot expand past it). An upload can never make the server open a file.
+    """
+    h5py = _h5py()
+    _check_attrs(h5py, h5file, "")
+    total = 0
+    seen = 0
+    stack = [(h5file, "")]
+    while stack:
+        grp, path = stack.pop()
+        for name in grp.keys():
+            seen += 1
+            if seen > _MAX_OBJECTS:
+                raise _refuse("file", f"holds over {_MAX_OBJECTS} objects", "split the log into scenes")
+            where = f"{path}{name}"
+            ltype = grp.id.links.get_info(name.encode()).type
+            if ltype == h5py.h5l.TYPE_SOFT:
+                raise _refuse(where, "is a soft link", "store the data itself (h5repack dereferences links)")
+            if ltype == h5py.h5l.TYPE_EXTERNAL:
+                raise _refuse(where, "is an external link to another file",
+                              "copy the linked data into the file (h5repack or h5copy)")
+            if ltype != h5py.h5l.TYPE_HARD:
+                raise _refuse(where, f"is a user-defined link (type {ltype})", "store the data itself")
+            otype = h5py.h5o.get_info(grp.id, name.encode()).type
+            if otype == h5py.h5o.TYPE_GROUP:  # deeper groups are not read, but still checked
+                stack.append((grp[name], where + "/"))
+            elif otype == h5py.h5o.TYPE_DATASET:
+                size = _check_dataset(h5py, grp[name], where)
+                if path and path.count("/") == 1 and name in _READ:
+                    total += size
+            # named datatypes hold no data: harmless
+    if budget is not None and total > budget:
+        raise _refuse("file", f"its datasets declare {total:,} bytes, over {budget:,} for a file of this size "
+                      f"(at most {MAX_EXPANSION}x the file, min {MIN_READ_BUDGET >> 20} MiB)",
+                      "send the scene uncompressed, or split it; a declared but unwritten dataset is refused")
+
+
 def _frame_keys(h5file) -> list[str]:
     keys = []
     for k in h5file.keys():
         if not isinstance(h5file[k], _h5py().Group):
             continue
         keys.append(k)
-    try:
-        keys.sort(key=lambda k: int(k))
-    except ValueError:
-        raise FormatError("frame groups", f"names {keys[:3]}... are not integer timestamps",
-                          "name each frame group by its timestamp in ns (or frame number)") from None
+    bad = [k for k in keys if not (k.isascii() and k.isdigit() and len(k) <= 20)]
+    if bad:
+        raise FormatError("frame groups", f"names {bad[:3]}... are not integer timestamps",
+                          "name each frame group by its timestamp in ns (or frame number)")
+    keys.sort(key=int)
     return keys
 
 
@@ -94,14 +201,45 @@ def _read(group, name: str, required: bool = False):
                           "the file is damaged or truncated; re-export it") from exc
 
 
+def _scalar_attrs(h5file) -> dict:
+    attrs = {}
+    for k in h5file.attrs.keys():
+        try:
+            v = h5file.attrs[k]
+        except Exception as exc:
+            raise InputError(f"@{k}", f"attribute cannot be read ({exc})", "store a number or a string") from exc
+        if isinstance(v, np.ndarray):
+            v = v.reshape(-1)[0] if v.size == 1 else None
+            if v is None:
+                raise InputError(f"@{k}", "attribute is not a scalar", "store it as a scalar (or remove it)")
+        if isinstance(v, bytes):
+            try:
+                v = v.decode()
+            except UnicodeDecodeError as exc:
+                raise InputError(f"@{k}", "attribute is not UTF-8 text", "store UTF-8 text") from exc
+        elif isinstance(v, np.generic):
+            v = v.item()
+        if isinstance(v, str) and len(v) > _MAX_ATTR_BYTES:
+            raise InputError(f"@{k}", f"attribute is over {_MAX_ATTR_BYTES} bytes", "store large data as a dataset")
+        attrs[k] = v
+    period = attrs.get("sensor_period_s")
+    if period is not None:
+        if isinstance(period, bool) or not isinstance(period, (int, float)) or not 1e-3 <= float(period) <= 10.0:
+            raise InputError("@sensor_period_s", f"attribute must be a number of seconds in [0.001, 10], got {period!r}",
+                             "store the sweep period, e.g. 0.1 for a 10 Hz LiDAR (or pass sensor_hz)")
+    return attrs
+
+
 def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = None,
-               with_gt: bool = True) -> Scene:
+               with_gt: bool = True, max_read_bytes: Optional[int] = -1) -> Scene:
     """Read an OpenSceneFlow HDF5 scene.
 
     Args:
         path: the ``.h5`` file.
         sensor_period_s: T_sensor override; when None it comes from the file (see module doc).
         with_gt: also read ground-truth datasets when present.
+        max_read_bytes: budget of declared bytes (see :func:`check_file`); -1 = the default
+            (:data:`MAX_EXPANSION` x the file size, at least :data:`MIN_READ_BUDGET`), None = no limit.
     Raises:
         FormatError: not an HDF5 file, truncated, or frames not keyed by integers.
         InputError: a frame violates the frame model (names the group and dataset).
@@ -115,7 +253,11 @@ def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
     except Exception as exc:
         raise FormatError(str(path), f"is not a readable HDF5 file ({exc})",
                           "send an OpenSceneFlow .h5 scene; check the upload is complete") from exc
+    if max_read_bytes == -1:
+        max_read_bytes = max(MIN_READ_BUDGET, MAX_EXPANSION * path.stat().st_size)
     with f:
+        check_file(f, budget=max_read_bytes)
+        attrs = _scalar_attrs(f)
         keys = _frame_keys(f)
         if not keys:
             raise FormatError(str(path), "has no frame groups",
@@ -155,10 +297,6 @@ def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
                 prefix=prefix, timestamp_ns=int(key), key=key, points=lidar, lidar_dt_s=dt,
                 lidar_id=_read(g, "lidar_id"), world_T_ego=pose, intensity=intensity,
                 ground_mask=_read(g, "ground_mask"), ego_next_T_ego=_read(g, "ego_motion"), gt=gt))
-        attrs = {k: (v.item() if hasattr(v, "item") else v) for k, v in f.attrs.items()}
-        for k, v in list(attrs.items()):
-            if isinstance(v, bytes):
-                attrs[k] = v.decode()
     period = sensor_period_s
     if period is None:
         period = attrs.get("sensor_period_s")
@@ -266,6 +404,7 @@ def read_result_arrays(path: str | os.PathLike, name: str = "comp_dis") -> dict[
         raise FormatError(str(path), f"is not a readable HDF5 file ({exc})") from exc
     out = {}
     with f:
+        check_file(f, budget=None)
         for key in _frame_keys(f):
             if name in f[key]:
                 out[key] = np.asarray(f[key][name][()])
