@@ -8,6 +8,9 @@ embed it); the standalone process is tested for SIGTERM. Scenes are tiny simulat
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
+import os
 import signal
 import socket
 import subprocess
@@ -28,7 +31,8 @@ from himo_lib.sim import simulate
 from himo_lib.types import Scene
 from services.grpc import client, codegen, wire
 from services.grpc._gen.himo.v1 import himo_pb2_grpc
-from services.grpc.server import start_grpc_server
+from himo_lib.errors import ConfigError
+from services.grpc.server import ApiKeyInterceptor, start_grpc_server
 from services.grpc.wire import pb
 
 REPO = Path(__file__).resolve().parents[1]
@@ -116,11 +120,12 @@ def _chunks(seq: int, frame_msg: pb.Frame, chunk_bytes: int = 1 << 20) -> list[p
     return [pb.StreamRequest(chunk=c) for c in wire.chunk_frame(seq, frame_msg.SerializeToString(), chunk_bytes)]
 
 
-def _raw_stream(target: str, requests, timeout: float = 20.0):
+def _raw_stream(target: str, requests, timeout: float = 20.0, metadata=None, channel=None):
     """Send ``requests`` then half-close; returns (responses, RpcError or None)."""
     responses = []
+    stub = _stub(target) if channel is None else himo_pb2_grpc.HimoStub(channel)
     try:
-        for r in _stub(target).StreamUndistort(iter(requests), timeout=timeout):
+        for r in stub.StreamUndistort(iter(requests), timeout=timeout, metadata=metadata):
             responses.append(r)
     except grpc.RpcError as exc:
         return responses, exc
@@ -353,7 +358,7 @@ def _health(target: str, service: str) -> int:
     return stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=5).status
 
 
-def _wait_health(target: str, want: int, timeout: float = 3.0) -> None:
+def _wait_health(target: str, want: int, timeout: float = 30.0) -> None:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if all(_health(target, s) == want for s in ("", "himo.v1.Himo")):
@@ -373,7 +378,22 @@ def test_health_follows_readiness(target, ready_flag):
     _wait_health(target, serving)
 
 
-def test_reflection_lists_services(target):
+def _list_services(target: str) -> set[str]:
+    stub = reflection_pb2_grpc.ServerReflectionStub(client.make_channel(target))
+    resp = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]),
+                                          timeout=15))
+    return {s.name for s in resp.list_services_response.service}
+
+
+def test_reflection_off_by_default(target):
+    with pytest.raises(grpc.RpcError) as ei:
+        _list_services(target)
+    assert ei.value.code() == grpc.StatusCode.UNIMPLEMENTED
+
+
+def test_reflection_lists_services(keyed_server):
+    """reflection=True serves it, and (like health) without an API key."""
+    target = f"127.0.0.1:{keyed_server.port}"
     stub = reflection_pb2_grpc.ServerReflectionStub(client.make_channel(target))
     resp = next(stub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]),
                                           timeout=5))
@@ -453,14 +473,19 @@ def _free_port_target() -> str:
 # ----------------------------------------------------------------------------- standalone + SIGTERM
 def test_standalone_server_sigterm_exits_cleanly(scene):
     grace = 3.0
+    env = {**_clean_env(), "HIMO_API_KEYS": "standalone-key"}
     proc = subprocess.Popen([sys.executable, "-m", "services.grpc.server", "--port", "0", "--host", "127.0.0.1",
-                             "--estimator", "gt", "--grace", str(grace)], cwd=REPO,
+                             "--estimator", "gt", "--grace", str(grace)], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
         assert "listening on port" in line, line + proc.stderr.read()
         tgt = f"127.0.0.1:{int(line.split()[-1])}"
-        _wait_health(tgt, health_pb2.HealthCheckResponse.SERVING, timeout=5)
+        _wait_health(tgt, health_pb2.HealthCheckResponse.SERVING)
+        # HIMO_API_KEYS from the environment is enforced by the standalone server
+        with pytest.raises(grpc.RpcError) as ei:
+            _stub(tgt).Undistort(pb.UndistortRequest(), timeout=15)
+        assert ei.value.code() == grpc.StatusCode.UNAUTHENTICATED
         # an open stream (header sent, waiting) is told to reconnect when the server drains
         gate = threading.Event()
 
@@ -468,7 +493,7 @@ def test_standalone_server_sigterm_exits_cleanly(scene):
             yield _header("vehicle-1")
             gate.wait(15)
 
-        call = _stub(tgt).StreamUndistort(holding(), timeout=20)
+        call = _stub(tgt).StreamUndistort(holding(), timeout=30, metadata=[("x-api-key", "standalone-key")])
         assert next(call).WhichOneof("msg") == "credit"
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
@@ -484,3 +509,295 @@ def test_standalone_server_sigterm_exits_cleanly(scene):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def _clean_env() -> dict:
+    """os.environ without HIMO_* settings that would change a standalone server."""
+    return {k: v for k, v in os.environ.items() if not k.startswith("HIMO_")}
+
+
+def test_standalone_server_reports_tls_config_error():
+    env = {**_clean_env(), "HIMO_GRPC_TLS_CERT": "/nonexistent/cert.pem"}
+    proc = subprocess.run([sys.executable, "-m", "services.grpc.server", "--port", "0", "--host", "127.0.0.1"],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "HIMO_GRPC_TLS_KEY" in proc.stderr and "error:" in proc.stderr
+
+
+# ----------------------------------------------------------------------------- API keys
+KEYS = ("key-alpha-7f3a", "key-beta-91c2")
+
+
+@contextlib.contextmanager
+def _running(loop_thread, **kw):
+    """A server with these start_grpc_server keywords, stopped afterwards."""
+    kw.setdefault("compute_workers", 2)
+    handle = loop_thread.run(start_grpc_server(0, host="127.0.0.1", readiness_poll_s=0.1, **kw), timeout=60)
+    try:
+        yield handle
+    finally:
+        loop_thread.run(handle.stop(1.0), timeout=60)
+
+
+@pytest.fixture(scope="module")
+def keyed_server(loop_thread):
+    with _running(loop_thread, api_keys=KEYS, reflection=True) as handle:
+        yield handle
+
+
+def _wait_until(cond, timeout: float = 30.0, what: str = "condition") -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+def _unary_request(scene: Scene, n: int = 2) -> pb.UndistortRequest:
+    return pb.UndistortRequest(frames=[wire.frame_to_proto(f) for f in scene.frames[:n]], sensor_hz=10,
+                               estimator="none")
+
+
+def test_api_key_required_for_himo_rpcs(keyed_server, scene, caplog):
+    caplog.set_level(logging.DEBUG)
+    tgt = f"127.0.0.1:{keyed_server.port}"
+    req = _unary_request(scene)
+    stream_msgs = [_header("auth-1", estimator="none"), *_chunks(0, wire.frame_to_proto(scene.frames[0]))]
+    for md, needle in ((None, "missing API key"), ([("x-api-key", "wrong-key")], "invalid API key"),
+                       ([("authorization", "Bearer wrong-key")], "invalid API key"),
+                       ([("authorization", "Basic " + KEYS[0])], "missing API key")):
+        with pytest.raises(grpc.RpcError) as ei:
+            _stub(tgt).Undistort(req, timeout=30, metadata=md)
+        assert ei.value.code() == grpc.StatusCode.UNAUTHENTICATED, (md, ei.value.details())
+        assert needle in ei.value.details() and "x-api-key" in ei.value.details()
+        responses, err = _raw_stream(tgt, stream_msgs, timeout=30, metadata=md)
+        assert err is not None and err.code() == grpc.StatusCode.UNAUTHENTICATED and not responses
+    assert "auth-1" not in keyed_server.servicer.store.sessions  # refused before the handler ran
+    # the right key, either metadata form, either key
+    for md in ([("x-api-key", KEYS[0])], [("authorization", f"Bearer {KEYS[1]}")],
+               [("authorization", f"bearer {KEYS[0]}")]):
+        resp = _stub(tgt).Undistort(req, timeout=60, metadata=md)
+        assert len(resp.frames) == 2
+    responses, err = _raw_stream(tgt, [_header("auth-2", estimator="none"),
+                                       *_chunks(0, wire.frame_to_proto(scene.frames[0])),
+                                       *_chunks(1, wire.frame_to_proto(scene.frames[1])),
+                                       pb.StreamRequest(end=pb.EndOfInput())],
+                                 timeout=60, metadata=[("authorization", f"Bearer {KEYS[1]}")])
+    assert err is None and [r.result.seq for r in responses if r.WhichOneof("msg") == "result"] == [0, 1]
+    # the client library: api_key= on both calls
+    short = Scene(frames=scene.frames[:3], sensor_period_s=scene.sensor_period_s)
+    assert [i.seq for i in client.stream_scene(short, tgt, estimator="none", api_key=KEYS[1])] == [0, 1, 2]
+    assert len(client.undistort(short, tgt, estimator="none", api_key=KEYS[0], timeout=60).frames) == 3
+    with pytest.raises(grpc.RpcError) as ei:
+        list(client.stream_scene(short, tgt, estimator="none"))
+    assert ei.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    # health needs no key (load balancer / kubelet probes)
+    _wait_health(tgt, health_pb2.HealthCheckResponse.SERVING)
+    assert keyed_server.servicer.buffered_bytes == 0
+    logged = caplog.text
+    assert all(k not in logged for k in (*KEYS, "wrong-key")), "an API key was logged"
+
+
+@pytest.mark.parametrize("metadata, ok", [
+    ((("x-api-key", KEYS[0]),), True),
+    ((("x-api-key", f" {KEYS[1]} "),), True),
+    ((("authorization", f"Bearer {KEYS[0]}"),), True),
+    ((("authorization", f"BEARER   {KEYS[0]}"),), True),
+    ((("x-api-key", KEYS[0] + "x"),), False),
+    ((("x-api-key", ""),), False),
+    ((("authorization", KEYS[0]),), False),
+    ((("x-api-key-bin", KEYS[0].encode()),), False),
+    ((), False),
+])
+def test_api_key_check_forms(metadata, ok):
+    check = ApiKeyInterceptor(KEYS)
+    assert (check.check(metadata) is None) is ok
+
+
+# ----------------------------------------------------------------------------- TLS
+def _openssl(*args: str, cwd: Path) -> None:
+    r = subprocess.run(["openssl", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def _make_ca(d: Path, name: str) -> None:
+    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.pem", "-subj", f"/CN={name}", "-days", "2",
+             "-addext", "basicConstraints=critical,CA:TRUE",
+             "-addext", "keyUsage=critical,keyCertSign,cRLSign", cwd=d)
+
+
+def _make_leaf(d: Path, name: str, ca: str, ext: str) -> None:
+    (d / f"{name}.ext").write_text(ext)
+    _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+             "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={name}", cwd=d)
+    _openssl("x509", "-req", "-in", f"{name}.csr", "-CA", f"{ca}.pem", "-CAkey", f"{ca}.key",
+             "-set_serial", str(abs(hash(name)) % 10**12 + 1), "-out", f"{name}.pem", "-days", "2",
+             "-extfile", f"{name}.ext", cwd=d)
+
+
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory) -> dict:
+    """A test CA with a server certificate for localhost/127.0.0.1 and a client certificate,
+    and a second, untrusted CA with its own client certificate (made with the openssl CLI)."""
+    d = tmp_path_factory.mktemp("pki")
+    _make_ca(d, "ca")
+    _make_ca(d, "rogue-ca")
+    _make_leaf(d, "server", "ca", "subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth\n")
+    _make_leaf(d, "client", "ca", "extendedKeyUsage=clientAuth\n")
+    _make_leaf(d, "rogue-client", "rogue-ca", "extendedKeyUsage=clientAuth\n")
+    return {n: str(d / n) for n in ("ca.pem", "rogue-ca.pem", "server.pem", "server.key", "client.pem",
+                                    "client.key", "rogue-client.pem", "rogue-client.key")}
+
+
+def _health_check(channel: grpc.Channel) -> int:
+    return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=""), timeout=30).status
+
+
+def _refused(channel: grpc.Channel) -> grpc.StatusCode:
+    """The status of a health check that must fail (the handshake or the plaintext preface)."""
+    with pytest.raises(grpc.RpcError) as ei:
+        _health_check(channel)
+    return ei.value.code()
+
+
+def test_tls_server(loop_thread, pki, scene):
+    with _running(loop_thread, tls_cert=pki["server.pem"], tls_key=pki["server.key"],
+                  api_keys=KEYS) as handle:
+        tgt = f"localhost:{handle.port}"
+        creds = client.tls_credentials(pki["ca.pem"])
+        ch = client.make_channel(tgt, credentials=creds)
+        _health_check(ch)  # TLS client: served
+        resp = himo_pb2_grpc.HimoStub(ch).Undistort(_unary_request(scene), timeout=60,
+                                                    metadata=[("x-api-key", KEYS[0])])
+        assert len(resp.frames) == 2
+        short = Scene(frames=scene.frames[:3], sensor_period_s=scene.sensor_period_s)
+        items = client.stream_scene(short, tgt, estimator="none", api_key=KEYS[0], credentials=creds)
+        assert [i.seq for i in items] == [0, 1, 2]
+        # by IP address: the certificate names 127.0.0.1 too; or check it against a name
+        ip = client.make_channel(f"127.0.0.1:{handle.port}", credentials=creds, tls_server_name="localhost")
+        _health_check(ip)
+        # a plaintext client, and a client that does not trust the server's CA, are refused
+        assert _refused(client.make_channel(f"127.0.0.1:{handle.port}")) == grpc.StatusCode.UNAVAILABLE
+        untrusting = client.make_channel(tgt, credentials=client.tls_credentials(pki["rogue-ca.pem"]))
+        assert _refused(untrusting) == grpc.StatusCode.UNAVAILABLE
+        for c in (ch, ip, untrusting):
+            c.close()
+
+
+def test_mutual_tls_requires_client_certificate(loop_thread, pki):
+    with _running(loop_thread, tls_cert=pki["server.pem"], tls_key=pki["server.key"],
+                  tls_client_ca=pki["ca.pem"]) as handle:
+        tgt = f"localhost:{handle.port}"
+        with_cert = client.make_channel(tgt, credentials=client.tls_credentials(
+            pki["ca.pem"], pki["client.pem"], pki["client.key"]))
+        assert _health_check(with_cert) in (health_pb2.HealthCheckResponse.SERVING,
+                                            health_pb2.HealthCheckResponse.NOT_SERVING)
+        no_cert = client.make_channel(tgt, credentials=client.tls_credentials(pki["ca.pem"]))
+        assert _refused(no_cert) == grpc.StatusCode.UNAVAILABLE
+        rogue = client.make_channel(tgt, credentials=client.tls_credentials(
+            pki["ca.pem"], pki["rogue-client.pem"], pki["rogue-client.key"]))
+        assert _refused(rogue) == grpc.StatusCode.UNAVAILABLE
+        assert _refused(client.make_channel(f"127.0.0.1:{handle.port}")) == grpc.StatusCode.UNAVAILABLE
+        _health_check(with_cert)  # still served after the refusals
+        for c in (with_cert, no_cert, rogue):
+            c.close()
+
+
+def test_server_logs_its_transport(loop_thread, pki, caplog):
+    caplog.set_level(logging.INFO, logger="himo.grpc")
+    tls = dict(tls_cert=pki["server.pem"], tls_key=pki["server.key"])
+    for kw, needle in ((dict(api_keys=KEYS), "plaintext but API keys are required"),
+                       (tls, "(TLS, API keys off"), ({**tls, "tls_client_ca": pki["ca.pem"]}, "(mutual TLS,")):
+        caplog.clear()
+        with _running(loop_thread, **kw):
+            pass
+        assert needle in caplog.text, caplog.text
+    assert all(k not in caplog.text for k in KEYS)
+
+
+def test_tls_config_errors(loop_thread, pki, tmp_path):
+    not_pem = tmp_path / "not.pem"
+    not_pem.write_text("hello")
+    cases = [
+        (dict(tls_cert=pki["server.pem"]), "HIMO_GRPC_TLS_KEY"),
+        (dict(tls_key=pki["server.key"]), "HIMO_GRPC_TLS_CERT"),
+        (dict(tls_client_ca=pki["ca.pem"]), "HIMO_GRPC_TLS_CLIENT_CA"),
+        (dict(tls_cert=str(tmp_path / "missing.pem"), tls_key=pki["server.key"]), "HIMO_GRPC_TLS_CERT"),
+        (dict(tls_cert=pki["server.pem"], tls_key=str(not_pem)), "HIMO_GRPC_TLS_KEY"),
+        (dict(tls_cert=pki["server.pem"], tls_key=pki["server.key"], tls_client_ca=str(tmp_path)),
+         "HIMO_GRPC_TLS_CLIENT_CA"),
+    ]
+    for kw, setting in cases:
+        with pytest.raises(ConfigError) as ei:
+            loop_thread.run(start_grpc_server(0, host="127.0.0.1", **kw), timeout=60)
+        assert setting in str(ei.value), (kw, str(ei.value))
+
+
+def test_stream_cli_with_api_key_and_tls(loop_thread, pki, tmp_path, scene):
+    from click.testing import CliRunner
+
+    from himo_lib.io.h5 import write_scene
+    from services.grpc.stream_cli import stream
+
+    short = Scene(frames=scene.frames[:3], sensor_period_s=scene.sensor_period_s, scene_id="cli-tls")
+    src = write_scene(short, tmp_path / "in.h5")
+    out = tmp_path / "out.h5"
+    with _running(loop_thread, tls_cert=pki["server.pem"], tls_key=pki["server.key"],
+                  tls_client_ca=pki["ca.pem"], api_keys=KEYS) as handle:
+        args = [str(src), "-o", str(out), "--target", f"localhost:{handle.port}", "--estimator", "none",
+                "--tls-ca", pki["ca.pem"], "--tls-cert", pki["client.pem"], "--tls-key", pki["client.key"],
+                "--connect-timeout", "60"]
+        r = CliRunner().invoke(stream, args, env={"HIMO_API_KEY": KEYS[1]})
+        assert r.exit_code == 0, r.output
+        assert "streamed 3 frames" in r.output
+        r = CliRunner().invoke(stream, [*args, "--api-key", KEYS[0]])
+        assert r.exit_code == 0, r.output
+        r = CliRunner().invoke(stream, args, env={"HIMO_API_KEY": ""})
+        assert r.exit_code == 2 and "UNAUTHENTICATED" in r.output and "x-api-key" in r.output, r.output
+
+
+# ----------------------------------------------------------------------------- buffer budget
+def _partial_frame(seq: int, chunks: int, chunk_bytes: int, count: int = 10) -> list[pb.StreamRequest]:
+    """The first ``chunks`` chunks of a frame announced as ``count`` chunks (never completed)."""
+    return [pb.StreamRequest(chunk=pb.FrameChunk(seq=seq, chunk_index=i, chunk_count=count,
+                                                 total_bytes=count * chunk_bytes, data=bytes(chunk_bytes)))
+            for i in range(chunks)]
+
+
+def test_partial_frames_share_a_server_wide_buffer_budget(loop_thread, scene):
+    chunk = 60_000
+    with _running(loop_thread, max_buffered_bytes=200_000) as handle:
+        tgt = f"127.0.0.1:{handle.port}"
+        sv = handle.servicer
+        gate = threading.Event()
+
+        def holding():
+            yield _header("budget-holder", estimator="none")
+            yield from _partial_frame(0, 2, chunk)
+            gate.wait(60)
+
+        call = _stub(tgt).StreamUndistort(holding(), timeout=120)
+        try:
+            assert next(call).WhichOneof("msg") == "credit"
+            _wait_until(lambda: sv.buffered_bytes == 2 * chunk, what="the holder's 2 chunks")
+            # a second stream's partial frame would take the total over 200 000 bytes
+            _, err = _raw_stream(tgt, [_header("budget-second", estimator="none"), *_partial_frame(0, 2, chunk)],
+                                 timeout=60)
+            assert err is not None and err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, err
+            assert "buffer budget" in err.details() and "max_buffered_bytes" in err.details(), err.details()
+            _wait_until(lambda: sv.buffered_bytes == 2 * chunk, what="the refused stream's bytes released")
+        finally:
+            call.cancel()
+            gate.set()
+        _wait_until(lambda: sv.buffered_bytes == 0, what="the cancelled stream's bytes released")
+        # one frame bigger than the whole budget is refused too, and released
+        _, err = _raw_stream(tgt, [_header("budget-big", estimator="none"), *_partial_frame(0, 4, chunk)],
+                             timeout=60)
+        assert err is not None and err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        _wait_until(lambda: sv.buffered_bytes == 0, what="the big frame's bytes released")
+        # complete frames (here ~40 kB each, one or several chunks) release their bytes: later streams work
+        short = Scene(frames=scene.frames[:4], sensor_period_s=scene.sensor_period_s)
+        assert [i.seq for i in client.stream_scene(short, tgt, estimator="none")] == [0, 1, 2, 3]
+        assert [i.seq for i in client.stream_scene(short, tgt, estimator="none", chunk_bytes=16_384)] == [0, 1, 2, 3]
+        _wait_until(lambda: sv.buffered_bytes == 0, what="no bytes left after complete frames")

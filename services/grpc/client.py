@@ -7,6 +7,10 @@
   (UNAVAILABLE).
 
 Both use :func:`services.grpc.wire.client_channel_options` (64 MiB messages, 20 s keepalive).
+
+Security: ``api_key=`` is sent as ``x-api-key`` metadata (servers with HIMO_API_KEYS require it);
+``credentials=`` (from :func:`tls_credentials`) makes the channel TLS, with a client certificate
+for servers that require mutual TLS.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from ._gen.himo.v1 import himo_pb2_grpc
 from .wire import pb
 
 __all__ = ["undistort", "stream_scene", "StreamedFrame", "ProtocolError", "make_channel",
-           "RETRYABLE"]
+           "tls_credentials", "auth_metadata", "RETRYABLE"]
 
 log = logging.getLogger("himo.grpc.client")
 
@@ -71,23 +75,70 @@ class StreamedFrame:
     attempt: int
 
 
-def make_channel(target: str, options: Optional[Sequence[tuple[str, int]]] = None) -> grpc.Channel:
-    """An insecure channel with the HiMo client settings (message size, keepalive)."""
-    return grpc.insecure_channel(target, options=list(options or wire.client_channel_options()))
+def tls_credentials(ca: Optional[str] = None, cert: Optional[str] = None,
+                    key: Optional[str] = None) -> grpc.ChannelCredentials:
+    """TLS channel credentials from PEM file paths.
+
+    Args:
+        ca: CA bundle that signed the server's certificate (None = the system's default roots).
+        cert, key: client certificate chain and its private key, for servers that require
+            mutual TLS (HIMO_GRPC_TLS_CLIENT_CA); give both or neither.
+    Raises:
+        ValueError: only one of cert/key given.
+        OSError: a file cannot be read.
+    """
+    if (cert is None) != (key is None):
+        raise ValueError("a client certificate needs both its certificate (--tls-cert) and its "
+                         "private key (--tls-key)")
+
+    def read(path: Optional[str]) -> Optional[bytes]:
+        if path is None:
+            return None
+        with open(path, "rb") as f:
+            return f.read()
+
+    return grpc.ssl_channel_credentials(root_certificates=read(ca), private_key=read(key),
+                                        certificate_chain=read(cert))
+
+
+def auth_metadata(api_key: Optional[str],
+                  metadata: Optional[Sequence[tuple[str, str]]] = None) -> list[tuple[str, str]]:
+    """``metadata`` plus ``("x-api-key", api_key)`` when a key is given."""
+    md = list(metadata or ())
+    if api_key:
+        md.append(("x-api-key", api_key))
+    return md
+
+
+def make_channel(target: str, options: Optional[Sequence[tuple[str, int]]] = None, *,
+                 credentials: Optional[grpc.ChannelCredentials] = None,
+                 tls_server_name: Optional[str] = None) -> grpc.Channel:
+    """A channel with the HiMo client settings (message size, keepalive): plaintext, or TLS with
+    ``credentials`` (:func:`tls_credentials`). ``tls_server_name`` checks the server certificate
+    against that name instead of the target's host (e.g. connecting by IP address)."""
+    opts = list(options or wire.client_channel_options())
+    if credentials is None:
+        return grpc.insecure_channel(target, options=opts)
+    if tls_server_name:
+        opts.append(("grpc.ssl_target_name_override", tls_server_name))
+    return grpc.secure_channel(target, credentials, options=opts)
 
 
 # ------------------------------------------------------------------------------------ unary
 def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[float] = 60.0, *,
               send_gt: Optional[bool] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
-              channel: Optional[grpc.Channel] = None) -> SceneResult:
+              channel: Optional[grpc.Channel] = None, api_key: Optional[str] = None,
+              credentials: Optional[grpc.ChannelCredentials] = None) -> SceneResult:
     """Undistort a whole scene with one ``Undistort`` call; equals ``undistort_scene`` on the server.
 
     ``send_gt``: also send the ground-truth flow (None = only for the ``gt`` estimator).
+    ``api_key``: sent as ``x-api-key`` metadata. ``credentials``: TLS (:func:`tls_credentials`)
+    for the channel made here (ignored with ``channel``).
 
     Raises:
         InputError: the request would exceed the 64 MiB message limit (use :func:`stream_scene`).
         grpc.RpcError: INVALID_ARGUMENT (bad frames, unknown estimator), DEADLINE_EXCEEDED,
-            RESOURCE_EXHAUSTED (server busy), UNAVAILABLE.
+            RESOURCE_EXHAUSTED (server busy), UNAUTHENTICATED (missing/wrong API key), UNAVAILABLE.
     """
     gt = (estimator == "gt") if send_gt is None else send_gt
     req = pb.UndistortRequest(frames=[wire.frame_to_proto(f, with_gt=gt) for f in scene.frames],
@@ -99,9 +150,10 @@ def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[
                          f"{wire.MAX_MESSAGE_BYTES // 2**20} MiB message limit",
                          "send fewer frames per call or use stream_scene")
     own = channel is None
-    ch = channel or make_channel(target)
+    ch = channel or make_channel(target, credentials=credentials)
     try:
-        resp = himo_pb2_grpc.HimoStub(ch).Undistort(req, timeout=timeout, metadata=metadata)
+        resp = himo_pb2_grpc.HimoStub(ch).Undistort(req, timeout=timeout,
+                                                    metadata=auth_metadata(api_key, metadata))
     finally:
         if own:
             ch.close()
@@ -163,7 +215,9 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                  chunk_bytes: int = wire.DEFAULT_CHUNK_BYTES, crc: bool = True, speed: float = 1.0,
                  max_reconnects: int = 5, reconnect_delay_s: float = 0.2,
                  connect_timeout_s: float = 10.0, send_gt: Optional[bool] = None,
-                 metadata: Optional[Sequence[tuple[str, str]]] = None) -> Iterator[StreamedFrame]:
+                 metadata: Optional[Sequence[tuple[str, str]]] = None, api_key: Optional[str] = None,
+                 credentials: Optional[grpc.ChannelCredentials] = None,
+                 tls_server_name: Optional[str] = None) -> Iterator[StreamedFrame]:
     """Stream ``scene`` frame by frame and yield every result once, in order.
 
     Args:
@@ -181,9 +235,12 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         chunk_bytes / crc: chunk size of serialized frames and their crc32 check.
         max_reconnects: reconnect-and-resume attempts after UNAVAILABLE before giving up.
         send_gt: also send the ground-truth flow (None = only for the ``gt`` estimator).
+        api_key: sent as ``x-api-key`` metadata on every (re)connect.
+        credentials / tls_server_name: TLS, see :func:`make_channel` / :func:`tls_credentials`.
     Raises:
         grpc.RpcError: a non-retryable status (INVALID_ARGUMENT, RESOURCE_EXHAUSTED, NOT_FOUND,
-            ...), or UNAVAILABLE after ``max_reconnects`` reconnects.
+            UNAUTHENTICATED, ...), or UNAVAILABLE after ``max_reconnects`` reconnects (also
+            when the server cannot be reached, e.g. a TLS handshake failure).
         ProtocolError: the server sent a duplicate or skipped a result.
     """
     if mode not in _MODES:
@@ -215,7 +272,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
             estimator=estimator, encoding=pb.ENCODING_RAW_LE, mode=_MODES[mode],
             resume=state["confirmed"], last_acked_seq=state["last"] if state["confirmed"] else -1)
         sender = _Sender(header)
-        channel = make_channel(target)
+        channel = make_channel(target, credentials=credentials, tls_server_name=tls_server_name)
         call = None
         thread = None
         got_end = False
@@ -224,7 +281,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                 grpc.channel_ready_future(channel).result(timeout=connect_timeout_s)
             except grpc.FutureTimeoutError:
                 raise _Unavailable(f"cannot connect to {target} within {connect_timeout_s} s") from None
-            md = [*(metadata or ()), ("x-himo-session", sid)]  # for session-affine load balancers
+            md = auth_metadata(api_key, [*(metadata or ()), ("x-himo-session", sid)])  # session: for affine LBs
             call = himo_pb2_grpc.HimoStub(channel).StreamUndistort(sender.requests(), metadata=md)
 
             def send_frames(start: int) -> None:

@@ -13,6 +13,9 @@ Embedding (the REST app calls this from its FastAPI lifespan, on the same asynci
 Standalone::
 
     python -m services.grpc.server --port 50051 [--estimator rigid] [--credit 4] [--grace 10]
+        [--tls-cert PEM --tls-key PEM [--tls-client-ca PEM]] [--reflection]
+
+    (API keys from HIMO_API_KEYS; TLS and reflection default to the HIMO_GRPC_* settings.)
 
 Sessions (resume state) live in this process's memory only: a session is **sticky to one server
 process**. A client that reconnects to another replica, or to this one after a restart, gets
@@ -26,6 +29,8 @@ import argparse
 import asyncio
 import concurrent.futures
 import dataclasses
+import hashlib
+import hmac
 import logging
 import os
 import re
@@ -41,7 +46,7 @@ import grpc
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1._async import HealthServicer
-from grpc_reflection.v1alpha import reflection
+from grpc_reflection.v1alpha import reflection as _reflection
 
 from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import DEFAULT_ESTIMATOR, build_estimator
@@ -53,7 +58,7 @@ from ._gen.himo.v1 import himo_pb2_grpc
 from .wire import pb
 
 __all__ = ["start_grpc_server", "GrpcHandle", "Limits", "server_options", "SERVICE_NAME",
-           "MAX_MESSAGE_BYTES", "main"]
+           "MAX_MESSAGE_BYTES", "ApiKeyInterceptor", "server_credentials", "main"]
 
 log = logging.getLogger("himo.grpc")
 
@@ -78,6 +83,9 @@ class Limits:
         compute_workers: threads of the compute pool (default: CPU count).
         max_message_bytes: grpc.max_receive/send_message_length.
         max_frame_bytes: largest serialized stream frame (sum of its chunks).
+        max_buffered_bytes: server-wide budget of bytes held in partially received stream frames
+            (all streams together); a chunk that would go over it ends its stream with
+            RESOURCE_EXHAUSTED. A frame's bytes are released when it completes or its stream ends.
         readiness_poll_s: how often the readiness callable is polled.
         keepalive_time_ms ... max_connection_age_grace_ms: HTTP/2 settings (see wire.py).
         max_concurrent_streams: HTTP/2 streams per connection.
@@ -94,6 +102,7 @@ class Limits:
     compute_workers: int = max(1, os.cpu_count() or 2)
     max_message_bytes: int = wire.MAX_MESSAGE_BYTES
     max_frame_bytes: int = wire.MAX_FRAME_BYTES
+    max_buffered_bytes: int = 512 * 1024 * 1024
     readiness_poll_s: float = 2.0
     keepalive_time_ms: int = wire.SERVER_KEEPALIVE_TIME_MS
     keepalive_timeout_ms: int = wire.SERVER_KEEPALIVE_TIMEOUT_MS
@@ -109,7 +118,7 @@ class Limits:
         if self.credit_window < 2:
             raise ConfigError(f"credit_window={self.credit_window} must be >= 2 "
                               "(centred mode holds frame t until t+1 arrives)")
-        for name in ("max_streams", "max_unary", "max_sessions", "compute_workers"):
+        for name in ("max_streams", "max_unary", "max_sessions", "compute_workers", "max_buffered_bytes"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}={getattr(self, name)} must be >= 1")
         if self.max_sessions < self.max_streams:
@@ -187,6 +196,7 @@ class _Attachment:
         self.taken_over = False
         self.sent_upto = -1
         self.last_client = time.monotonic()
+        self.buffered = 0  # bytes of this stream's partially received frame (server-wide budget)
 
     def notify(self) -> None:
         self.wake.set()
@@ -363,6 +373,29 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         self.open_streams: set[_Attachment] = set()
         self.streams_idle = asyncio.Event()
         self.streams_idle.set()
+        # bytes held in partially received frames, all streams together (Limits.max_buffered_bytes);
+        # only touched on the event loop, so no lock
+        self.buffered_bytes = 0
+
+    def _reserve(self, att: _Attachment, c: pb.FrameChunk) -> None:
+        """Count a chunk's bytes against the server-wide budget of partial frames, or refuse it."""
+        n = len(c.data)
+        limit = self.limits.max_buffered_bytes
+        if self.buffered_bytes + n > limit:
+            log.warning("refusing a chunk of frame seq=%d (%d bytes): %d of %d bytes already buffered "
+                        "in partial frames", c.seq, n, self.buffered_bytes, limit)
+            raise _Abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
+                         f"server busy: partially received frames of all streams already hold "
+                         f"{self.buffered_bytes} bytes and this chunk of frame seq={c.seq} ({n} bytes) "
+                         f"would exceed the server's buffer budget of {limit} bytes "
+                         f"(max_buffered_bytes); retry later with backoff or send smaller frames")
+        self.buffered_bytes += n
+        att.buffered += n
+
+    def _release(self, att: _Attachment) -> None:
+        """Give back a stream's partial-frame bytes (frame complete, stream ended). Idempotent."""
+        self.buffered_bytes -= att.buffered
+        att.buffered = 0
 
     async def _admit(self, context, in_use: int, limit: int, what: str) -> None:
         """Application-level admission (grpc.aio's maximum_concurrent_rpcs queues instead of refusing)."""
@@ -444,6 +477,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         except _Abort as exc:
             await context.abort(exc.code, exc.message)
         finally:
+            self._release(att)
             self.open_streams.discard(att)
             self.streams -= 1
             if self.streams == 0:
@@ -610,7 +644,8 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                         raise _Abort(grpc.StatusCode.DEADLINE_EXCEEDED,
                                      f"stream idle for {idle:.0f} s; the session stays resumable") from None
         finally:
-            reader.cancel()
+            reader.cancel()  # no chunk is counted after this (the task only resumes to be cancelled)
+            self._release(att)
             if s.attachment is att:
                 s.attachment = None
             s.touch()
@@ -624,6 +659,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         try:
             await self._read_loop(it, s, att)
         finally:
+            self._release(att)
             att.notify()
 
     async def _read_loop(self, it, s: _Session, att: _Attachment) -> None:
@@ -644,6 +680,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                                      f"chunk.chunk_index: frame seq={cur.seq} ended after "
                                      f"{cur.chunk_index + 1} of {cur.chunk_count} chunks")
                     self._check_first_chunk(s, c)
+                    self._reserve(att, c)
                     buf, cur = bytearray(c.data), c
                 else:
                     if buf is None or c.seq != cur.seq or c.chunk_index != cur.chunk_index + 1 \
@@ -654,6 +691,11 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                         raise _Abort(grpc.StatusCode.INVALID_ARGUMENT,
                                      f"chunk: got seq={c.seq} chunk {c.chunk_index}/{c.chunk_count} "
                                      f"total_bytes={c.total_bytes}; {where}")
+                    if len(buf) + len(c.data) > cur.total_bytes:
+                        raise _Abort(grpc.StatusCode.INVALID_ARGUMENT,
+                                     f"chunk.total_bytes: frame seq={c.seq} has more than the announced "
+                                     f"{cur.total_bytes} bytes")
+                    self._reserve(att, c)
                     buf += c.data
                     cur = c
                 if len(buf) > cur.total_bytes:
@@ -662,6 +704,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                                  f"{cur.total_bytes} bytes")
                 if cur.chunk_index + 1 == cur.chunk_count:
                     payload, buf = bytes(buf), None
+                    self._release(att)
                     self._complete_frame(s, att, cur, payload)
             elif kind == "end":
                 if buf is not None:
@@ -743,6 +786,124 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             log.warning("%d stream(s) still open after the drain budget", self.streams)
 
 
+# ----------------------------------------------------------------------------- security
+_HEALTH_PREFIX = "/grpc.health.v1.Health/"
+_REFLECTION_PREFIXES = (f"/{_reflection.SERVICE_NAME}/", "/grpc.reflection.v1.ServerReflection/")
+
+
+class ApiKeyInterceptor(grpc.aio.ServerInterceptor):
+    """API-key check of every RPC, the REST scheme: the key from metadata ``x-api-key`` (or
+    ``authorization: Bearer <key>``) is hashed with sha256 and compared in constant time
+    (``hmac.compare_digest``) with the digests of the configured keys. Missing or wrong:
+    UNAUTHENTICATED. ``grpc.health.v1.Health`` (probes) and, when ``allow_reflection``, server
+    reflection are exempt. Keys are never logged."""
+
+    def __init__(self, api_keys, allow_reflection: bool = False) -> None:
+        self._digests = tuple(hashlib.sha256(k.encode()).digest() for k in api_keys)
+        self._exempt = (_HEALTH_PREFIX, *(_REFLECTION_PREFIXES if allow_reflection else ()))
+        self.refused = 0
+
+    @staticmethod
+    def _key(metadata) -> Optional[str]:
+        key = auth = None
+        for k, v in metadata or ():
+            k = k.lower()
+            if isinstance(v, bytes):
+                continue  # binary (-bin) metadata is never a key
+            if k == "x-api-key" and key is None:
+                key = v.strip()
+            elif k == "authorization" and auth is None:
+                auth = v.strip()
+        if not key and auth and auth[:7].lower() == "bearer ":
+            key = auth[7:].strip()
+        return key or None
+
+    def check(self, metadata) -> Optional[str]:
+        """None when the metadata carries a valid key, else the UNAUTHENTICATED message."""
+        key = self._key(metadata)
+        if key is None:
+            return ("missing API key: this server requires one; send the metadata 'x-api-key: <key>' "
+                    "(or 'authorization: Bearer <key>'), e.g. himo stream --api-key / HIMO_API_KEY")
+        digest = hashlib.sha256(key.encode()).digest()
+        ok = False
+        for d in self._digests:  # no early exit: the time does not depend on which key matched
+            ok |= hmac.compare_digest(digest, d)
+        if not ok:
+            return ("invalid API key in metadata 'x-api-key': send a key listed in the server's "
+                    "HIMO_API_KEYS")
+        return None
+
+    async def intercept_service(self, continuation, handler_call_details):
+        method = handler_call_details.method or ""
+        if method.startswith(self._exempt):
+            return await continuation(handler_call_details)
+        problem = self.check(handler_call_details.invocation_metadata)
+        handler = await continuation(handler_call_details)
+        if problem is None or handler is None:
+            return handler
+        self.refused += 1
+        log.info("refused %s: %s", method, "missing API key" if problem.startswith("missing") else "invalid API key")
+        return _refusal(handler, problem)
+
+
+def _refusal(handler: grpc.RpcMethodHandler, message: str) -> grpc.RpcMethodHandler:
+    """A handler that ends the call with UNAUTHENTICATED at once. It is a streaming handler
+    whatever the method's shape, so the server neither waits for nor parses an unauthenticated
+    request message (a unary request could be 64 MiB); on the wire the caller just gets the
+    status, as from any handler."""
+
+    async def refuse(request_iterator, context):
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
+
+    def ignore(_: bytes) -> None:
+        return None
+
+    return grpc.stream_stream_rpc_method_handler(refuse, ignore, handler.response_serializer)
+
+
+def _read_pem(path: str, setting: str, what: str) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+    except OSError as exc:
+        raise ConfigError(f"{setting}={path!r}: cannot read the {what} ({exc.strerror or exc}); "
+                          f"point {setting} at a readable PEM file") from None
+    if b"-----BEGIN " not in data:
+        raise ConfigError(f"{setting}={path!r}: is not a PEM file (no '-----BEGIN' line); "
+                          f"point {setting} at the PEM-encoded {what}")
+    return data
+
+
+def server_credentials(tls_cert: Optional[str], tls_key: Optional[str],
+                       tls_client_ca: Optional[str] = None) -> Optional[grpc.ServerCredentials]:
+    """TLS credentials from PEM file paths; None = plaintext (neither cert nor key given).
+
+    ``tls_client_ca`` set = mutual TLS: clients must present a certificate signed by that CA.
+
+    Raises:
+        ConfigError: only one of cert/key, a client CA without a server certificate, or a file
+            that cannot be read or is not PEM; the message names the HIMO_GRPC_TLS_* setting.
+    """
+    tls_cert, tls_key, tls_client_ca = tls_cert or None, tls_key or None, tls_client_ca or None
+    if (tls_cert is None) != (tls_key is None):
+        have, need = ("HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY") if tls_cert else \
+            ("HIMO_GRPC_TLS_KEY", "HIMO_GRPC_TLS_CERT")
+        raise ConfigError(f"{have} is set but {need} is not: gRPC TLS needs both the certificate "
+                          f"chain and its private key; set {need} too (or unset {have} for plaintext)")
+    if tls_cert is None:
+        if tls_client_ca is not None:
+            raise ConfigError("HIMO_GRPC_TLS_CLIENT_CA is set but HIMO_GRPC_TLS_CERT/HIMO_GRPC_TLS_KEY "
+                              "are not: mutual TLS needs a server certificate; set both (or unset "
+                              "HIMO_GRPC_TLS_CLIENT_CA)")
+        return None
+    cert = _read_pem(tls_cert, "HIMO_GRPC_TLS_CERT", "server certificate chain")
+    key = _read_pem(tls_key, "HIMO_GRPC_TLS_KEY", "private key")
+    ca = None if tls_client_ca is None else _read_pem(tls_client_ca, "HIMO_GRPC_TLS_CLIENT_CA",
+                                                       "client CA bundle")
+    return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca,
+                                       require_client_auth=ca is not None)
+
+
 # ----------------------------------------------------------------------------- handle
 class GrpcHandle:
     """A running server: ``.port`` (bound port) and ``await .stop(grace)``."""
@@ -812,7 +973,10 @@ async def _janitor(store: _SessionStore, interval: float) -> None:
 
 async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
                             readiness: Callable[[], bool] = lambda: True,
-                            default_estimator: str = DEFAULT_ESTIMATOR, **limits) -> GrpcHandle:
+                            default_estimator: str = DEFAULT_ESTIMATOR,
+                            api_keys: tuple[str, ...] = (), tls_cert: Optional[str] = None,
+                            tls_key: Optional[str] = None, tls_client_ca: Optional[str] = None,
+                            reflection: bool = False, **limits) -> GrpcHandle:
     """Start the HiMo gRPC server on the running asyncio loop and return its handle.
 
     Args:
@@ -822,9 +986,18 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
             thread; its result sets grpc.health.v1 "" and "himo.v1.Himo" to SERVING/NOT_SERVING.
             An exception or a hang counts as not ready.
         default_estimator: used when a request names none; checked now (ConfigError if unknown).
+        api_keys: non-empty = every RPC except grpc.health.v1.Health (and reflection, when
+            enabled) needs metadata ``x-api-key: <key>`` or ``authorization: Bearer <key>``
+            with one of these keys (else UNAUTHENTICATED). Settings.api_keys / HIMO_API_KEYS.
+        tls_cert, tls_key: PEM files (certificate chain, private key); both set = TLS port
+            (HIMO_GRPC_TLS_CERT / HIMO_GRPC_TLS_KEY), neither = plaintext.
+        tls_client_ca: PEM CA bundle; set = mutual TLS, clients must present a certificate
+            signed by it (HIMO_GRPC_TLS_CLIENT_CA).
+        reflection: serve gRPC server reflection (HIMO_GRPC_REFLECTION; off by default).
         **limits: fields of :class:`Limits` (credit_window, max_streams, session_ttl_s, ...).
     Raises:
-        ConfigError: unknown limit or estimator, invalid value.
+        ConfigError: unknown limit or estimator, invalid value, inconsistent or unreadable TLS
+            files (the message names the HIMO_GRPC_TLS_* setting).
         OSError: the port cannot be bound.
     """
     known = {f.name for f in dataclasses.fields(Limits)}
@@ -834,19 +1007,33 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
     lim = Limits(**limits)
     lim.check()
     build_estimator(default_estimator)  # fail fast on a bad default
+    if isinstance(api_keys, (str, bytes)):
+        raise ConfigError("api_keys must be a sequence of key strings, not one string")
+    keys = tuple(k for k in (api_keys or ()) if k)
+    creds = server_credentials(tls_cert, tls_key, tls_client_ca)  # before anything is started
+    if lim.max_buffered_bytes < lim.max_frame_bytes:
+        log.warning("max_buffered_bytes=%d is below max_frame_bytes=%d: the largest frames can "
+                    "never be received", lim.max_buffered_bytes, lim.max_frame_bytes)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=lim.compute_workers, thread_name_prefix="himo-compute")
     aux_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="himo-readiness")
-    server = grpc.aio.server(options=server_options(lim))
+    interceptors = [ApiKeyInterceptor(keys, allow_reflection=reflection)] if keys else []
+    server = grpc.aio.server(options=server_options(lim), interceptors=interceptors)
     servicer = HimoServicer(lim, default_estimator, pool)
     himo_pb2_grpc.add_HimoServicer_to_server(servicer, server)
     health = HealthServicer()
     for name in ("", SERVICE_NAME):
         await health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
-    reflection.enable_server_reflection(
-        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
-        server)
-    bound = server.add_insecure_port(f"{host}:{port}")
+    if reflection:
+        _reflection.enable_server_reflection(
+            (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+             _reflection.SERVICE_NAME), server)
+    address = f"{host}:{port}"
+    try:
+        bound = server.add_secure_port(address, creds) if creds is not None else server.add_insecure_port(address)
+    except RuntimeError as exc:  # grpc raises instead of returning 0 in some versions
+        log.error("cannot bind %s: %s", address, exc)
+        bound = 0
     if not bound:
         pool.shutdown(wait=False)
         aux_pool.shutdown(wait=False)
@@ -855,8 +1042,13 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
     loop = asyncio.get_running_loop()
     tasks = [loop.create_task(_poll_readiness(health, readiness, lim.readiness_poll_s, aux_pool)),
              loop.create_task(_janitor(servicer.store, max(0.5, min(30.0, lim.session_ttl_s / 4))))]
-    log.info("gRPC server listening on %s:%d (credit %d, estimator %s)", host, bound,
+    transport = "plaintext" if creds is None else ("mutual TLS" if tls_client_ca else "TLS")
+    log.info("gRPC server listening on %s:%d (%s, API keys %s, reflection %s, credit %d, estimator %s)",
+             host, bound, transport, "required" if keys else "off", "on" if reflection else "off",
              lim.credit_window, default_estimator)
+    if creds is None and keys:
+        log.warning("gRPC port %d is plaintext but API keys are required: keys travel in clear text; "
+                    "set HIMO_GRPC_TLS_CERT and HIMO_GRPC_TLS_KEY (or terminate TLS in front)", bound)
     return GrpcHandle(server, bound, servicer, health, pool, aux_pool, tasks)
 
 
@@ -872,8 +1064,24 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--workers", type=int, default=Limits.compute_workers, help="compute threads")
     ap.add_argument("--session-ttl", type=float, default=Limits.session_ttl_s, help="seconds")
     ap.add_argument("--grace", type=float, default=10.0, help="graceful-shutdown budget, seconds")
+    ap.add_argument("--tls-cert", default=None, metavar="PEM",
+                    help="server certificate chain (default: env HIMO_GRPC_TLS_CERT); with --tls-key = TLS")
+    ap.add_argument("--tls-key", default=None, metavar="PEM",
+                    help="private key of the certificate (default: env HIMO_GRPC_TLS_KEY)")
+    ap.add_argument("--tls-client-ca", default=None, metavar="PEM",
+                    help="CA bundle for client certificates = mutual TLS (default: env HIMO_GRPC_TLS_CLIENT_CA)")
+    ap.add_argument("--reflection", action=argparse.BooleanOptionalAction, default=None,
+                    help="serve gRPC server reflection (default: env HIMO_GRPC_REFLECTION, off)")
     ap.add_argument("-v", "--verbose", action="store_true")
     ns = ap.parse_args(argv)
+    from ..config import Settings  # API keys (HIMO_API_KEYS) only from the environment, never argv
+
+    try:
+        settings = Settings.from_env(grpc_tls_cert=ns.tls_cert, grpc_tls_key=ns.tls_key,
+                                     grpc_tls_client_ca=ns.tls_client_ca, grpc_reflection=ns.reflection)
+    except ValueError as exc:
+        print(f"error: invalid environment setting: {exc}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO if ns.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
 
@@ -881,7 +1089,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         handle = await start_grpc_server(ns.port, host=ns.host, default_estimator=ns.estimator,
                                          credit_window=ns.credit, max_streams=ns.max_streams,
                                          compute_workers=ns.workers, session_ttl_s=ns.session_ttl,
-                                         max_sessions=max(Limits.max_sessions, ns.max_streams))
+                                         max_sessions=max(Limits.max_sessions, ns.max_streams),
+                                         api_keys=settings.api_keys, tls_cert=settings.grpc_tls_cert,
+                                         tls_key=settings.grpc_tls_key,
+                                         tls_client_ca=settings.grpc_tls_client_ca,
+                                         reflection=settings.grpc_reflection)
         print(f"himo gRPC listening on port {handle.port}", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()

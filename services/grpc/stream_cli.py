@@ -42,9 +42,25 @@ def _pct(values: list[float], q: float) -> float:
               help="Seconds to wait for the server on each (re)connect.")
 @click.option("--reconnects", type=click.IntRange(0, 100), default=5, show_default=True,
               help="Reconnect-and-resume attempts after UNAVAILABLE.")
+@click.option("--api-key", default=None, envvar="HIMO_API_KEY", show_envvar=True,
+              help="API key, sent as 'x-api-key' metadata (servers with HIMO_API_KEYS require one). "
+                   "Prefer the environment variable: a flag is visible in the process list.")
+@click.option("--tls/--no-tls", "use_tls", default=False, show_default=True,
+              help="Connect with TLS (implied by --tls-ca/--tls-cert); without --tls-ca the "
+                   "system's root certificates verify the server.")
+@click.option("--tls-ca", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="PEM CA bundle that signed the server certificate.")
+@click.option("--tls-cert", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="PEM client certificate, for servers that require mutual TLS (with --tls-key).")
+@click.option("--tls-key", type=click.Path(dir_okay=False, exists=True), default=None,
+              help="PEM private key of --tls-cert.")
+@click.option("--tls-server-name", default=None,
+              help="Check the server certificate against this name instead of the target host.")
 def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: bool, estimator: str,
            session_id: Optional[str], chunk_kib: int, sensor_hz: Optional[float],
-           connect_timeout: float, reconnects: int) -> None:
+           connect_timeout: float, reconnects: int, api_key: Optional[str], use_tls: bool,
+           tls_ca: Optional[str], tls_cert: Optional[str], tls_key: Optional[str],
+           tls_server_name: Optional[str]) -> None:
     """Stream SCENE to a HiMo gRPC server and write the undistorted result to -o."""
     import grpc
 
@@ -53,17 +69,25 @@ def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: boo
     from himo_lib.io.h5 import write_result
     from himo_lib.types import SceneResult
 
-    from .client import ProtocolError, stream_scene
+    from .client import ProtocolError, stream_scene, tls_credentials
 
     try:
         if sensor_hz is not None and not sensor_hz > 0:
             raise click.BadParameter("must be > 0", param_hint="--sensor-hz")
+        if (tls_cert is None) != (tls_key is None):
+            raise click.BadParameter("a client certificate needs both --tls-cert and --tls-key",
+                                     param_hint="--tls-cert/--tls-key")
+        credentials = None
+        if use_tls or tls_ca or tls_cert:
+            credentials = tls_credentials(tls_ca, tls_cert, tls_key)
         scene = load_scene(scene_path, sensor_period_s=None if sensor_hz is None else 1.0 / sensor_hz)
         t0 = time.perf_counter()
         items = []
         for it in stream_scene(scene, target, mode=mode, realtime=realtime, session_id=session_id,
                                estimator=estimator, chunk_bytes=chunk_kib * 1024,
-                               connect_timeout_s=connect_timeout, max_reconnects=reconnects):
+                               connect_timeout_s=connect_timeout, max_reconnects=reconnects,
+                               api_key=api_key or None, credentials=credentials,
+                               tls_server_name=tls_server_name):
             items.append(it)
         wall = time.perf_counter() - t0
         result = SceneResult(scene_id=scene.scene_id, estimator=estimator or "server-default",
