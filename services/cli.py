@@ -29,23 +29,62 @@ __all__ = ["main"]
                    "Unset: embedded mode, jobs run in this process.")
 @click.option("--estimator", default=None, envvar="HIMO_ESTIMATOR", help="Default estimator [env HIMO_ESTIMATOR].")
 @click.option("--log-level", default="info", show_default=True)
+@click.option("--grace", default=30.0, show_default=True, type=float,
+              help="SIGTERM: seconds to finish in-flight requests; the process exits by then even if a job is stuck.")
 def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estimator: Optional[str],
-          log_level: str) -> None:
+          log_level: str, grace: float) -> None:
     """Run the REST API (and the gRPC server) — embedded without --redis-url."""
     import logging
+    import threading
 
     import uvicorn
 
     from services.api.app import create_app
+    from services.api.protocol import MAX_HEADER_BYTES, guarded_protocol
     from services.config import Settings
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = Settings.from_env(redis_url=redis_url, estimator=estimator)
-    mode = f"Celery workers on {redis_url}" if redis_url else "embedded (in-process jobs; no Redis)"
+    mode = f"Celery workers on {_redact(redis_url)}" if redis_url else "embedded (in-process jobs; no Redis)"
     click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
     app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)
-    uvicorn.run(app, host=host, port=port, log_level=log_level, timeout_graceful_shutdown=30, loop="asyncio",
-                access_log=False)
+    config = uvicorn.Config(app, host=host, port=port, log_level=log_level, loop="asyncio", access_log=False,
+                            http=guarded_protocol(settings.header_timeout_s),
+                            h11_max_incomplete_event_size=MAX_HEADER_BYTES,
+                            timeout_graceful_shutdown=max(1, int(grace)), limit_concurrency=2048)
+    import time
+
+    def _deadline() -> None:  # a job thread stuck in native code must not keep the process alive
+        time.sleep(grace + 10.0)
+        logging.getLogger("himo.serve").error("still running %.0f s after SIGTERM: exiting now", grace + 10.0)
+        os._exit(1)
+
+    class _Server(uvicorn.Server):
+        deadline_armed = False
+
+        def handle_exit(self, sig, frame) -> None:
+            if not self.deadline_armed:
+                self.deadline_armed = True
+                threading.Thread(target=_deadline, daemon=True, name="himo-exit-deadline").start()
+            super().handle_exit(sig, frame)
+
+    server = _Server(config)
+    server.run()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    # in-flight requests are answered and the lifespan has shut down; job threads of embedded
+    # mode that are still computing hold nothing that survives the process (embedded jobs are
+    # in memory only), so do not wait for them
+    os._exit(0 if server.started else 1)
+
+
+def _redact(url: Optional[str]) -> str:
+    """A Redis URL without its password (for logs)."""
+    if not url or "@" not in url:
+        return url or ""
+    scheme, _, rest = url.partition("://")
+    return f"{scheme}://***@{rest.rsplit('@', 1)[1]}"
 
 
 @main.command()

@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -40,11 +41,12 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 
 from himo_lib import __version__, wire
-from himo_lib.errors import ConfigError, InputError
+from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import DESCRIPTIONS, REGISTRY
 from himo_lib.metrics import PRESETS
 
 from ..config import Settings
+from ..decode import DecodeFailure, DecodeSandbox
 from ..jobs import digest, job_view, make_dispatcher, new_job
 from ..store import TERMINAL, IdempotencyConflict, open_store
 from .metrics import ApiMetrics
@@ -137,11 +139,74 @@ class LimitsAndMetrics:
             await finish(route)
 
 
-def _api_key_check(settings: Settings):
+ANONYMOUS = "anonymous"
+_JOB_ID = re.compile(r"^[0-9a-f]{32}$")
+
+
+def _owner(request: Request) -> str:
+    return getattr(request.state, "owner", ANONYMOUS)
+
+
+def content_disposition(filename: str) -> str:
+    """``attachment`` with an ASCII-safe ``filename`` and the exact name as RFC 5987 ``filename*``:
+    a quote, backslash, control or non-Latin-1 character in a scene name can neither break the
+    header nor inject a second parameter."""
+    from urllib.parse import quote
+
+    safe = "".join(c if (c.isascii() and (c.isalnum() or c in "._-+")) else "_" for c in filename)[:150] or "result"
+    return f"attachment; filename=\"{safe}\"; filename*=UTF-8''{quote(filename[:200], safe='')}"
+
+
+def owner_of(key: str) -> str:
+    """The tenant id of an API key: a prefix of its SHA-256 (the key itself is never stored or logged)."""
+    return "k" + hashlib.sha256(key.encode()).hexdigest()[:24]
+
+
+class KeyLimiter:
+    """Per-tenant token bucket (``rate`` requests/s, ``burst``) of this API process.
+
+    Process-local: with R API replicas a tenant gets at most R x rate; the concurrency limit on
+    jobs (``max_active_per_key``) is enforced the same way, per process.
+    """
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = float(rate), max(1, int(burst))
+        self._buckets: dict[str, tuple[float, float]] = {}
+
+    def take(self, owner: str) -> Optional[float]:
+        """None when allowed, else the seconds until a token is available."""
+        if self.rate <= 0:
+            return None
+        now = time.monotonic()
+        tokens, t = self._buckets.get(owner, (float(self.burst), now))
+        tokens = min(float(self.burst), tokens + (now - t) * self.rate)
+        if tokens >= 1.0:
+            self._buckets[owner] = (tokens - 1.0, now)
+            return None
+        self._buckets[owner] = (tokens, now)
+        if len(self._buckets) > 100_000:  # forget idle tenants (their buckets are full again anyway)
+            self._buckets = {k: v for k, v in self._buckets.items() if now - v[1] < 60}
+        return (1.0 - tokens) / self.rate
+
+
+def _api_key_check(settings: Settings, limiter: Optional[KeyLimiter] = None, metrics_ref: Optional[dict] = None):
     hashes = [hashlib.sha256(k.encode()).digest() for k in settings.api_keys]
+    owners = {h: "k" + h.hex()[:24] for h in hashes}
+
+    def _limit(request: Request, owner: str) -> None:
+        request.state.owner = owner
+        wait = limiter.take(owner) if limiter is not None else None
+        if wait is not None:
+            m = (metrics_ref or {}).get("m")
+            if m is not None:
+                m.shed.labels("rate_limit").inc()
+            raise Problem(429, "Too many requests", f"this API key is limited to {limiter.rate:g} requests/s "
+                          f"(burst {limiter.burst})", field="X-API-Key", fix="retry after the Retry-After delay",
+                          code="rate_limited", headers={"Retry-After": str(max(1, math.ceil(wait)))})
 
     async def check(request: Request) -> None:
         if not hashes:
+            _limit(request, ANONYMOUS)
             return
         key = request.headers.get("x-api-key")
         auth = request.headers.get("authorization", "")
@@ -151,10 +216,15 @@ def _api_key_check(settings: Settings):
             raise Problem(401, "Unauthorized", "this service requires an API key", field="X-API-Key",
                           fix="send the header 'X-API-Key: <key>' or 'Authorization: Bearer <key>'",
                           headers={"WWW-Authenticate": 'Bearer realm="himo"'})
-        h = hashlib.sha256(key.encode()).digest()
-        if not any(hmac.compare_digest(h, x) for x in hashes):
+        h = hashlib.sha256(key.encode("utf-8", "surrogateescape")).digest()
+        match = None
+        for x in hashes:  # every key compared, in constant time
+            if hmac.compare_digest(h, x):
+                match = x
+        if match is None:
             raise Problem(403, "Forbidden", "the API key is not valid for this service", field="X-API-Key",
                           fix="use a key listed in the server's HIMO_API_KEYS")
+        _limit(request, owners[match])
 
     return check
 
@@ -169,7 +239,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     async def lifespan(app: FastAPI):
         store = open_store(settings.redis_url)
         dispatcher = await run_in_threadpool(make_dispatcher, settings, store)
-        ctx.update(store=store, dispatcher=dispatcher, ready_cache=(0.0, None))
+        decoder = DecodeSandbox(max(2, settings.embedded_workers), timeout_s=settings.decode_timeout_s,
+                                memory_bytes=settings.decode_memory_bytes)
+        ctx.update(store=store, dispatcher=dispatcher, ready_cache=(0.0, None), decoder=decoder)
         metrics_ref["m"] = ApiMetrics(store, dispatcher.queue_depth, settings.estimator, __version__)
         grpc_handle = None
         if grpc_port is not None:
@@ -177,7 +249,11 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
             grpc_handle = await start_grpc_server(grpc_port, host=grpc_host,
                                                   readiness=lambda: readiness()[0],
-                                                  default_estimator=settings.estimator)
+                                                  default_estimator=settings.estimator,
+                                                  api_keys=settings.api_keys, tls_cert=settings.grpc_tls_cert,
+                                                  tls_key=settings.grpc_tls_key,
+                                                  tls_client_ca=settings.grpc_tls_client_ca,
+                                                  reflection=settings.grpc_reflection)
             ctx["grpc"] = grpc_handle
             log.info("gRPC listening on %s:%s", grpc_host, grpc_handle.port)
         log.info("himo API ready (%s mode, store=%s)", dispatcher.mode, store.kind)
@@ -188,13 +264,20 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             if grpc_handle is not None:
                 await grpc_handle.stop(10.0)
             dispatcher.shutdown()
+            decoder.close()
 
+    protect = settings.protect_ops and bool(settings.api_keys)
     app = FastAPI(title="HiMo", version=__version__, lifespan=lifespan,
+                  docs_url=None if protect else "/docs", redoc_url=None,
+                  openapi_url=None if protect else "/openapi.json",
                   description="Non-ego motion compensation of LiDAR point clouds (HiMo). "
                               "See the module docstring of services.api.app for encodings.")
     app.state.settings = settings
     app.state.ctx = ctx
-    auth = Depends(_api_key_check(settings))
+    limiter = KeyLimiter(settings.rate_per_key, settings.rate_burst)
+    auth = Depends(_api_key_check(settings, limiter, metrics_ref))
+    ops_auth = Depends(_api_key_check(settings)) if protect else None  # ops routes: keys, no rate limit
+    active: dict[str, set] = {}  # owner -> ids of its jobs not yet known final (this process)
 
     # ------------------------------------------------------------------ errors
     @app.exception_handler(Problem)
@@ -205,7 +288,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     async def _on_input(request: Request, exc: InputError):
         m = metrics_ref.get("m")
         if m is not None:
-            m.validation.labels("format" if type(exc).__name__ == "FormatError" else "invalid").inc()
+            reason = (f"decode_{exc.reason}" if isinstance(exc, DecodeFailure)
+                      else "format" if type(exc).__name__ == "FormatError" else "invalid")
+            m.validation.labels(reason).inc()
         return _problem(Problem(422, "Invalid input", exc.problem, field=exc.field, fix=exc.fix,
                                 code="invalid_input"))
 
@@ -227,9 +312,27 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     @app.exception_handler(_StoreDown)
     @app.exception_handler(_BrokerDown)
     async def _on_store_down(request: Request, exc: Exception):
+        m = metrics_ref.get("m")
+        if "OOM" in str(exc) or "OutOfMemory" in type(exc).__name__:
+            if m is not None:
+                m.shed.labels("store_full").inc()
+            return _problem(Problem(503, "Service unavailable", "the job store is full (Redis maxmemory reached); "
+                                    "jobs already accepted are kept and finish", fix="retry after the Retry-After delay",
+                                    code="store_full", headers={"Retry-After": "30"}))
+        if m is not None:
+            m.shed.labels("store_down").inc()
         return _problem(Problem(503, "Service unavailable", f"the job store is unreachable ({type(exc).__name__})",
                                 fix="retry after the Retry-After delay", code="store_unavailable",
                                 headers={"Retry-After": "5"}))
+
+    @app.exception_handler(Exception)
+    async def _on_bug(request: Request, exc: Exception):  # a defect: never a traceback to the client
+        log.exception("unhandled error on %s %s", request.method, request.url.path)
+        m = metrics_ref.get("m")
+        if m is not None:
+            m.validation.labels("internal").inc()
+        return _problem(Problem(500, "Internal error", f"the server failed ({type(exc).__name__}); this is a bug",
+                                fix="retry; report it with the time of the request", code="internal"))
 
     # ------------------------------------------------------------------ readiness
     def readiness() -> tuple[bool, dict]:
@@ -246,8 +349,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             try:
                 checks["store"] = {"ok": True, "detail": store.kind, "latency_s": round(store.ping(), 4)}
                 checks.update(disp.ready())
-            except Exception as exc:
-                checks["store"] = {"ok": False, "detail": f"{type(exc).__name__}: {exc}"}
+            except Exception as exc:  # the type only: messages carry hosts and ports
+                checks["store"] = {"ok": False, "detail": f"unreachable ({type(exc).__name__})"}
         ok = all(c["ok"] for c in checks.values())
         out = (ok, checks)
         ctx["ready_cache"] = (time.monotonic(), out)
@@ -265,7 +368,20 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         return JSONResponse({"ready": ok, "mode": getattr(ctx.get("dispatcher"), "mode", None), "checks": checks},
                             status_code=200 if ok else 503, headers=None if ok else {"Retry-After": "5"})
 
-    @app.get("/metrics", tags=["health"], summary="Prometheus metrics")
+    if protect:
+        from fastapi.openapi.docs import get_swagger_ui_html
+
+        @app.get("/openapi.json", include_in_schema=False, dependencies=[ops_auth])
+        async def openapi_json():
+            return JSONResponse(app.openapi())
+
+        @app.get("/docs", include_in_schema=False, dependencies=[ops_auth])
+        async def docs_page():
+            return get_swagger_ui_html(openapi_url="/openapi.json", title="HiMo API")
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics (API key needed when HIMO_PROTECT_OPS=1)",
+             dependencies=[ops_auth] if protect else [],
+             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}, "description": "metrics"}})
     async def prom():
         m = metrics_ref["m"]
         data = await run_in_threadpool(generate_latest, m.registry)
@@ -278,6 +394,11 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     # ------------------------------------------------------------------ submission
     def _params(estimator: Optional[str], sensor_hz: Optional[float], eval_preset: Optional[str],
                 response_encoding: str, metrics: bool = True) -> dict:
+        for name, v in (("estimator", estimator), ("eval_preset", eval_preset)):
+            if v is not None and not isinstance(v, str):
+                raise Problem(422, "Invalid parameter", f"{name} must be a string, got {type(v).__name__}",
+                              field=name, fix=f"send one name, e.g. \"{name}\": \"{settings.estimator if name == 'estimator' else 'av2'}\"",
+                              code="invalid_parameter")
         est = estimator or settings.estimator
         if est not in REGISTRY:
             raise Problem(422, "Invalid parameter", f"unknown estimator '{est}'", field="estimator",
@@ -308,15 +429,46 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(503, "Service unavailable", f"{depth} jobs are waiting (limit {settings.max_queued})",
                           fix="retry after the Retry-After delay", code="queue_full", headers={"Retry-After": "10"})
 
-    def _create(kind: str, items: list[dict], params: dict, fingerprint: str, idem: Optional[str]) -> tuple[dict, bool]:
+    def _idem_key(request: Request) -> Optional[str]:
+        idem = request.headers.get("idempotency-key")
+        if idem is None:
+            return None
+        if not (1 <= len(idem) <= 200) or not all(33 <= ord(c) < 127 for c in idem):
+            raise Problem(422, "Invalid parameter", "Idempotency-Key must be 1-200 printable ASCII characters",
+                          field="Idempotency-Key", fix="use a UUID", code="invalid_parameter")
+        return idem
+
+    def _check_active(owner: str) -> None:
+        """Per-tenant concurrency: jobs queued or running (429 beyond ``max_active_per_key``)."""
+        limit = settings.max_active_per_key
+        if limit <= 0:
+            return
+        mine = active.setdefault(owner, set())
+        if len(mine) >= limit:
+            store = ctx["store"]
+            for jid in list(mine):
+                if store.job_state(jid) in (None, *TERMINAL):
+                    mine.discard(jid)
+        if len(mine) >= limit:
+            metrics_ref["m"].shed.labels("tenant_concurrency").inc()
+            raise Problem(429, "Too many requests", f"this API key has {len(mine)} jobs queued or running "
+                          f"(limit {limit})", field="X-API-Key", fix="wait for a job to finish, then retry",
+                          code="too_many_jobs", headers={"Retry-After": "5"})
+
+    def _create(kind: str, items: list[dict], params: dict, fingerprint: str, idem: Optional[str],
+                owner: str = ANONYMOUS) -> tuple[dict, bool]:
         store, disp = ctx["store"], ctx["dispatcher"]
+        _check_active(owner)
         job = new_job(kind=kind, items=items, params=params, fingerprint=fingerprint)
-        try:
+        job["owner"] = owner
+        try:  # idempotency keys are scoped by tenant: B reusing A's key gets its own job
             job, created = store.create_job(job, settings.result_ttl_s,
-                                            (idem, fingerprint) if idem else None)
+                                            (f"{owner}:{idem}", fingerprint) if idem else None)
         except IdempotencyConflict as exc:
-            raise Problem(409, "Conflict", f"Idempotency-Key was used for a different request (job {exc.job_id})",
+            raise Problem(409, "Conflict", "this Idempotency-Key was already used for a different request",
                           field="Idempotency-Key", fix="use a new key for a new request") from exc
+        if created and settings.max_active_per_key > 0:
+            active.setdefault(owner, set()).add(job["id"])
         if created:
             try:
                 disp.submit(job)
@@ -334,11 +486,18 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(413, "Payload too large", f"JSON bodies are limited to {settings.max_json_bytes} bytes",
                           field="body", fix=f"send {wire.ARRAYS} or {wire.HDF5} for large scenes")
         period = params["sensor_period_s"]
-        scene = await run_in_threadpool(wire.decode_scene, body, enc, sensor_period_s=period)
+        try:
+            scene = await run_in_threadpool(ctx["decoder"].decode, body, enc, sensor_period_s=period)
+        except (HimoError, Problem):
+            raise
+        except Exception as exc:  # an unknown decoder failure is still the input's: 422, counted, logged
+            log.exception("decoding a %s upload failed unexpectedly", enc)
+            raise DecodeFailure("internal", f"the body could not be decoded as {enc} ({type(exc).__name__})",
+                                "check the file; the server logged the details") from exc
         scene.require_frames(2, "scene-flow-based undistortion")
         await run_in_threadpool(_shed_if_full)
         key = hashlib.sha256(body).hexdigest()
-        name = str(request.query_params.get("name") or scene.scene_id)
+        name = str(request.query_params.get("name") or scene.scene_id)[:200]
         item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
                 "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
         store = ctx["store"]
@@ -347,8 +506,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         if env is not None:  # embedded: hand the validated scene to the in-process stages
             env.remember(item["digest"], scene)
         fingerprint = digest(key, params)
-        idem = request.headers.get("idempotency-key")
-        return await run_in_threadpool(_create, kind, [item], params, fingerprint, idem)
+        return await run_in_threadpool(_create, kind, [item], params, fingerprint, _idem_key(request),
+                                       _owner(request))
 
     def _base(request: Request) -> str:
         return str(request.base_url).rstrip("/")
@@ -395,7 +554,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 if tot.get(k) is not None and math.isfinite(tot[k]):
                     headers[f"X-Himo-{k.upper()}-Total"] = f"{tot[k]:.6f}"
         ext = {wire.HDF5: "h5", wire.ARRAYS: "himo", wire.JSON: "json"}[res["content_type"]]
-        headers["Content-Disposition"] = f'attachment; filename="{job["items"][item]["name"]}.result.{ext}"'
+        headers["Content-Disposition"] = content_disposition(f'{job["items"][item]["name"]}.result.{ext}')
         return Response(data, media_type=res["content_type"], headers=headers)
 
     @app.post("/v1/undistort", tags=["undistort"], dependencies=[auth], status_code=200,
@@ -451,7 +610,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(422, "Invalid parameter", f"sensor_hz must be a number in (0, 100], got {hz!r}",
                           field="sensor_hz")
         renc = doc.get("response_encoding") or wire.HDF5
-        if renc not in wire.CONTENT_TYPES:
+        if not isinstance(renc, str) or renc not in wire.CONTENT_TYPES:
             raise Problem(422, "Invalid parameter", f"unknown response_encoding {renc!r}", field="response_encoding",
                           fix=f"use one of {', '.join(wire.CONTENT_TYPES)}")
         params = _params(doc.get("estimator"), hz, doc.get("eval_preset"), renc)
@@ -459,12 +618,16 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         await run_in_threadpool(_shed_if_full)
         fingerprint = digest([it["digest"] for it in items], params)
         job, created = await run_in_threadpool(_create, "batch", items, params, fingerprint,
-                                               request.headers.get("idempotency-key"))
+                                               _idem_key(request), _owner(request))
         return _accepted(request, job, created)
 
     def _path_items(source: Any, period: Optional[float]) -> list[dict]:
         if not isinstance(source, str) or not source:
-            raise Problem(422, "Invalid parameter", "source must be a path or file:// URI", field="source")
+            raise Problem(422, "Invalid parameter", "source must be a path or file:// URI", field="source",
+                          fix='send one path as a string, e.g. "source": "/data/logs/x.h5"')
+        if "\x00" in source or len(source) > 4096 or any(len(part) > 255 for part in source.split("/")):
+            raise Problem(422, "Invalid parameter", "source holds a NUL byte or is too long (4096 bytes, "
+                          "255 per path component)", field="source", fix="send a plain path under the data roots")
         if "://" in source and not source.startswith("file://"):
             raise Problem(422, "Invalid parameter", f"unsupported URI scheme in {source!r}", field="source",
                           fix="use a path or file:// URI under the server's HIMO_DATA_ROOTS")
@@ -472,11 +635,17 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         if not settings.data_roots:
             raise Problem(403, "Forbidden", "server-side paths are disabled on this server", field="source",
                           fix="upload the scene, or ask the operator to set HIMO_DATA_ROOTS")
-        real = Path(os.path.realpath(path))
         roots = [Path(os.path.realpath(r)) for r in settings.data_roots]
-        if not any(real == r or r in real.parents for r in roots):
-            raise Problem(403, "Forbidden", f"{source} is outside the allowed data roots", field="source",
-                          fix=f"use a path under {', '.join(settings.data_roots)}")
+
+        def inside(p: Path) -> Path:  # symlinks resolved, then checked: an escaping link is refused
+            real = Path(os.path.realpath(p))
+            if not any(real == r or r in real.parents for r in roots):
+                raise Problem(403, "Forbidden", f"{source if p == path else p} resolves outside the allowed "
+                              "data roots", field="source", fix=f"use a path under {', '.join(settings.data_roots)} "
+                              "(symbolic links must stay inside them)")
+            return real
+
+        real = inside(path)
         if not real.exists():
             raise Problem(422, "Invalid input", f"{source} does not exist", field="source")
         from himo_lib.io import scene_kind
@@ -487,7 +656,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             return p.suffix.lower() in (".h5", ".hdf5", ".pcap", ".osf")
 
         if real.is_dir() and not (real / "sensors" / "lidar").is_dir():
-            paths = sorted(p for p in real.iterdir() if is_scene(p))
+            paths = sorted(inside(p) for p in real.iterdir() if is_scene(p))
             if not paths:
                 raise Problem(422, "Invalid input", f"{source} holds no scenes (.h5, AV2 logs, .pcap/.osf)",
                               field="source")
@@ -505,18 +674,23 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                           "digest": digest(str(p), st.st_size, st.st_mtime_ns, period)})
         return items
 
+    async def _own_job(request: Request, job_id: str) -> dict:
+        """The job if this tenant created it; another key's job is indistinguishable from none (404)."""
+        job = None
+        if _JOB_ID.match(job_id):
+            job = await run_in_threadpool(ctx["store"].get_job, job_id)
+        if job is None or job.get("owner", ANONYMOUS) != _owner(request):
+            raise Problem(404, "Not found", f"no job {job_id[:64]} (unknown or expired)", field="job_id",
+                          fix="use the id returned when the job was submitted, with the same API key")
+        return job
+
     @app.get("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Job state, stage, progress, timings, error")
     async def get_job(request: Request, job_id: str):
-        job = await run_in_threadpool(ctx["store"].get_job, job_id)
-        if job is None:
-            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
-        return job_view(job, _base(request))
+        return job_view(await _own_job(request, job_id), _base(request))
 
     @app.get("/v1/jobs/{job_id}/result", tags=["jobs"], dependencies=[auth], summary="The result of a finished job")
-    async def get_result(job_id: str, item: Optional[int] = Query(None, ge=0)):
-        job = await run_in_threadpool(ctx["store"].get_job, job_id)
-        if job is None:
-            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
+    async def get_result(request: Request, job_id: str, item: Optional[int] = Query(None, ge=0)):
+        job = await _own_job(request, job_id)
         n = len(job["items"])
         if item is None:
             if n > 1:
@@ -530,9 +704,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     @app.delete("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Cancel a job")
     async def cancel_job(request: Request, job_id: str):
         store = ctx["store"]
-        job = await run_in_threadpool(store.get_job, job_id)
-        if job is None:
-            raise Problem(404, "Not found", f"no job {job_id} (unknown or expired)", field="job_id")
+        job = await _own_job(request, job_id)
         ok = await run_in_threadpool(lambda: store.set_state(job_id, "cancelled", finished_at=time.time()))
         if not ok:
             raise Problem(409, "Conflict", f"the job is already {job['state']}", code="already_final")
