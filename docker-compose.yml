@@ -1,20 +1,28 @@
 # HiMo on one machine: Redis (broker + job store), the API (REST :8000, gRPC :50051) and Celery workers.
 #
 #   mkdir -p data                      # scenes for server-side batch jobs (mounted read-only at /data)
+#   export HIMO_REDIS_PASSWORD=$(python3 -c 'import secrets; print(secrets.token_hex(32))')   # required
 #   docker compose up -d --build       # or: HIMO_API_KEYS=key1,key2 docker compose up -d --build
 #   curl -s localhost:8000/readyz      # 200 once Redis is up and a worker consumes each queue
 #   docker compose --profile gpu up -d worker-gpu    # optional GPU worker for himo.flow (NVIDIA toolkit)
 #
 # Ports are published on 127.0.0.1 unless HIMO_BIND_ADDR says otherwise (auth is off unless
-# HIMO_API_KEYS is set in the shell that runs compose). See deploy/README.md.
+# HIMO_API_KEYS is set in the shell that runs compose). Redis requires HIMO_REDIS_PASSWORD (compose
+# refuses to start without it), is not published on the host, and runs with appendfsync always and
+# maxmemory + noeviction, as the recovery tests do. No secret is written in this file or in
+# deploy/compose.env. See deploy/README.md.
 # Only keys of the Compose specification that deploy/compose-spec/compose_spec.json knows are used
 # (tests/test_deploy.py validates this file against it).
 
 services:
   redis:
     image: redis:7
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec",
-              "--maxmemory-policy", "noeviction"]
+    # no `ports:` on purpose: only the services of this project reach Redis
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "always",
+              "--maxmemory", "2gb", "--maxmemory-policy", "noeviction",
+              "--requirepass", "${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}"]
+    environment:
+      REDISCLI_AUTH: "${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}"   # redis-cli in the health check
     volumes:
       - redis-data:/data
     healthcheck:
@@ -24,6 +32,10 @@ services:
       retries: 12
       start_period: 10s
     stop_grace_period: 60s
+    deploy:
+      resources:
+        limits:
+          memory: 4g      # maxmemory 2gb + headroom for the AOF rewrite fork
     restart: unless-stopped
 
   api:
@@ -31,12 +43,16 @@ services:
       context: .
       dockerfile: deploy/Dockerfile.api
     image: himo-api:0.1.0
-    command: ["himo", "serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051",
-              "--redis-url", "redis://redis:6379/0"]
+    # Redis: HIMO_REDIS_URL from the environment, not --redis-url (the URL carries the password)
+    command: ["himo", "serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051"]
     env_file: deploy/compose.env
     environment:
+      HIMO_REDIS_URL: "redis://:${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}@redis:6379/0"
       # no value: passed through from the shell running compose, left unset (auth off) otherwise
       HIMO_API_KEYS:
+      # gRPC over TLS (optional here): mount the PEM files, e.g. `- ./tls:/etc/himo/grpc-tls:ro`
+      # under volumes, and set HIMO_GRPC_TLS_CERT=/etc/himo/grpc-tls/tls.crt and
+      # HIMO_GRPC_TLS_KEY=/etc/himo/grpc-tls/tls.key (+ HIMO_GRPC_TLS_CLIENT_CA for mutual TLS).
     ports:
       - "${HIMO_BIND_ADDR:-127.0.0.1}:8000:8000"
       - "${HIMO_BIND_ADDR:-127.0.0.1}:50051:50051"
@@ -61,10 +77,10 @@ services:
       context: .
       dockerfile: deploy/Dockerfile.worker
     image: himo-worker:0.1.0
-    command: ["himo", "worker", "--redis-url", "redis://redis:6379/0",
-              "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
+    command: ["himo", "worker", "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
     env_file: deploy/compose.env
     environment:
+      HIMO_REDIS_URL: "redis://:${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}@redis:6379/0"
       OMP_NUM_THREADS: "2"          # = the CPU limit below
     volumes:
       - ./data:/data:ro
@@ -101,10 +117,10 @@ services:
       args:
         TORCH_INDEX_URL: ""
     image: himo-worker-gpu:0.1.0
-    command: ["himo", "worker", "--redis-url", "redis://redis:6379/0",
-              "--queues", "himo.flow", "--concurrency", "1"]
+    command: ["himo", "worker", "--queues", "himo.flow", "--concurrency", "1"]
     env_file: deploy/compose.env
     environment:
+      HIMO_REDIS_URL: "redis://:${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}@redis:6379/0"
       CUDA_VISIBLE_DEVICES: "0"
     volumes:
       - ./data:/data:ro

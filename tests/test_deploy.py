@@ -9,8 +9,15 @@ Offline and fast. What is checked, and against what:
   PyPI's docker-compose 1.29.2, hash-checked), explicit structure checks, and `docker compose config
   -q` (or docker-compose v1) when one is installed.
 - Dockerfiles: parsed instruction by instruction (base, USER, EXPOSE, HEALTHCHECK, CMD, extras).
+- Security and durability as deployed: the Redis password is required and the same in Redis and
+  every HIMO_REDIS_URL (compose interpolation / Kubernetes Secret and $(VAR) expansion, resolved
+  here as the tools do), no secret in the ConfigMap, compose.env or the images, NetworkPolicies
+  (who reaches which pod on which port), appendfsync always as in the recovery tests'
+  services/devcluster.py, maxmemory + noeviction, visibility timeout > task time limit + margin
+  wherever both are set, and the recovery bound deploy/README.md states.
 - The probe one-liners are run for real (ready file fresh / stale / missing; /healthz 200 / 503 /
-  down), and Redis' command line is run with the local redis-server when there is one.
+  down), and Redis' command line is run with the local redis-server when there is one (password
+  enforced, config read back, a queued item survives a restart, the deployed URL connects).
 No Docker engine is needed: no image is built and no container started.
 """
 from __future__ import annotations
@@ -28,6 +35,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import jsonschema
 import pytest
@@ -50,16 +58,32 @@ COMPOSE_SCHEMA_SHA256 = "0dc04bd346dcfee1b1419628fff79937bbf076925f298f272a2b490
 
 # Files of deploy/k8s that kustomization.yaml must NOT list, and why.
 NOT_IN_KUSTOMIZATION = {
-    "secret-example.yaml": "placeholder API keys; the operator creates the Secret",
+    "secret-example.yaml": "placeholder API keys, Redis password, gRPC certificate; the operator creates the Secrets",
     "keda-scaledobject.yaml": "needs the KEDA CRDs",
 }
 # Kinds that have no schema in kubernetes-validate, and why.
 NO_K8S_SCHEMA = {
     ("kustomize.config.k8s.io/v1beta1", "Kustomization"): "kustomize's own file, not an API object",
     ("keda.sh/v1alpha1", "ScaledObject"): "KEDA CRD, not part of the Kubernetes OpenAPI schemas",
+    ("keda.sh/v1alpha1", "TriggerAuthentication"): "KEDA CRD, not part of the Kubernetes OpenAPI schemas",
 }
 API_PORT, GRPC_PORT = 8000, 50051
+REDIS_PORT = 6379
 HIMO_UID = 10001
+# The Redis password: a required compose variable, and the key of the Kubernetes Secret himo-redis.
+REDIS_PW = "HIMO_REDIS_PASSWORD"
+REDIS_SECRET = ("himo-redis", REDIS_PW)
+# Workloads that talk to Redis (and only these may reach it).
+REDIS_CLIENTS = {"himo-api", "himo-worker", "himo-worker-gpu"}
+COMPOSE_REDIS_CLIENTS = ("api", "worker", "worker-gpu")
+# As deployed (deploy/README.md states the resulting recovery bound): a SIGKILLed worker's stage is
+# redelivered once older than the visibility timeout, found by a sweep every restore interval.
+DEPLOYED_TIME_LIMIT_S, DEPLOYED_VISIBILITY_S, DEPLOYED_RESTORE_S = 240, 300, 10
+VISIBILITY_MARGIN_S = 30   # visibility timeout >= task time limit + this (Celery's Redis transport rule)
+# Keys of the ConfigMap that compose.env does not have, and the other way round, and why.
+K8S_ONLY_SETTINGS = {"HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY"}   # the Secret volume of api.yaml
+COMPOSE_ONLY_SETTINGS = {"HIMO_DATA_ROOTS": "/data"}               # ./data is mounted at /data
+SECRET_NAME = re.compile(r"PASSWORD|SECRET|TOKEN|API_KEYS|REDISCLI_AUTH")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -204,6 +228,177 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+class _Unset(Exception):
+    """A required compose variable (${VAR:?msg}) is unset or empty: compose refuses to start."""
+
+
+_COMPOSE_VAR = re.compile(r"\$(?:(\$)|\{(\w+)(?:(:?[-?])([^}]*))?\}|(\w+))")
+
+
+def _interpolate(value: str, env: dict[str, str]) -> str:
+    """Compose's variable interpolation: $$, $VAR, ${VAR}, ${VAR:-def}, ${VAR-def}, ${VAR:?err}, ${VAR?err}."""
+    def sub(m: re.Match) -> str:
+        dollar, name, op, arg, bare = m.groups()
+        if dollar:
+            return "$"
+        name = name or bare
+        v = env.get(name)
+        if op in (":?", "?") and (v is None or (op == ":?" and v == "")):
+            raise _Unset(f"{name}: {arg}")
+        if op in (":-", "-") and (v is None or (op == ":-" and v == "")):
+            return arg
+        return v or ""
+    return _COMPOSE_VAR.sub(sub, value)
+
+
+def _render(obj, env: dict[str, str]):
+    if isinstance(obj, str):
+        return _interpolate(obj, env)
+    if isinstance(obj, list):
+        return [_render(x, env) for x in obj]
+    if isinstance(obj, dict):
+        return {k: _render(v, env) for k, v in obj.items()}
+    return obj
+
+
+def _strings(obj):
+    if isinstance(obj, str):
+        yield obj
+    elif isinstance(obj, list):
+        for x in obj:
+            yield from _strings(x)
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            yield from _strings(k)
+            yield from _strings(v)
+
+
+def _compose_service_env(svc: dict) -> dict[str, str | None]:
+    """What a compose service's container gets: its env_file, then `environment` (which wins)."""
+    env: dict[str, str | None] = {}
+    if "env_file" in svc:
+        files = svc["env_file"] if isinstance(svc["env_file"], list) else [svc["env_file"]]
+        for f in files:
+            env.update(_env_file(ROOT / f))
+    e = svc.get("environment", {})
+    if isinstance(e, list):
+        e = dict((x.split("=", 1) + [None])[:2] for x in e)
+    env.update(e)
+    return env
+
+
+_K8S_VAR = re.compile(r"\$\((\w+)\)")
+
+
+def _k8s_env(container: dict, secret_values: dict[tuple[str, str], str]) -> dict[str, str]:
+    """A container's environment as the kubelet builds it: envFrom, then env in order, with $(VAR)
+    expanded from variables defined before (an undefined reference stays literally, as in Kubernetes)."""
+    cms = {d["metadata"]["name"]: d["data"] for _, d in ALL_DOCS if d["kind"] == "ConfigMap"}
+    env: dict[str, str] = {}
+    for src in container.get("envFrom", []):
+        env.update(cms[src["configMapRef"]["name"]])
+
+    def expand(v: str) -> str:
+        return _K8S_VAR.sub(lambda m: env.get(m.group(1), m.group(0)), v)
+
+    for e in container.get("env", []):
+        if "value" in e:
+            env[e["name"]] = expand(e["value"])
+        elif "secretKeyRef" in e.get("valueFrom", {}):
+            ref = e["valueFrom"]["secretKeyRef"]
+            env[e["name"]] = secret_values.get((ref["name"], ref["key"]), f"<{ref['name']}/{ref['key']}>")
+    return env
+
+
+def _k8s_args(container: dict, env: dict[str, str]) -> list[str]:
+    return [_K8S_VAR.sub(lambda m: env.get(m.group(1), m.group(0)), a) for a in _argv(container)]
+
+
+def _secret_sources(container: dict) -> dict[str, tuple[str, str]]:
+    """env name -> (Secret, key) for the container's secretKeyRef variables."""
+    out = {}
+    for e in container.get("env", []):
+        ref = e.get("valueFrom", {}).get("secretKeyRef")
+        if ref:
+            out[e["name"]] = (ref["name"], ref["key"])
+    return out
+
+
+def _example_secrets() -> dict[str, dict]:
+    return {d["metadata"]["name"]: d for _, d in ALL_DOCS if d["kind"] == "Secret"}
+
+
+def _label_selects(selector: dict, labels: dict) -> bool:
+    for k, v in selector.get("matchLabels", {}).items():
+        if labels.get(k) != v:
+            return False
+    for e in selector.get("matchExpressions", []):
+        key, op, values = e["key"], e["operator"], e.get("values", [])
+        if op == "In" and labels.get(key) not in values:
+            return False
+        if op == "NotIn" and key in labels and labels[key] in values:
+            return False
+        if op == "Exists" and key not in labels:
+            return False
+        if op == "DoesNotExist" and key in labels:
+            return False
+    return True
+
+
+ANYONE = "*"
+
+
+def _ingress_sources(policies: list[dict], workload: dict, port: int) -> set[str]:
+    """Who may open a TCP connection to `workload`'s pods on `port` under `policies` (one namespace):
+    the names of the workloads whose pods may, or ANYONE (no policy isolates the pods, a rule without
+    `from`, an ipBlock or a namespaceSelector: sources outside this namespace's workloads)."""
+    labels = workload["spec"]["template"]["metadata"]["labels"]
+    container_ports = {p.get("name"): p["containerPort"] for c in _containers(workload) for p in c.get("ports", [])}
+    selecting = [p for p in policies if p["kind"] == "NetworkPolicy"
+                 and "Ingress" in p["spec"].get("policyTypes", ["Ingress"])
+                 and _label_selects(p["spec"]["podSelector"], labels)]
+    if not selecting:
+        return {ANYONE}
+    allowed: set[str] = set()
+    for pol in selecting:
+        for rule in pol["spec"].get("ingress", []):
+            ports = rule.get("ports")
+            if ports and not any(
+                    pp.get("protocol", "TCP") == "TCP" and (
+                        "port" not in pp
+                        or (pp["port"] if isinstance(pp["port"], int) else container_ports.get(pp["port"])) == port
+                        or (isinstance(pp["port"], int) and pp["port"] <= port <= pp.get("endPort", pp["port"])))
+                    for pp in ports):
+                continue
+            peers = rule.get("from")
+            if not peers:
+                return {ANYONE}
+            for peer in peers:
+                if "ipBlock" in peer or "namespaceSelector" in peer or "podSelector" not in peer:
+                    allowed.add(ANYONE)
+                    continue
+                allowed |= {w["metadata"]["name"] for w in _workloads()
+                            if _label_selects(peer["podSelector"], w["spec"]["template"]["metadata"]["labels"])}
+    return allowed
+
+
+def _kustomized_docs() -> list[dict]:
+    listed = yaml.safe_load((K8S / "kustomization.yaml").read_text())["resources"]
+    return [d for p in listed for d in _load_docs(K8S / p)]
+
+
+def _devcluster_redis_argv() -> list[str]:
+    """The redis-server persistence/eviction options the recovery tests run with (services/devcluster.py),
+    as an argv of "--opt", "value" pairs read from its source (each must appear with one value only)."""
+    src = (ROOT / "services" / "devcluster.py").read_text()
+    argv = []
+    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy"):
+        values = set(re.findall(r'"' + opt + r'"\s*,\s*"([^"]*)"', src))
+        assert len(values) == 1, f"services/devcluster.py: cannot tell its Redis {opt} ({values or 'none'})"
+        argv += [opt, values.pop()]
+    return argv
 
 
 # --------------------------------------------------------------------------- Kubernetes: schemas
@@ -367,7 +562,8 @@ def test_api_probes_ports_and_command():
     example = _find("Secret", ref["name"])
     assert ref["key"] in example["stringData"]
     assert "REPLACE-ME" in example["stringData"][ref["key"]], "the example Secret must hold an obvious placeholder"
-    assert "$(HIMO_REDIS_URL)" in argv and "HIMO_REDIS_URL" in _configmap()
+    assert "--redis-url" not in argv, "the Redis URL carries the password: env HIMO_REDIS_URL, not argv"
+    assert "HIMO_REDIS_URL" in {e["name"] for e in c["env"]} and "HIMO_REDIS_URL" not in _configmap()
 
 
 def test_api_pdb_selects_the_api_and_allows_a_disruption():
@@ -391,7 +587,8 @@ def test_workers_command_probes_and_grace(name):
     assert argv[:2] == ["himo", "worker"]
     queues = _flag(argv, "--queues").split(",")
     assert _flag(argv, "--concurrency") == "1"
-    assert "$(HIMO_REDIS_URL)" == _flag(argv, "--redis-url")
+    assert "--redis-url" not in argv, "the Redis URL carries the password: env HIMO_REDIS_URL, not argv"
+    assert "HIMO_REDIS_URL" in {e["name"] for e in c["env"]}
     for probe in ("readinessProbe", "startupProbe", "livenessProbe"):
         code, _ = _ready_probe_code(c, probe)
         assert "HIMO_WORKER_READY_FILE" in code and "getmtime" in code
@@ -401,7 +598,8 @@ def test_workers_command_probes_and_grace(name):
     limit = int(cm["HIMO_TASK_TIME_LIMIT_S"])
     assert w["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > limit, \
         "warm shutdown must be allowed to outlast the longest task"
-    assert int(cm["HIMO_VISIBILITY_TIMEOUT_S"]) > limit, "tasks would be redelivered while still running"
+    assert int(cm["HIMO_VISIBILITY_TIMEOUT_S"]) >= limit + VISIBILITY_MARGIN_S, \
+        "tasks would be redelivered while still running"
     if name == "himo-worker":
         assert queues == ["himo.cpu", "himo.flow"]
         assert "replicas" not in w["spec"], "the HPA owns the replica count"
@@ -449,8 +647,33 @@ def test_env_references_resolve():
                 if res:
                     assert res["containerName"] == c["name"]
                     assert res["resource"].split(".", 1)[1] in c["resources"]["limits"]
+            defined: set[str] = set()
+            for e in c.get("env", []):  # $(VAR) expands only variables defined before it
+                for ref in _K8S_VAR.findall(e.get("value", "")):
+                    assert ref in defined, \
+                        f"{w['metadata']['name']}/{c['name']}: {e['name']} uses $({ref}) before it is defined"
+                defined.add(e["name"])
+            for ref in _K8S_VAR.findall(" ".join(_argv(c))):
+                assert ref in defined, f"{w['metadata']['name']}/{c['name']}: args use undefined $({ref})"
+        mounts = {m["name"] for c in _containers(w) for m in c.get("volumeMounts", [])}
+        for vol in w["spec"]["template"]["spec"].get("volumes", []):
+            assert vol["name"] in mounts, f"{w['metadata']['name']}: volume {vol['name']} is never mounted"
+            if "secret" in vol:
+                assert vol["secret"]["secretName"] in secrets, f"no example Secret {vol['secret']['secretName']}"
+                assert not vol["secret"].get("optional"), "a missing Secret must stop the pod, not degrade it"
+                assert vol["secret"].get("defaultMode", 0o644) & 0o007 == 0, "secret files world-readable"
     for d in _find("ConfigMap", "himo-config")["data"].values():
         assert isinstance(d, str), "ConfigMap values must be strings"
+
+
+_REDIS_UNITS = {"": 1, "b": 1, "k": 1e3, "kb": 2**10, "m": 1e6, "mb": 2**20, "g": 1e9, "gb": 2**30}
+_DOCKER_UNITS = {"": 1, "b": 1, "k": 2**10, "m": 2**20, "g": 2**30}
+
+
+def _bytes(value: str, units: dict) -> float:
+    m = re.fullmatch(r"([0-9.]+)([a-z]*)", str(value).lower())
+    assert m and m.group(2) in units, f"bad size {value!r}"
+    return float(m.group(1)) * units[m.group(2)]
 
 
 def test_redis_is_persistent_and_noeviction():
@@ -458,16 +681,211 @@ def test_redis_is_persistent_and_noeviction():
     c = _container(sts, "redis")
     args = c["args"]
     assert args[0] == "redis-server"
-    assert _flag(args, "--appendonly") == "yes" and _flag(args, "--appendfsync") == "everysec"
+    assert _flag(args, "--appendonly") == "yes" and _flag(args, "--appendfsync") == "always"
     assert _flag(args, "--maxmemory-policy") == "noeviction"
-    maxmem = _quantity(_flag(args, "--maxmemory").replace("gb", "G").replace("mb", "M"), _MEM)
+    maxmem = _bytes(_flag(args, "--maxmemory"), _REDIS_UNITS)
+    assert maxmem > 0, "maxmemory 0 = unlimited: Redis would grow until the OOM killer takes it"
     assert maxmem < 0.75 * _quantity(c["resources"]["limits"]["memory"], _MEM), "no headroom for AOF rewrite fork"
     (claim,) = sts["spec"]["volumeClaimTemplates"]
     mount = next(m for m in c["volumeMounts"] if m["name"] == claim["metadata"]["name"])
     assert mount["mountPath"] == _flag(args, "--dir")
     assert "redis-cli ping" in " ".join(c["readinessProbe"]["exec"]["command"])
     assert sts["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] >= 30
-    assert _configmap()["HIMO_REDIS_URL"].startswith(f"redis://{_find('Service', 'redis')['metadata']['name']}:6379/")
+    redis_svc = _find("Service", "redis")
+    assert [p["port"] for p in redis_svc["spec"]["ports"]] == [REDIS_PORT]
+    assert redis_svc["spec"].get("type", "ClusterIP") == "ClusterIP", "Redis must not leave the cluster"
+    for name in REDIS_CLIENTS:
+        env = _k8s_env(_container(_find("Deployment", name)), {REDIS_SECRET: "pw"})
+        url = urlsplit(env["HIMO_REDIS_URL"])
+        assert (url.scheme, url.hostname, url.port) == ("redis", redis_svc["metadata"]["name"], REDIS_PORT), name
+
+
+def test_deployed_redis_durability_matches_the_recovery_tests():
+    """services/README.md promises recovery "as deploy/ does": the tests prove it with devcluster's
+    Redis options, so compose and Kubernetes run the same persistence and eviction settings."""
+    tested = _devcluster_redis_argv()
+    deployed = {"compose": _compose()["services"]["redis"]["command"],
+                "k8s": _container(_find("StatefulSet", "redis"), "redis")["args"]}
+    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy"):
+        for where, argv in deployed.items():
+            assert _flag(argv, opt) == _flag(tested, opt), f"{where}: {opt} differs from services/devcluster.py"
+    assert _flag(tested, "--appendfsync") == "always", "the recovery tests no longer fsync every write: revisit"
+    for where, argv in deployed.items():
+        assert argv.count("--appendfsync") == 1 and argv.count("--maxmemory-policy") == 1, where
+        assert _bytes(_flag(argv, "--maxmemory"), _REDIS_UNITS) > 0, f"{where}: maxmemory unset"
+    for doc in ("deploy/README.md", "services/README.md"):
+        assert "appendfsync always" in (ROOT / doc).read_text(), f"{doc} should state appendfsync always"
+
+
+def test_k8s_redis_password_comes_from_one_secret_and_matches_every_url():
+    secrets = _example_secrets()
+    pw = "test-password-0123abcd"
+    values = {REDIS_SECRET: pw}
+    redis = _container(_find("StatefulSet", "redis"), "redis")
+    sources = _secret_sources(redis)
+    (var,) = [k for k, v in sources.items() if v == REDIS_SECRET]
+    assert _flag(_argv(redis), "--requirepass") == f"$({var})", "requirepass from the Secret, nothing literal"
+    env = _k8s_env(redis, values)
+    assert _flag(_k8s_args(redis, env), "--requirepass") == pw
+    assert env["REDISCLI_AUTH"] == pw, "the redis-cli probe must authenticate"
+    name, key = REDIS_SECRET
+    assert "REPLACE-ME" in secrets[name]["stringData"][key], "the example Secret must hold an obvious placeholder"
+    for wname in REDIS_CLIENTS:
+        c = _container(_find("Deployment", wname))
+        assert REDIS_SECRET in _secret_sources(c).values(), f"{wname}: not from the Secret {name}"
+        raw = next(e for e in c["env"] if e["name"] == "HIMO_REDIS_URL")
+        assert "value" in raw and _K8S_VAR.search(raw["value"]), \
+            f"{wname}: HIMO_REDIS_URL must be built from the Secret"
+        url = urlsplit(_k8s_env(c, values)["HIMO_REDIS_URL"])
+        assert url.password == pw, f"{wname}: HIMO_REDIS_URL does not carry Redis' password"
+        assert "--redis-url" not in _argv(c)
+    keda_auth = _find("TriggerAuthentication", "himo-redis")
+    assert [(t["parameter"], t["name"], t["key"]) for t in keda_auth["spec"]["secretTargetRef"]] == \
+        [("password", *REDIS_SECRET)]
+    (trigger,) = _find("ScaledObject", "himo-worker-gpu")["spec"]["triggers"]
+    assert trigger["authenticationRef"]["name"] == keda_auth["metadata"]["name"]
+
+
+def test_no_secret_in_configmap_compose_env_or_images():
+    for where, settings in (("configmap.yaml", _configmap()), ("compose.env", _env_file(COMPOSE_ENV))):
+        for k, v in settings.items():
+            assert not SECRET_NAME.search(k), f"{where}: {k} is a secret: use a Secret / required variable"
+            assert "@" not in urlsplit(v).netloc, f"{where}: {k} carries credentials"
+        assert "HIMO_REDIS_URL" not in settings, f"{where}: the Redis URL carries the password"
+    for w in _workloads():
+        for c in _containers(w):
+            secret_vars = set(_secret_sources(c))
+            for e in c.get("env", []):
+                if "value" not in e:
+                    continue
+                refs = set(_K8S_VAR.findall(e["value"]))
+                if SECRET_NAME.search(e["name"]):
+                    assert re.fullmatch(r"\$\(\w+\)", e["value"]) and refs <= secret_vars, \
+                        f"{w['metadata']['name']}: {e['name']} must come from a Secret"
+                netloc = urlsplit(e["value"]).netloc
+                if "@" in netloc:
+                    userinfo = netloc.rsplit("@", 1)[0]
+                    assert re.fullmatch(r"[\w-]*:\$\((\w+)\)", userinfo) and refs <= secret_vars, \
+                        f"{w['metadata']['name']}: {e['name']} has a literal credential"
+            for a in _argv(c):
+                assert not re.search(r"://[^/@]*:[^/@$]+@", a), f"{w['metadata']['name']}: credential in argv"
+    # compose: the password only ever as a required variable, never a literal or a default
+    for text in _strings(_compose()):
+        for m in re.finditer(r"\$\{?" + REDIS_PW + r"([^}]*)\}?", text):
+            assert m.group(0).startswith("${") and m.group(1).startswith(":?"), \
+                f"{m.group(0)}: use ${{{REDIS_PW}:?...}} so that it cannot be empty"
+        assert not re.search(r"redis://[^/@$]*:[^/@$]+@", text), \
+            f"literal Redis password in docker-compose.yml: {text}"
+    for name in ("Dockerfile.api", "Dockerfile.worker"):
+        for word, rest in _dockerfile(name):
+            if word in ("ENV", "ARG"):
+                assert not SECRET_NAME.search(rest) and "REDIS_URL" not in rest, f"{name}: secret baked in: {rest}"
+
+
+def test_grpc_tls_from_a_secret_volume_and_ops_settings():
+    api = _find("Deployment", "himo-api")
+    c = _container(api, "api")
+    cm = _configmap()
+    vols = {v["name"]: v for v in api["spec"]["template"]["spec"]["volumes"]}
+    secret_mounts = {m["mountPath"]: vols[m["name"]]["secret"]["secretName"]
+                     for m in c["volumeMounts"] if "secret" in vols[m["name"]]}
+    for key in ("HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY"):
+        path = Path(cm[key])
+        assert str(path.parent) in secret_mounts, f"{key}={path} is not in a Secret volume of the API"
+        secret = _example_secrets()[secret_mounts[str(path.parent)]]
+        assert path.name in secret["stringData"], f"{key}: {path.name} is not a key of {secret['metadata']['name']}"
+    assert next(m for m in c["volumeMounts"] if m["mountPath"] in secret_mounts).get("readOnly") is True
+    assert "HIMO_GRPC_TLS_CLIENT_CA" in (K8S / "configmap.yaml").read_text(), "document the mutual-TLS switch"
+    compose_env = _env_file(COMPOSE_ENV)
+    for where, settings in (("configmap.yaml", cm), ("compose.env", compose_env)):
+        assert settings["HIMO_GRPC_REFLECTION"] == "0", where
+        assert settings["HIMO_PROTECT_OPS"] == "1", f"{where}: /metrics and /docs need an API key"
+        assert float(settings["HIMO_HEADER_TIMEOUT_S"]) == 15, where
+    # every HIMO_* variable the deploy files set is one that services/config.py knows
+    known = set(re.findall(r"\bHIMO_[A-Z0-9_]+", (ROOT / "services" / "config.py").read_text())) | {REDIS_PW}
+    used = set(cm) | set(compose_env)
+    used |= {e["name"] for w in _workloads() for c in _containers(w) for e in c.get("env", [])}
+    used |= {k for n, s in _compose()["services"].items() for k in (s.get("environment") or {})}
+    unknown = sorted(u for u in used if u.startswith("HIMO_") and u not in known)
+    assert not unknown, f"settings services/config.py does not know: {unknown}"
+    readme = (DEPLOY / "README.md").read_text()
+    for var in ("HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY", "HIMO_GRPC_TLS_CLIENT_CA", "HIMO_GRPC_REFLECTION",
+                "HIMO_HEADER_TIMEOUT_S", "HIMO_PROTECT_OPS", REDIS_PW):
+        assert var in readme, f"deploy/README.md does not document {var}"
+
+
+def _settings_views() -> list[tuple[str, dict]]:
+    """Every place that sets HIMO_* values, and what each container ends up with."""
+    views = [("compose.env", _env_file(COMPOSE_ENV)), ("configmap.yaml", _configmap())]
+    for name, svc in _compose()["services"].items():
+        views.append((f"compose {name}: environment", {k: v for k, v in (svc.get("environment") or {}).items()}))
+        views.append((f"compose {name}: container", _compose_service_env(svc)))
+    for w in _workloads():
+        for c in _containers(w):
+            views.append((f"{w['metadata']['name']}/{c['name']}: env",
+                          {e["name"]: e["value"] for e in c.get("env", []) if "value" in e}))
+            views.append((f"{w['metadata']['name']}/{c['name']}: container",
+                          _k8s_env(c, {})))
+    return views
+
+
+def test_visibility_timeout_exceeds_time_limit_wherever_both_are_set():
+    both = 0
+    for where, env in _settings_views():
+        if env.get("HIMO_VISIBILITY_TIMEOUT_S") and env.get("HIMO_TASK_TIME_LIMIT_S"):
+            both += 1
+            vis, limit = int(env["HIMO_VISIBILITY_TIMEOUT_S"]), int(env["HIMO_TASK_TIME_LIMIT_S"])
+            assert vis >= limit + VISIBILITY_MARGIN_S, \
+                f"{where}: visibility timeout {vis} s <= time limit {limit} s + {VISIBILITY_MARGIN_S} s"
+        elif env.get("HIMO_VISIBILITY_TIMEOUT_S") or env.get("HIMO_TASK_TIME_LIMIT_S"):
+            assert "container" not in where, f"{where}: sets only one of visibility timeout / time limit"
+    assert both >= 2 + 3 + 3, "the settings never reached the containers"
+    for where, env in (("compose.env", _env_file(COMPOSE_ENV)), ("configmap.yaml", _configmap())):
+        assert (int(env["HIMO_TASK_TIME_LIMIT_S"]), int(env["HIMO_VISIBILITY_TIMEOUT_S"]),
+                int(env["HIMO_RESTORE_INTERVAL_S"])) == \
+            (DEPLOYED_TIME_LIMIT_S, DEPLOYED_VISIBILITY_S, DEPLOYED_RESTORE_S), where
+    bound = DEPLOYED_VISIBILITY_S + DEPLOYED_RESTORE_S
+    assert f"{bound} s" in (DEPLOY / "README.md").read_text(), f"deploy/README.md should state the {bound} s bound"
+
+
+def test_network_policies_isolate_redis_api_and_workers():
+    policies = [d for d in _kustomized_docs() if d["kind"] == "NetworkPolicy"]
+    redis = _find("StatefulSet", "redis")
+    assert _ingress_sources(policies, redis, REDIS_PORT) == REDIS_CLIENTS, "who may reach Redis on 6379"
+    assert _ingress_sources(policies, redis, 26379) == set(), "Redis: nothing but 6379"
+    api = _find("Deployment", "himo-api")
+    for port in (API_PORT, GRPC_PORT):
+        assert _ingress_sources(policies, api, port) == {ANYONE}, f"clients must reach the API on {port}"
+    assert _ingress_sources(policies, api, REDIS_PORT) == set(), "the API accepts only its HTTP and gRPC ports"
+    for name in ("himo-worker", "himo-worker-gpu"):
+        w = _find("Deployment", name)
+        assert _ingress_sources(policies, w, API_PORT) == set(), f"{name} needs no ingress"
+    for w in _workloads():
+        assert _ingress_sources(policies, w, 1) != {ANYONE}, f"{w['metadata']['name']} is not isolated"
+    # KEDA's own policy (keda-scaledobject.yaml) lets only the KEDA operator in, only on 6379
+    (keda_pol,) = [d for n, d in ALL_DOCS if n == "keda-scaledobject.yaml" and d["kind"] == "NetworkPolicy"]
+    assert _label_selects(keda_pol["spec"]["podSelector"], redis["spec"]["template"]["metadata"]["labels"])
+    (rule,) = keda_pol["spec"]["ingress"]
+    assert [p["port"] for p in rule["ports"]] == [REDIS_PORT]
+    (peer,) = rule["from"]
+    assert peer["namespaceSelector"]["matchLabels"] and peer["podSelector"]["matchLabels"], "KEDA operator pods only"
+
+
+def test_network_policy_check_is_not_vacuous():
+    policies = [d for d in _kustomized_docs() if d["kind"] == "NetworkPolicy"]
+    redis = _find("StatefulSet", "redis")
+    redis_pol = next(p for p in policies if p["metadata"]["name"] == "himo-redis")
+    others = [p for p in policies if p is not redis_pol]
+    open_from = copy.deepcopy(redis_pol)
+    del open_from["spec"]["ingress"][0]["from"]
+    any_ns = copy.deepcopy(redis_pol)
+    any_ns["spec"]["ingress"][0]["from"].append({"namespaceSelector": {}})
+    wide = copy.deepcopy(redis_pol)
+    wide["spec"]["ingress"][0]["from"] = [{"podSelector": {}}]
+    assert _ingress_sources(others, redis, REDIS_PORT) == {ANYONE}, "no policy: Redis open"
+    assert _ingress_sources(others + [open_from], redis, REDIS_PORT) == {ANYONE}
+    assert ANYONE in _ingress_sources(others + [any_ns], redis, REDIS_PORT)
+    assert _ingress_sources(others + [wide], redis, REDIS_PORT) == {w["metadata"]["name"] for w in _workloads()}
 
 
 # --------------------------------------------------------------------------- docker-compose.yml
@@ -510,13 +928,18 @@ def test_compose_structure():
         assert svcs[name]["env_file"] == "deploy/compose.env", name
         assert (ROOT / svcs[name]["env_file"]).is_file()
         assert svcs[name]["command"][0] == "himo"
-        assert _flag(svcs[name]["command"], "--redis-url") == _env_file(COMPOSE_ENV)["HIMO_REDIS_URL"]
+        assert "--redis-url" not in svcs[name]["command"], "the Redis URL carries the password: env, not argv"
+        assert "HIMO_REDIS_URL" in svcs[name]["environment"], name
 
     redis = svcs["redis"]
     assert redis["image"].startswith("redis:7")
     cmd = redis["command"]
-    assert _flag(cmd, "--appendonly") == "yes" and _flag(cmd, "--appendfsync") == "everysec"
+    assert _flag(cmd, "--appendonly") == "yes" and _flag(cmd, "--appendfsync") == "always"
     assert _flag(cmd, "--maxmemory-policy") == "noeviction"
+    maxmem = _bytes(_flag(cmd, "--maxmemory"), _REDIS_UNITS)
+    assert 0 < maxmem < 0.75 * _bytes(redis["deploy"]["resources"]["limits"]["memory"], _DOCKER_UNITS), \
+        "maxmemory unset, or no headroom for the AOF rewrite fork"
+    assert not {"ports", "network_mode"} & set(redis), "Redis must not be reachable from the host"
     vol = next(v for v in redis["volumes"] if v.endswith(":/data"))
     assert vol.split(":")[0] in c["volumes"], "redis data must be a named volume"
     assert "redis-cli ping" in " ".join(redis["healthcheck"]["test"])
@@ -551,13 +974,35 @@ def test_compose_structure():
 
 def test_compose_env_agrees_with_configmap():
     compose_env = _env_file(COMPOSE_ENV)
-    assert compose_env.pop("HIMO_DATA_ROOTS") == "/data"
-    assert compose_env == _configmap()
+    for key, value in COMPOSE_ONLY_SETTINGS.items():
+        assert compose_env.pop(key) == value
+    cm = dict(_configmap())
+    for key in K8S_ONLY_SETTINGS:
+        cm.pop(key)
+    assert compose_env == cm
     assert int(compose_env["HIMO_VISIBILITY_TIMEOUT_S"]) > int(compose_env["HIMO_TASK_TIME_LIMIT_S"])
 
 
+def test_compose_redis_password_is_required_and_consistent():
+    c = _compose()
+    base = {k: v for k, v in os.environ.items() if k != REDIS_PW}
+    for env in (base, {**base, REDIS_PW: ""}):
+        with pytest.raises(_Unset):  # compose refuses to start: no silently empty password
+            _render(c, env)
+    pw = "0123456789abcdef-test"
+    svcs = _render(c, {**base, REDIS_PW: pw})["services"]
+    redis = svcs["redis"]
+    assert _flag(redis["command"], "--requirepass") == pw
+    assert redis["environment"]["REDISCLI_AUTH"] == pw, "the health check's redis-cli must authenticate"
+    for name in COMPOSE_REDIS_CLIENTS:
+        url = urlsplit(_compose_service_env(svcs[name])["HIMO_REDIS_URL"])
+        assert (url.scheme, url.hostname, url.port, url.path) == ("redis", "redis", REDIS_PORT, "/0"), name
+        assert url.password == pw, f"{name}: HIMO_REDIS_URL does not carry Redis' password"
+    assert "HIMO_REDIS_URL" not in _env_file(COMPOSE_ENV), "compose.env is committed: no password there"
+
+
 def test_docker_compose_config():
-    env = {**os.environ, "HIMO_API_KEYS": "test-key"}
+    env = {**os.environ, "HIMO_API_KEYS": "test-key", REDIS_PW: "test-password"}
     docker = shutil.which("docker")
     if docker and subprocess.run([docker, "compose", "version"], capture_output=True).returncode == 0:
         argv = [docker, "compose", "-f", str(COMPOSE_FILE), "config", "-q"]
@@ -567,6 +1012,9 @@ def test_docker_compose_config():
         pytest.skip("neither the docker compose plugin nor docker-compose is installed")
     out = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
     assert out.returncode == 0, out.stderr
+    del env[REDIS_PW]
+    out = subprocess.run(argv, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    assert out.returncode != 0 and REDIS_PW in out.stderr, "compose must refuse to run without the Redis password"
 
 
 # --------------------------------------------------------------------------- Dockerfiles
@@ -701,22 +1149,31 @@ def test_api_healthcheck_command_behaves():
         server.server_close()
 
 
-def _redis_cli(port: int, *args: str) -> str:
-    out = subprocess.run(["redis-cli", "-p", str(port), *args], capture_output=True, text=True, timeout=10)
-    return out.stdout.strip()
+def _redis_cli(port: int, *args: str, password: str | None = None) -> str:
+    env = {k: v for k, v in os.environ.items() if k != "REDISCLI_AUTH"}
+    if password is not None:
+        env["REDISCLI_AUTH"] = password
+    out = subprocess.run(["redis-cli", "-p", str(port), *args], capture_output=True, text=True, timeout=10, env=env)
+    return (out.stdout + out.stderr).strip()
 
 
 @pytest.mark.parametrize("where", ["compose", "k8s"])
 def test_redis_command_line_persists_across_restart(where, tmp_path):
     if not (shutil.which("redis-server") and shutil.which("redis-cli")):
         pytest.skip("redis-server / redis-cli not installed")
+    pw = os.urandom(16).hex()
     if where == "compose":
-        argv = list(_compose()["services"]["redis"]["command"])
-        health = _compose()["services"]["redis"]["healthcheck"]["test"][1]
+        svcs = _render(_compose(), {**os.environ, REDIS_PW: pw})["services"]
+        argv = list(svcs["redis"]["command"])
+        container_env = {k: str(v) for k, v in svcs["redis"]["environment"].items()}
+        health = svcs["redis"]["healthcheck"]["test"][1]
+        client_url = _compose_service_env(svcs["api"])["HIMO_REDIS_URL"]
     else:
         c = _container(_find("StatefulSet", "redis"), "redis")
-        argv = list(c["args"])
+        container_env = _k8s_env(c, {REDIS_SECRET: pw})
+        argv = _k8s_args(c, container_env)
         health = c["readinessProbe"]["exec"]["command"][2]
+        client_url = _k8s_env(_container(_find("Deployment", "himo-api")), {REDIS_SECRET: pw})["HIMO_REDIS_URL"]
     port = _free_port()
     if "--dir" in argv:  # Redis chdirs while parsing --dir, so /data must go, not be overridden
         i = argv.index("--dir")
@@ -730,23 +1187,41 @@ def test_redis_command_line_persists_across_restart(where, tmp_path):
     def start() -> subprocess.Popen:
         proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         for _ in range(100):
-            if _redis_cli(port, "ping") == "PONG":
+            if _redis_cli(port, "ping", password=pw) == "PONG":
                 return proc
             time.sleep(0.05)
         proc.kill()
         pytest.fail("redis-server did not answer PONG")
 
+    def cfg(name: str) -> list[str]:
+        return _redis_cli(port, "config", "get", name, password=pw).split()
+
     proc = start()
     try:
-        assert subprocess.run(["sh", "-c", health], timeout=10).returncode == 0
-        assert _redis_cli(port, "config", "get", "appendonly").split() == ["appendonly", "yes"]
-        assert _redis_cli(port, "config", "get", "appendfsync").split() == ["appendfsync", "everysec"]
-        assert _redis_cli(port, "config", "get", "maxmemory-policy").split() == ["maxmemory-policy", "noeviction"]
-        assert _redis_cli(port, "rpush", "himo.flow", "job-1") == "1"
-        _redis_cli(port, "shutdown")
+        assert "NOAUTH" in _redis_cli(port, "ping"), "Redis answers without the password"
+        assert "WRONGPASS" in _redis_cli(port, "ping", password=pw + "x")
+        probe_env = {**{k: v for k, v in os.environ.items() if k != "REDISCLI_AUTH"}, **container_env}
+        assert subprocess.run(["sh", "-c", health], env=probe_env, timeout=10).returncode == 0, \
+            "the health check fails against the password-protected Redis"
+        assert cfg("appendonly") == ["appendonly", "yes"]
+        assert cfg("appendfsync") == ["appendfsync", "always"]
+        assert cfg("maxmemory-policy") == ["maxmemory-policy", "noeviction"]
+        assert int(cfg("maxmemory")[1]) == _bytes(_flag(argv, "--maxmemory"), _REDIS_UNITS) > 0
+        if sys.platform.startswith("linux") and shutil.which("ps"):
+            title = subprocess.run(["ps", "-o", "args=", "-p", str(proc.pid)], capture_output=True, text=True).stdout
+            assert title.strip() and pw not in title, "the password shows in the process list"
+        redis_py = pytest.importorskip("redis")
+        url = urlsplit(client_url)
+        local = url._replace(netloc=f"{url.netloc.rsplit('@', 1)[0]}@127.0.0.1:{port}").geturl()
+        client = redis_py.Redis.from_url(local, socket_timeout=5)
+        assert client.ping(), "the URL the API and workers get does not authenticate"
+        client.close()
+        assert _redis_cli(port, "rpush", "himo.flow", "job-1", password=pw) == "1"
+        _redis_cli(port, "shutdown", password=pw)
         proc.wait(timeout=10)
         proc = start()
-        assert _redis_cli(port, "lrange", "himo.flow", "0", "-1") == "job-1", "queued job lost on restart"
+        assert _redis_cli(port, "lrange", "himo.flow", "0", "-1", password=pw) == "job-1", \
+            "queued job lost on restart"
     finally:
         if proc.poll() is None:
             proc.terminate()

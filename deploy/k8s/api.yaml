@@ -2,9 +2,10 @@
 #  - liveness  /healthz: the process only (never restart pods because Redis or a worker is down)
 #  - readiness /readyz:  503 unless Redis is reachable, a worker consumes each queue and the
 #    estimator is loaded; unready pods leave the Service endpoints.
-#  - gRPC implements grpc.health.v1 with service "" tied to readiness, so a native probe
-#      readinessProbe: {grpc: {port: 50051}}
-#    can replace the httpGet one (one readiness probe per container; never use it for liveness).
+#  - gRPC implements grpc.health.v1 with service "" tied to readiness. It serves TLS here
+#    (HIMO_GRPC_TLS_*), which the kubelet's native gRPC probe cannot speak: keep the httpGet one.
+#  - Secrets: HIMO_API_KEYS (himo-api-keys), the Redis password (himo-redis) and the gRPC
+#    certificate (himo-grpc-tls, a volume): see secret-example.yaml. Ingress: networkpolicy.yaml.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -29,6 +30,8 @@ spec:
       labels:
         app.kubernetes.io/name: himo
         app.kubernetes.io/component: api
+      # HIMO_PROTECT_OPS=1: /metrics needs an API key, so the scrape job must send one
+      # (Prometheus scrape config: authorization: {credentials_file: ...}).
       annotations:
         prometheus.io/scrape: "true"
         prometheus.io/port: "8000"
@@ -58,8 +61,8 @@ spec:
           image: himo-api:0.1.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
-          args: ["serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051",
-                 "--redis-url", "$(HIMO_REDIS_URL)"]
+          # Redis: HIMO_REDIS_URL from env (below), not --redis-url
+          args: ["serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051"]
           ports:
             - name: http
               containerPort: 8000
@@ -69,6 +72,15 @@ spec:
             - configMapRef:
                 name: himo-config
           env:
+            # HIMO_REDIS_URL carries the password, so it is built here from the Secret himo-redis
+            # (never in the ConfigMap, never on the command line, where `ps` would show it)
+            - name: HIMO_REDIS_PASSWORD
+              valueFrom:
+                secretKeyRef:
+                  name: himo-redis
+                  key: HIMO_REDIS_PASSWORD
+            - name: HIMO_REDIS_URL
+              value: "redis://:$(HIMO_REDIS_PASSWORD)@redis:6379/0"   # the Service of redis.yaml
             - name: HIMO_API_KEYS
               valueFrom:
                 secretKeyRef:
@@ -114,13 +126,22 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            # HIMO_GRPC_TLS_CERT / _KEY (/ _CLIENT_CA) of configmap.yaml point into it
+            - name: grpc-tls
+              mountPath: /etc/himo/grpc-tls
+              readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             sizeLimit: 2Gi
+        - name: grpc-tls
+          secret:
+            secretName: himo-grpc-tls      # see secret-example.yaml; required on purpose
+            defaultMode: 0440              # root:fsGroup 10001, readable by the himo user only
 ---
 # REST and gRPC. gRPC runs over long-lived HTTP/2 connections, which a ClusterIP Service balances
 # per connection, not per call: clients should open several channels or use an L7 proxy/mesh.
+# No appProtocol on the gRPC port: it is HTTP/2 over TLS (HIMO_GRPC_TLS_*), not h2c.
 apiVersion: v1
 kind: Service
 metadata:
@@ -139,4 +160,3 @@ spec:
     - name: grpc
       port: 50051
       targetPort: grpc
-      appProtocol: kubernetes.io/h2c

@@ -2,7 +2,8 @@
 # kubectl kustomize deploy/k8s        (render only)
 #
 # Deliberately NOT in resources (tests/test_deploy.py checks that every other file is listed):
-#   secret-example.yaml      placeholder API keys: create the Secret himo-api-keys yourself (README)
+#   secret-example.yaml      placeholder API keys, Redis password, gRPC certificate: create the
+#                            Secrets himo-api-keys, himo-redis, himo-grpc-tls yourself (README)
 #   keda-scaledobject.yaml   needs the KEDA CRDs
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
@@ -13,6 +14,7 @@ labels:
     includeSelectors: false
 resources:
   - configmap.yaml
+  - networkpolicy.yaml
   - redis.yaml
   - api.yaml
   - api-pdb.yaml

@@ -1,7 +1,12 @@
-# Redis 7: Celery broker and job/result store. AOF persistence (appendfsync everysec) on a
-# PersistentVolumeClaim so queued jobs and results survive a restart; noeviction so that a full
-# Redis refuses writes instead of silently dropping jobs. maxmemory stays well under the memory
-# limit: an AOF rewrite forks, and copy-on-write needs headroom.
+# Redis 7: Celery broker and job/result store.
+#  - Password (requirepass) from the Secret himo-redis; only the API and worker pods may connect
+#    (networkpolicy.yaml). Not reachable from outside the cluster: ClusterIP Services only.
+#  - AOF with appendfsync always, on a PersistentVolumeClaim: every acknowledged write (a queued
+#    job, a finished stage) is on disk before Redis answers, the setting the recovery tests
+#    (services/devcluster.py) run with. everysec could lose the last second on a node crash.
+#  - maxmemory 2gb with noeviction: a full Redis refuses writes (the API answers 503 +
+#    Retry-After) instead of silently evicting jobs. maxmemory stays well under the memory limit:
+#    an AOF rewrite forks, and copy-on-write needs headroom.
 apiVersion: v1
 kind: Service
 metadata:
@@ -69,8 +74,20 @@ spec:
         - name: redis
           image: redis:7
           imagePullPolicy: IfNotPresent
-          args: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec",
-                 "--maxmemory-policy", "noeviction", "--maxmemory", "2gb", "--dir", "/data"]
+          # $(HIMO_REDIS_PASSWORD) is expanded by the kubelet from env below; Redis replaces its
+          # process title, so the password does not show in `ps`.
+          args: ["redis-server", "--appendonly", "yes", "--appendfsync", "always",
+                 "--maxmemory", "2gb", "--maxmemory-policy", "noeviction", "--dir", "/data",
+                 "--requirepass", "$(HIMO_REDIS_PASSWORD)"]
+          env:
+            - name: HIMO_REDIS_PASSWORD
+              valueFrom:
+                secretKeyRef:
+                  name: himo-redis          # see secret-example.yaml; required on purpose
+                  key: HIMO_REDIS_PASSWORD
+            # redis-cli (the readiness probe, kubectl exec) authenticates with REDISCLI_AUTH
+            - name: REDISCLI_AUTH
+              value: "$(HIMO_REDIS_PASSWORD)"
           ports:
             - name: redis
               containerPort: 6379

@@ -42,12 +42,20 @@ spec:
           image: himo-worker:0.1.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
-          args: ["worker", "--redis-url", "$(HIMO_REDIS_URL)",
-                 "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
+          args: ["worker", "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
           envFrom:
             - configMapRef:
                 name: himo-config
           env:
+            # HIMO_REDIS_URL carries the password, so it is built here from the Secret himo-redis
+            # (never in the ConfigMap, never on the command line, where `ps` would show it)
+            - name: HIMO_REDIS_PASSWORD
+              valueFrom:
+                secretKeyRef:
+                  name: himo-redis
+                  key: HIMO_REDIS_PASSWORD
+            - name: HIMO_REDIS_URL
+              value: "redis://:$(HIMO_REDIS_PASSWORD)@redis:6379/0"   # the Service of redis.yaml
             # one BLAS/torch thread pool sized to the CPU limit, not to the node's cores
             - name: OMP_NUM_THREADS
               valueFrom:
