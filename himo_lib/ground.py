@@ -36,7 +36,9 @@ def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float
     out = np.zeros(n, bool)
     if n == 0:
         return out
-    near = np.hypot(p[:, 0], p[:, 1]) <= max_range_m
+    # the raster spans at most (2·max_range_m / cell_m + 1)² cells whatever the input's extent
+    # (601² = 361k cells with the defaults): far or non-finite points never enter it
+    near = (np.hypot(p[:, 0], p[:, 1]) <= max_range_m) & np.isfinite(p[:, 2])
     if not near.any():
         return out
     q = p[near]

@@ -5,7 +5,8 @@ ICP-Flow baseline it improves on):
 
 1. **Ground removal**: the input's mask, else :func:`himo_lib.ground.ground_mask_grid`.
 2. **Clustering**: non-ground points within ``max_range_m`` are voxelised (``voxel_m``) and split
-   into 26-connected voxel components. The smeared or doubled copies of a moving object overlap,
+   into 26-connected voxel components (sparse: memory grows with the point count, never with the
+   coordinate extent). The smeared or doubled copies of a moving object overlap,
    so they land in one cluster.
 3. **Static screen**: a cluster whose points almost all have a point of *every* neighbour frame
    (ego motion removed) within ``static_screen_m`` is static and costs nothing more.
@@ -39,6 +40,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..errors import ConfigError
@@ -57,7 +60,7 @@ class RigidConfig:
     """Options of the ``rigid`` estimator; every one has a working default."""
 
     voxel_m: float = 0.6  #: clustering voxel edge, metres
-    max_range_m: float = 80.0  #: points farther (xy) get no object motion
+    max_range_m: float = 80.0  #: points farther (xy) get no object motion; far above/below: ignored
     min_cluster_points: int = 10
     max_speed_mps: float = 50.0
     min_speed_mps: float = 1.0  #: slower clusters are static
@@ -129,7 +132,11 @@ class RigidFlowEstimator:
             ground = ground_mask_grid(frame.points)
         p = frame.points
         reach = cfg.max_range_m + cfg.max_speed_mps * 0.3
-        index = np.nonzero(~ground & (np.hypot(p[:, 0], p[:, 1]) <= reach))[0]
+        # a box, not a cylinder: points more than ``reach`` above/below the sensor (sky, garbage
+        # such as z = 3 km, non-finite values of frames made with Frame.with_) are never
+        # clustered, so they cannot cost memory or renumber the clusters of the normal points
+        index = np.nonzero(~ground & (np.hypot(p[:, 0], p[:, 1]) <= reach)
+                           & (np.abs(p[:, 2]) <= reach))[0]
         pts = p[index].astype(np.float64)
         data = _FrameData(frame=frame, points=pts, times=frame.lidar_dt_s[index].astype(np.float64),
                           tree=cKDTree(pts), labels=self._clusters(pts), index=index)
@@ -139,16 +146,8 @@ class RigidFlowEstimator:
         return data
 
     def _clusters(self, pts: np.ndarray) -> np.ndarray:
-        """26-connected voxel components: (M,) label per point, 1..K."""
-        if pts.shape[0] == 0:
-            return np.zeros(0, np.int64)
-        ijk = np.floor(pts / self.cfg.voxel_m).astype(np.int64)
-        ijk -= ijk.min(axis=0)
-        shape = tuple(ijk.max(axis=0) + 1)
-        grid = np.zeros(shape, bool)
-        grid[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-        labels, _ = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
-        return labels[ijk[:, 0], ijk[:, 1], ijk[:, 2]].astype(np.int64)
+        """26-connected voxel components: (M,) label per point, 1..K (see :func:`voxel_components`)."""
+        return voxel_components(pts, self.cfg.voxel_m)
 
     # ------------------------------------------------------------------ estimate
     def estimate(self, window: FrameWindow) -> FlowEstimate:
@@ -421,6 +420,44 @@ class RigidFlowEstimator:
             if done:
                 break
         return v
+
+
+#: Voxel indices are clipped to ±this (±315 km at 0.6 m voxels): far beyond any valid point
+#: (:data:`himo_lib.types.MAX_COORD_M`), and small enough that the linear voxel key of
+#: :func:`voxel_components` cannot overflow int64 ((2**20 + 3)**3 < 2**63).
+_VOXEL_INDEX_LIMIT = 2**19
+#: The 13 "forward" offsets of the 26-neighbourhood; the other 13 are their mirror images.
+_HALF_OFFSETS = np.array([o for o in np.ndindex(3, 3, 3)
+                          if tuple(np.subtract(o, 1)) > (0, 0, 0)], np.int64) - 1
+
+
+def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
+    """26-connected components of the occupied ``voxel_m`` voxels: (M,) label per point, 1..K.
+
+    Sparse: memory and time grow with the number of points, never with the coordinate extent (a
+    dense grid over a cloud with one point 3 km up took 1.9 GB). Occupied voxels are sorted by a
+    linear key in C (raster) order and joined to their occupied neighbours; connected components
+    are then numbered in order of their first voxel, exactly like ``scipy.ndimage.label`` on the
+    dense grid, so results are unchanged.
+    """
+    if pts.shape[0] == 0:
+        return np.zeros(0, np.int64)
+    ijk = np.clip(np.floor(pts / voxel_m), -_VOXEL_INDEX_LIMIT, _VOXEL_INDEX_LIMIT).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    dims = ijk.max(axis=0) + 3  # one voxel of padding on each side: neighbour keys never wrap
+    key = ((ijk[:, 0] + 1) * dims[1] + (ijk[:, 1] + 1)) * dims[2] + (ijk[:, 2] + 1)
+    occupied, inverse = np.unique(key, return_inverse=True)
+    rows, cols = [], []
+    for di, dj, dk in _HALF_OFFSETS:
+        nkey = occupied + (di * dims[1] + dj) * dims[2] + dk
+        pos = np.minimum(np.searchsorted(occupied, nkey), occupied.size - 1)
+        hit = np.nonzero(occupied[pos] == nkey)[0]
+        rows.append(hit)
+        cols.append(pos[hit])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(occupied.size, occupied.size))
+    _, labels = connected_components(graph.tocsr(), directed=False)
+    return labels[inverse.reshape(-1)].astype(np.int64) + 1
 
 
 def _box_mask(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:
