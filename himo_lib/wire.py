@@ -334,9 +334,7 @@ def _period(header: Mapping[str, Any], override: Optional[float]) -> Optional[fl
     """The sensor period: the caller's override, else the header's ``sensor_period_s`` or
     ``sensor_hz`` (they must agree within 1 % when both are given), all in
     :data:`SENSOR_PERIOD_RANGE_S`."""
-    if override is not None:
-        return _check_period(override, "sensor_period_s")
-    period = hz = None
+    period = hz = None  # the body's values are validated even when the caller overrides them
     if header.get("sensor_period_s") is not None:
         period = _check_period(header["sensor_period_s"], "sensor_period_s")
     if header.get("sensor_hz") is not None:
@@ -345,6 +343,8 @@ def _period(header: Mapping[str, Any], override: Optional[float]) -> Optional[fl
     if period is not None and hz is not None and abs(period * hz - 1.0) > 0.01:
         raise InputError("sensor_hz", f"{hz:g} Hz disagrees with sensor_period_s {period:g} s",
                          "give only one of sensor_hz and sensor_period_s")
+    if override is not None:
+        return _check_period(override, "sensor_period_s")
     if period is not None:
         return period
     return None if hz is None else 1.0 / hz

@@ -32,11 +32,12 @@ import os
 import re
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any, Literal, Optional
 
 from fastapi import Depends, FastAPI, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 
@@ -50,6 +51,7 @@ from ..decode import DecodeFailure, DecodeSandbox
 from ..jobs import digest, job_view, make_dispatcher, new_job
 from ..store import TERMINAL, IdempotencyConflict, open_store
 from .metrics import ApiMetrics
+from .schema import RESULT, job_response, problems, scene_body
 
 log = logging.getLogger("himo.api")
 
@@ -140,6 +142,8 @@ class LimitsAndMetrics:
 
 
 ANONYMOUS = "anonymous"
+EstimatorName = Literal[tuple(REGISTRY)]  # type: ignore[valid-type]  # unknown names: 422 before any work
+PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
@@ -325,6 +329,26 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                 fix="retry after the Retry-After delay", code="store_unavailable",
                                 headers={"Retry-After": "5"}))
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _on_http(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # every method of the path, not only the first route's
+            from starlette.routing import Match
+
+            allowed = set()
+            for route in app.router.routes:
+                match, _ = route.matches({**request.scope, "method": "GET", "type": "http"})
+                if match != Match.NONE and getattr(route, "methods", None):
+                    try:
+                        if route.path_regex.match(request.url.path):
+                            allowed |= set(route.methods)
+                    except AttributeError:
+                        pass
+            headers["Allow"] = ", ".join(sorted(allowed))
+        title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
+        return _problem(Problem(exc.status_code, title, str(exc.detail), headers=headers or None,
+                                fix="see /docs for the routes" if exc.status_code in (404, 405) else ""))
+
     @app.exception_handler(Exception)
     async def _on_bug(request: Request, exc: Exception):  # a defect: never a traceback to the client
         log.exception("unhandled error on %s %s", request.method, request.url.path)
@@ -358,11 +382,15 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     app.state.readiness = readiness
 
+    V1 = problems(401, 403, 422, 429, 500, 503)  # every /v1 route: keys, limits, parameters, store
+
     @app.get("/healthz", tags=["health"], summary="Liveness: the process answers (checks nothing external)")
     async def healthz():
         return {"status": "ok", "version": __version__}
 
-    @app.get("/readyz", tags=["health"], summary="Readiness: store reachable, workers consuming, estimator loaded")
+    @app.get("/readyz", tags=["health"], summary="Readiness: store reachable, workers consuming, estimator loaded",
+             responses={503: {"description": "not ready (Retry-After); the JSON lists each check",
+                              "content": {"application/json": {}}}})
     async def readyz():
         ok, checks = await run_in_threadpool(readiness)
         return JSONResponse({"ready": ok, "mode": getattr(ctx.get("dispatcher"), "mode", None), "checks": checks},
@@ -381,13 +409,14 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     @app.get("/metrics", tags=["health"], summary="Prometheus metrics (API key needed when HIMO_PROTECT_OPS=1)",
              dependencies=[ops_auth] if protect else [],
-             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}, "description": "metrics"}})
+             responses={200: {"content": {CONTENT_TYPE_LATEST.split(";")[0]: {}}, "description": "metrics"},
+                        **(problems(401, 403) if protect else {})})
     async def prom():
         m = metrics_ref["m"]
         data = await run_in_threadpool(generate_latest, m.registry)
         return Response(data, media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/v1/estimators", tags=["jobs"], dependencies=[auth], summary="Available estimators")
+    @app.get("/v1/estimators", tags=["jobs"], dependencies=[auth], summary="Available estimators", responses=V1)
     async def estimators():
         return {"default": settings.estimator, "estimators": {k: DESCRIPTIONS.get(k, "") for k in REGISTRY}}
 
@@ -559,15 +588,16 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     @app.post("/v1/undistort", tags=["undistort"], dependencies=[auth], status_code=200,
               summary="Undistort a scene; 200 with the result within `wait`, else 202 with the job URL",
-              responses={202: {"description": "still running: poll the Location"},
-                         413: {"description": "body over the limit"}, 422: {"description": "invalid input"},
-                         503: {"description": "store down or queue full (Retry-After)"}})
+              response_class=Response, openapi_extra=scene_body(with_source=False),
+              responses={200: RESULT, 202: job_response("still running: poll the Location"),
+                         **V1, **problems(409, 413, 415)})
     async def undistort(request: Request,
-                        estimator: Optional[str] = Query(None, description=f"one of {', '.join(REGISTRY)}"),
-                        sensor_hz: Optional[float] = Query(None, gt=0, le=100, description="LiDAR rate; default from the scene"),
-                        wait: float = Query(30.0, ge=0, description="seconds to wait for the result"),
-                        eval_preset: Optional[str] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}"),
-                        metrics: bool = Query(True, description="compute CDE/MPE when the scene has ground truth")):
+                        estimator: Optional[EstimatorName] = Query(None, description=f"one of {', '.join(REGISTRY)}"),
+                        sensor_hz: Optional[float] = Query(None, ge=1, le=100, description="LiDAR rate (Hz); default from the scene"),
+                        wait: float = Query(30.0, ge=0, le=settings.wait_max_s, description="seconds to wait for the result"),
+                        eval_preset: Optional[PresetName] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}"),
+                        metrics: bool = Query(True, description="compute CDE/MPE when the scene has ground truth"),
+                        name: Optional[str] = Query(None, max_length=200, description="scene name (result file name)")):
         enc = _encoding(request)
         if wait > settings.wait_max_s:
             raise Problem(422, "Invalid parameter", f"wait must be ≤ {settings.wait_max_s} s", field="wait")
@@ -580,12 +610,16 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         return _accepted(request, job, True)
 
     @app.post("/v1/jobs", tags=["jobs"], dependencies=[auth], status_code=202,
-              summary="Submit a job: a scene upload, or JSON {source: path} of a file or directory of scenes")
+              summary="Submit a job: a scene upload, or JSON {source: path} of a file or directory of scenes",
+              openapi_extra=scene_body(with_source=True),
+              responses={200: job_response("the job an earlier request with this Idempotency-Key created", True),
+                         202: job_response("accepted: poll the Location", True), **V1, **problems(409, 413, 415)})
     async def submit_job(request: Request,
-                         estimator: Optional[str] = Query(None),
-                         sensor_hz: Optional[float] = Query(None, gt=0, le=100),
-                         eval_preset: Optional[str] = Query(None),
-                         metrics: bool = Query(True)):
+                         estimator: Optional[EstimatorName] = Query(None),
+                         sensor_hz: Optional[float] = Query(None, ge=1, le=100),
+                         eval_preset: Optional[PresetName] = Query(None),
+                         metrics: bool = Query(True),
+                         name: Optional[str] = Query(None, max_length=200, description="scene name (result file name)")):
         enc = _encoding(request)
         body = await request.body()
         if enc == wire.JSON:
@@ -606,9 +640,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(422, "Invalid parameter", f"unknown field(s) {sorted(extra)}", field=sorted(extra)[0],
                           fix=f"allowed fields: {sorted(allowed)}")
         hz = doc.get("sensor_hz")
-        if hz is not None and (not isinstance(hz, (int, float)) or isinstance(hz, bool) or not 0 < hz <= 100):
-            raise Problem(422, "Invalid parameter", f"sensor_hz must be a number in (0, 100], got {hz!r}",
-                          field="sensor_hz")
+        if hz is not None and (not isinstance(hz, (int, float)) or isinstance(hz, bool) or not 1 <= hz <= 100):
+            raise Problem(422, "Invalid parameter", f"sensor_hz must be a number in [1, 100], got {hz!r}",
+                          field="sensor_hz", fix="give the LiDAR rate in Hz, e.g. 10")
         renc = doc.get("response_encoding") or wire.HDF5
         if not isinstance(renc, str) or renc not in wire.CONTENT_TYPES:
             raise Problem(422, "Invalid parameter", f"unknown response_encoding {renc!r}", field="response_encoding",
@@ -684,11 +718,13 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                           fix="use the id returned when the job was submitted, with the same API key")
         return job
 
-    @app.get("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Job state, stage, progress, timings, error")
+    @app.get("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], operation_id="get_job", summary="Job state, stage, progress, timings, error",
+             responses={200: job_response("the job"), **V1, **problems(404)})
     async def get_job(request: Request, job_id: str):
         return job_view(await _own_job(request, job_id), _base(request))
 
-    @app.get("/v1/jobs/{job_id}/result", tags=["jobs"], dependencies=[auth], summary="The result of a finished job")
+    @app.get("/v1/jobs/{job_id}/result", tags=["jobs"], dependencies=[auth], operation_id="get_result", summary="The result of a finished job",
+             response_class=Response, responses={200: RESULT, **V1, **problems(404, 409, 410)})
     async def get_result(request: Request, job_id: str, item: Optional[int] = Query(None, ge=0)):
         job = await _own_job(request, job_id)
         n = len(job["items"])
@@ -698,10 +734,12 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                               fix=f"ask for one with ?item=0..{n - 1} (GET the job for their names)")
             item = 0
         if item >= n:
-            raise Problem(422, "Invalid parameter", f"item {item} out of range (0..{n - 1})", field="item")
+            raise Problem(404, "Not found", f"the job has no item {item} (items 0..{n - 1})", field="item",
+                          fix=f"ask for ?item=0..{n - 1}")
         return await _result_response(job, item)
 
-    @app.delete("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], summary="Cancel a job")
+    @app.delete("/v1/jobs/{job_id}", tags=["jobs"], dependencies=[auth], operation_id="cancel_job", summary="Cancel a job",
+                responses={200: job_response("the cancelled job"), **V1, **problems(404, 409)})
     async def cancel_job(request: Request, job_id: str):
         store = ctx["store"]
         job = await _own_job(request, job_id)
