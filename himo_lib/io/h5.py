@@ -224,9 +224,12 @@ def _scalar_attrs(h5file) -> dict:
         attrs[k] = v
     period = attrs.get("sensor_period_s")
     if period is not None:
-        if isinstance(period, bool) or not isinstance(period, (int, float)) or not 1e-3 <= float(period) <= 10.0:
-            raise InputError("@sensor_period_s", f"attribute must be a number of seconds in [0.001, 10], got {period!r}",
-                             "store the sweep period, e.g. 0.1 for a 10 Hz LiDAR (or pass sensor_hz)")
+        from ..wire import SENSOR_PERIOD_RANGE_S  # one bound for every encoding (1..100 Hz)
+
+        lo, hi = SENSOR_PERIOD_RANGE_S
+        if isinstance(period, bool) or not isinstance(period, (int, float)) or not lo <= float(period) <= hi:
+            raise InputError("@sensor_period_s", f"attribute must be a number of seconds in [{lo:g}, {hi:g}], "
+                             f"got {period!r}", "store the sweep period, e.g. 0.1 for a 10 Hz LiDAR (or pass sensor_hz)")
     return attrs
 
 
