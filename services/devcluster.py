@@ -2,7 +2,10 @@
 `himo serve` (uvicorn), all on loopback. Used by tests/test_service_cluster.py and
 benchmarks/service.py, and handy by hand::
 
-    python -m services.devcluster --workers 2      # prints the URL; Ctrl-C stops everything
+    python -m services.devcluster --workers 2      # prints the URL; Ctrl-C or SIGTERM stops everything
+
+Workers run under the restart loop of ``services.worker.celery_app.run_worker`` (what ``himo worker``
+runs), so a worker whose Celery process exits (e.g. ``Unrecoverable error`` from Redis) comes back.
 """
 
 from __future__ import annotations
@@ -37,16 +40,27 @@ class Redis:
         self.url = f"redis://127.0.0.1:{self.port}/0"
 
     def start(self) -> None:
+        log = open(self.dir / "redis.log", "a")
         self.proc = subprocess.Popen([REDIS, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.dir),
                                       "--appendonly", "yes", "--appendfsync", "always", "--save", "",
-                                      "--maxmemory-policy", "noeviction"],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        until(lambda: subprocess.run(["redis-cli", "-p", str(self.port), "ping"], capture_output=True,
-                                      text=True).stdout.strip() == "PONG", 10, "redis up")
+                                      "--maxmemory-policy", "noeviction", "--logfile", ""],
+                                     stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        until(lambda: self.cli("ping") == "PONG", 30, "redis up")
+
+    def cli(self, *args: str) -> str:
+        return subprocess.run(["redis-cli", "-p", str(self.port), *args], capture_output=True, text=True,
+                              timeout=30).stdout.strip()
+
+    def client(self):
+        import redis
+
+        return redis.Redis.from_url(self.url, socket_timeout=10)
 
     def kill(self) -> None:
-        self.proc.kill()
-        self.proc.wait()
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+        if self.proc is not None:
+            self.proc.wait()
 
 
 def until(pred, timeout: float, what: str, every: float = 0.1):
@@ -65,7 +79,12 @@ def until(pred, timeout: float, what: str, every: float = 0.1):
 class Cluster:
     """``redis`` (started with :meth:`start`), workers by name, and the API (``embedded=True``: no Redis)."""
 
+    #: every cluster made in this process (tests print the logs of those a failed test used)
+    registry: list["Cluster"] = []
+
     def __init__(self, tmp: Path, env: Optional[dict] = None, embedded: bool = False) -> None:
+        Cluster.registry.append(self)
+        self.stopped = False
         self.tmp = tmp
         self.extra_env = dict(env or {})
         self.embedded = embedded
@@ -81,16 +100,20 @@ class Cluster:
         return {**os.environ, **self.extra_env, "HIMO_DATA_ROOTS": str(self.tmp / "data"), "PYTHONUNBUFFERED": "1"}
 
     def start_worker(self, name: str) -> subprocess.Popen:
-        log = open(self.tmp / f"worker-{name}.log", "w")
-        p = subprocess.Popen([HIMO, "worker", "--redis-url", self.redis.url, "-c", "1", "--name", f"{name}@test",
-                              "--log-level", "info"], env={**self.env(), "HIMO_WORKER_READY_FILE": str(self.tmp / f"ready-{name}")},
+        log = open(self.tmp / f"worker-{name}.log", "a")
+        p = subprocess.Popen([sys.executable, "-m", "services.worker.celery_app", "--redis-url", self.redis.url,
+                              "-c", "1", "--name", f"{name}@test", "--log-level", "info"],
+                             env={**self.env(), "HIMO_WORKER_READY_FILE": str(self.tmp / f"ready-{name}")},
                              stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         self.workers[name] = p
         return p
 
     def kill_worker(self, name: str) -> None:
         p = self.workers.pop(name)
-        os.killpg(p.pid, signal.SIGKILL)  # the whole worker: parent and pool child, as a machine loss
+        try:
+            os.killpg(p.pid, signal.SIGKILL)  # the whole worker: supervisor, Celery, pool child, as a machine loss
+        except ProcessLookupError:
+            pass
         p.wait()
 
     def start_api(self) -> None:
@@ -112,20 +135,44 @@ class Cluster:
             return r.status_code == 200 and sum(r.json()["checks"]["workers"]["detail"].values()) >= 2 * n_workers
         until(ok, 60, f"{n_workers} workers ready", every=0.3)
 
+    def pids(self) -> list[int]:
+        """Every process this cluster started and their descendants (alive now)."""
+        roots = [p.pid for p in self.workers.values()] + [x.pid for x in (self.api, self.redis.proc) if x is not None]
+        return [d for r in roots for d in [r, *descendants(r)]]
+
     def stop(self) -> None:
+        self.stopped = True
         for name in list(self.workers):
             self.kill_worker(name)
         if self.api is not None:
-            self.api.send_signal(signal.SIGTERM)
+            if self.api.poll() is None:
+                self.api.send_signal(signal.SIGTERM)
             try:
                 self.api.wait(20)
             except subprocess.TimeoutExpired:
-                self.api.kill()
+                try:
+                    os.killpg(self.api.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                self.api.wait()
         if self.redis.proc is not None:
             self.redis.kill()
 
-    def logs(self) -> str:
-        return "\n".join(f"--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted(self.tmp.glob("*.log")))
+    def logs(self, tail: int = 6000) -> str:
+        """The end of every log of every process it started (API, workers, redis-server)."""
+        files = sorted(self.tmp.glob("*.log")) + sorted((self.tmp / "redis").glob("*.log"))
+        return "\n".join(f"--- {p.name}\n{p.read_text(errors='replace')[-tail:]}" for p in files)
+
+
+def descendants(pid: int) -> list[int]:
+    """All descendants of ``pid`` (children first)."""
+    out, todo = [], [pid]
+    while todo:
+        kids = [int(x) for x in subprocess.run(["pgrep", "-P", str(todo.pop())], capture_output=True,
+                                                 text=True).stdout.split()]
+        out += kids
+        todo += kids
+    return out
 
 
 def child_pid(parent: int) -> int:
@@ -134,26 +181,46 @@ def child_pid(parent: int) -> int:
     return int(out[0]) if out else -1
 
 
-def main() -> None:  # pragma: no cover - manual use
+class _Stop(BaseException):
+    pass
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    """Start the stack; SIGTERM, SIGINT (Ctrl-C) or SIGHUP stop every process it started, also
+    while it is still starting. Prints ``HiMo at URL`` once ready."""
     import argparse
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--workers", type=int, default=2)
-    args = ap.parse_args()
-    c = Cluster(Path(tempfile.mkdtemp(prefix="himo-dev-")))
-    c.redis.start()
-    c.start_api()
-    for k in range(args.workers):
-        c.start_worker(f"w{k}")
-    c.ready(args.workers)
-    print(f"HiMo at {c.url} (redis {c.redis.url}); logs in {c.tmp}; Ctrl-C to stop", flush=True)
+    ap.add_argument("--dir", type=Path, default=None, help="where logs and Redis data go (default: a temp dir)")
+    args = ap.parse_args(argv)
+
+    def on_signal(sig, _frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one stop at a time
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        raise _Stop(sig)
+
+    for s in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(s, on_signal)
+    d = args.dir or Path(tempfile.mkdtemp(prefix="himo-dev-"))
+    d.mkdir(parents=True, exist_ok=True)
+    c = Cluster(d)
     try:
+        c.redis.start()
+        c.start_api()
+        for k in range(args.workers):
+            c.start_worker(f"w{k}")
+        c.ready(args.workers)
+        print(f"HiMo at {c.url} (redis {c.redis.url}); logs in {c.tmp}; Ctrl-C to stop", flush=True)
         while True:
             time.sleep(1)
-    except KeyboardInterrupt:
+    except _Stop:
         pass
     finally:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         c.stop()
+        print("HiMo stopped", flush=True)
 
 
 if __name__ == "__main__":

@@ -50,13 +50,18 @@ from himo_lib.ground import ensure_ground_mask
 from himo_lib.types import FrameResult, Scene, SceneResult
 
 from .config import QUEUE_CPU, QUEUE_FLOW, Settings
-from .store import TERMINAL, Store
+from .store import TERMINAL, BlobBudgetExceeded, JobFinished, Store
 
 log = logging.getLogger("himo.jobs")
 
 STAGES = ("ground", "flow", "compensate", "metrics")
 STAGE_QUEUE = {"ground": QUEUE_CPU, "flow": QUEUE_FLOW, "compensate": QUEUE_CPU, "metrics": QUEUE_CPU}
+NEXT_STAGE = {"ground": "flow", "flow": "compensate", "compensate": "metrics", "metrics": None}
 CODE_VERSION = f"himo-{LIB_VERSION}"
+#: a stage execution holds ``himo:lease:{job}:{item}:{stage}`` for this long, renewed every quarter
+#: of it while it runs: a duplicate delivery (visibility-timeout restore of a task still running)
+#: is not executed while the lease lives; a SIGKILLed worker's lease lapses within this time
+LEASE_TTL_MS = int(float(os.environ.get("HIMO_LEASE_TTL_S") or 10) * 1000)
 
 
 class Stop(Exception):
@@ -65,6 +70,15 @@ class Stop(Exception):
 
 class Expired(Exception):
     """An intermediate blob is gone (TTL shorter than the queue): fail clearly rather than loop."""
+
+
+class StageBusy(Exception):
+    """Another live execution holds this stage's lease (this delivery is a duplicate): re-check
+    after ``retry_in_s`` instead of running it twice."""
+
+    def __init__(self, retry_in_s: float) -> None:
+        super().__init__(f"stage is running elsewhere; re-check in {retry_in_s:.1f} s")
+        self.retry_in_s = retry_in_s
 
 
 def digest(*parts: Any) -> str:
@@ -179,9 +193,36 @@ class WorkerEnv:
 
 # ------------------------------------------------------------------------------ stages
 
-def _arrays_blob(env: WorkerEnv, key: str, scene: Scene, per_frame: list[dict]) -> None:
+def _put(env: WorkerEnv, job: dict, i: int, key: str, data: bytes, kind: str = "t") -> None:
+    """Store a stage output held by the job (counted against its blob budget; intermediates are
+    deleted when the item ends, results kept for ``result_ttl_s``)."""
+    ttl = env.settings.result_ttl_s if kind == "k" else env.settings.blob_ttl_s
+    try:
+        env.store.put_job_blob(job["id"], i, key, data, ttl, env.settings.max_blob_bytes_per_job, kind=kind)
+    except JobFinished as exc:
+        raise Stop("job finished") from exc
+
+
+def _have(env: WorkerEnv, job: dict, i: int, key: str, kind: str = "t") -> bool:
+    """Whether output ``key`` exists; if so the job holds it from now on (it outlives other jobs)."""
+    ttl = env.settings.result_ttl_s if kind == "k" else 0
+    return env.store.claim_blob(job["id"], i, key, env.settings.max_blob_bytes_per_job, kind=kind, ttl_s=ttl)
+
+
+def stage_keys(job: dict, i: int) -> dict[str, str]:
+    """The content-addressed output keys of item ``i``'s stages (what each stage computes)."""
+    params = job["params"]
+    g = digest(job["items"][i]["digest"], "ground", CODE_VERSION)
+    f = digest(g, "flow", params["estimator"], CODE_VERSION)
+    c = digest(f, "compensate", CODE_VERSION)
+    r = digest(c, "result", params["response_encoding"], params.get("eval_preset"), params.get("metrics", True),
+               CODE_VERSION)
+    return {"ground": g, "flow": f, "compensate": c, "result": r}
+
+
+def _arrays_blob(env: WorkerEnv, job: dict, i: int, key: str, scene: Scene, per_frame: list[dict]) -> None:
     header = {"kind": "arrays", "frames": [{"key": f.key} for f in scene.frames]}
-    env.store.put_blob(key, wire.pack_arrays(header, per_frame), env.settings.blob_ttl_s)
+    _put(env, job, i, key, wire.pack_arrays(header, per_frame))
     env.cached(key, per_frame)
 
 
@@ -205,12 +246,14 @@ def _check_live(env: WorkerEnv, job_id: str) -> None:
 
 
 def _stage_ground(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
-    item = job["items"][i]
-    key = digest(item["digest"], "ground", CODE_VERSION)
-    if not env.store.has_blob(key):
+    keys = stage_keys(job, i)
+    key = keys["ground"]
+    if _have(env, job, i, keys["result"], kind="k"):  # the same request before: no stage recomputes
+        return {**ctx, "ground": key, "reuse": True}
+    if not _have(env, job, i, key):
         scene = env.scene(job, i)
         masks = [{"ground_mask": np.asarray(ensure_ground_mask(f), bool)} for f in scene.frames]
-        _arrays_blob(env, key, scene, masks)
+        _arrays_blob(env, job, i, key, scene, masks)
     return {**ctx, "ground": key}
 
 
@@ -226,7 +269,7 @@ def _scene_with_ground(env: WorkerEnv, job: dict, i: int, ground_key: str) -> Sc
 def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     est_name = job["params"]["estimator"]
     key = digest(ctx["ground"], "flow", est_name, CODE_VERSION)
-    if not env.store.has_blob(key):
+    if not ctx.get("reuse") and not _have(env, job, i, key):
         scene = _scene_with_ground(env, job, i, ctx["ground"])
         est = env.estimator(est_name)
         out, per_frame = [], []
@@ -240,21 +283,21 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
                         "dynamic_est": np.asarray(fe.dynamic, bool)})
             env.store.update_job(job["id"], **{f"item_progress:{i}": {
                 "stage": "flow", "frames_done": t + 1, "frames_total": len(scene)}})
-        _arrays_blob(env, key, scene, out)
+        _arrays_blob(env, job, i, key, scene, out)
         ctx = {**ctx, "flow_per_frame_s": per_frame}
     return {**ctx, "flow": key}
 
 
 def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     key = digest(ctx["flow"], "compensate", CODE_VERSION)
-    if not env.store.has_blob(key):
+    if not ctx.get("reuse") and not _have(env, job, i, key):
         scene = env.scene(job, i)
         flows = _load_arrays(env, ctx["flow"])
         out = []
         for f, fl in zip(scene.frames, flows):
             pts, d = compensate_points(f.points, fl["flow_est"], f.lidar_dt_s, scene.sensor_period_s)
             out.append({"lidar_undistorted": pts, "comp_dis": d})
-        _arrays_blob(env, key, scene, out)
+        _arrays_blob(env, job, i, key, scene, out)
     return {**ctx, "compensate": key}
 
 
@@ -265,9 +308,8 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
                  CODE_VERSION)
     report_key = key + ".report"
     report, nbytes = None, None
-    if env.store.has_blob(key):  # a redelivery, or the same request before: reuse both
-        env.store.touch_blob(key, env.settings.result_ttl_s)
-        raw = env.store.get_blob(report_key)
+    if _have(env, job, i, key, kind="k"):  # a redelivery, or the same request before: reuse both
+        raw = env.store.get_blob(report_key) if _have(env, job, i, report_key, kind="k") else None
         report = json.loads(raw) if raw else None
     else:
         scene = env.scene(job, i)
@@ -282,7 +324,7 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
                                  label=params["estimator"])
             base = evaluate_scene(scene, None, None, cfg=cfg, label="ego-motion only")
             report = {"after": rep.to_json(), "before": base.to_json()}
-            env.store.put_blob(report_key, json.dumps(report).encode(), env.settings.result_ttl_s)
+            _put(env, job, i, report_key, json.dumps(report).encode(), kind="k")
         frames = tuple(FrameResult(key=f.key, points_undistorted=c["lidar_undistorted"], comp_dis=c["comp_dis"],
                                    flow_est=fl["flow_est"], dynamic=fl["dynamic_est"])
                        for f, c, fl in zip(scene.frames, comps, flows))
@@ -292,7 +334,7 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
                              timings_s={"flow_per_frame": per_frame, "flow_total": float(sum(per_frame))})
         src = env.input_bytes(job["items"][i]) if enc == wire.HDF5 else None
         data = wire.encode_result(result, enc, source=src, scene=scene, report=report)
-        env.store.put_blob(key, data, env.settings.result_ttl_s)
+        _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
     fields = {f"item_result:{i}": {"key": key, "content_type": enc, "bytes": nbytes}}
     if report is not None:
@@ -312,6 +354,7 @@ def _finish_item(store: Store, settings: Settings, job: dict, i: int, error: Opt
         store.update_job(job["id"], **{f"item_error:{i}": error})
     if not store.setnx_field(job["id"], f"item_done:{i}", time.time()):
         return
+    store.release_blobs(job["id"], i)  # its input and intermediates; the result stays
     failed = store.incr(job["id"], "items_failed", 1 if error is not None else 0)
     done = store.incr(job["id"], "items_done")
     n = len(job["items"])
@@ -332,21 +375,68 @@ _STAGE_FNS = {"ground": _stage_ground, "flow": _stage_flow, "compensate": _stage
               "metrics": _stage_metrics}
 
 
-def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]:
+class _Lease:
+    """Renews a stage lease from a daemon thread while the stage runs (a quarter of its TTL)."""
+
+    def __init__(self, store: Store, job_id: str, i: int, stage: str, token: str) -> None:
+        self.args = (job_id, i, stage, token, LEASE_TTL_MS)
+        self.store = store
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, name="himo-lease", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.wait(LEASE_TTL_MS / 4000):
+            try:
+                if not self.store.renew_stage(*self.args):
+                    log.warning("lease of %s lost (expired): a duplicate may run", self.args[:3])
+            except Exception as exc:  # store down: the lease lapses, a redelivery may take over
+                log.warning("lease renewal failed: %s", exc)
+
+    def __enter__(self) -> "_Lease":
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+
+
+def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[str] = None) -> Optional[dict]:
     """Run one stage of one item. Returns the context for the next stage, or None to stop the chain.
 
+    At most one execution of a (job, item, stage) runs at a time: it holds a lease with a
+    heartbeat. A delivery that finds a live lease raises :class:`StageBusy` (the caller re-checks
+    later, it is not counted); one that finds the stage done is a duplicate and is dropped when
+    the next stage has started (else it continues the chain, uncounted). ``token`` identifies the
+    delivery: a retry of the same delivery (transient store error) is not a new attempt.
+
     Input and configuration errors fail the job (never retried); transient store errors propagate
-    so the caller (Celery autoretry) retries; after ``max_attempts`` executions of the same stage
-    (e.g. an input that kills its worker) the job is failed and dead-lettered.
+    so the caller retries; after ``max_attempts`` executions of the same stage (e.g. an input that
+    kills its worker) the job is failed and dead-lettered.
     """
     if ctx is None:  # an earlier stage stopped the chain
         return None
     job_id, i = ctx["job_id"], ctx["item"]
     store = env.store
     job = store.get_job(job_id)
-    if job is None or job["state"] in TERMINAL:
+    if job is None or job["state"] in TERMINAL or job.get(f"item_done:{i}"):
         return None
-    attempts = store.incr(job_id, f"attempts:{i}:{stage}")
+    token = token or f"{env.worker_id}:{uuid.uuid4().hex[:12]}"
+    status, n = store.acquire_stage(job_id, i, stage, token, LEASE_TTL_MS)
+    if status == "gone":
+        return None
+    if status == "busy":
+        raise StageBusy(max(0.5, min(n / 1000, LEASE_TTL_MS / 1000)))
+    if status == "done":
+        nxt = NEXT_STAGE[stage]
+        if nxt is None or f"attempts:{i}:{nxt}" in job or f"stage_done:{i}:{nxt}" in job:
+            return None  # a duplicate delivery: the chain went on from the first one
+        # the first execution may have died between finishing and sending the next stage: go on
+        # (uncounted; the outputs exist, so this only looks them up)
+        try:
+            return _STAGE_FNS[stage](env, job, i, ctx)
+        except (Stop, HimoError, Expired, BlobBudgetExceeded):
+            return None
+    attempts = n
     if attempts > 1:
         store.inc_stat("task_redeliveries_total", 1, stage=stage)
     if attempts > env.settings.max_attempts:
@@ -356,14 +446,18 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]
         _finish_item(store, env.settings, {**job, "stage": stage}, i,
                      {"code": "dead_letter", "field": f"items[{i}]", "problem": reason, "item": i,
                       "fix": "inspect the input; it may be too large for a worker"})
+        store.end_stage(job_id, i, stage, token, False)
         return None
     if job["state"] == "queued":
         store.set_state(job_id, "running", stage=stage, started_at=time.time(), worker=env.worker_id)
     else:
         store.update_job(job_id, stage=stage, worker=env.worker_id)
     t0 = time.perf_counter()
+    done, release = False, True
     try:
-        out = _STAGE_FNS[stage](env, job, i, ctx)
+        with _Lease(store, job_id, i, stage, token):
+            out = _STAGE_FNS[stage](env, job, i, ctx)
+        done = True
     except Stop:
         return None
     except HimoError as exc:
@@ -374,6 +468,22 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv) -> Optional[dict]
             "code": "expired", "field": None, "problem": f"intermediate result {exc} expired", "item": i,
             "fix": "resubmit; raise HIMO_BLOB_TTL_S for long queues"})
         return None
+    except BlobBudgetExceeded as exc:
+        _finish_item(store, env.settings, {**job, "stage": stage}, i, {
+            "code": "too_large", "field": f"items[{i}]", "problem": str(exc), "item": i,
+            "fix": "split the scene into shorter logs, or raise HIMO_MAX_BLOB_BYTES_PER_JOB"})
+        return None
+    except Exception as exc:
+        from redis.exceptions import RedisError
+
+        release = not isinstance(exc, RedisError)  # transient: the same delivery retries, lease kept
+        raise
+    finally:
+        if release:
+            try:
+                store.end_stage(job_id, i, stage, token, done)
+            except Exception as exc:  # store down: the lease lapses by itself
+                log.warning("could not end the lease of %s/%d/%s: %s", job_id, i, stage, exc)
     dt = time.perf_counter() - t0
     frames, points = _size(env, job, i)
     store.observe_stage(stage, dt, frames, points)

@@ -13,6 +13,10 @@ key                             type   content
 ``himo:worker:{id}``            str    worker child heartbeat JSON (TTL 15 s)
 ``himo:stats``                  hash   counters and stage-duration histogram buckets
 ``himo:done:{id}``              chan   published when the job reaches a final state
+``himo:lease:{id}:{i}:{stage}`` str    token of the worker executing that stage (short TTL, heartbeat)
+``himo:jobblobs:{id}``          hash   blob key → "{item}|{kind}" of the job's inputs and intermediates
+``himo:jobbytes:{id}``          str    bytes of claim-check blobs the job holds (bounded per job)
+``himo:blobrefs:{key}``         set    jobs that hold blob ``key`` (it is deleted when none does)
 ==============================  =====  ===========================================================
 
 The in-memory store mirrors it for embedded mode (one process, nothing persisted).
@@ -29,8 +33,12 @@ TERMINAL = ("succeeded", "failed", "cancelled")
 ACTIVE = ("queued", "running")
 STAGE_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
 
-__all__ = ["Store", "RedisStore", "MemoryStore", "IdempotencyConflict", "TERMINAL", "ACTIVE",
-           "STAGE_BUCKETS", "open_store"]
+__all__ = ["Store", "RedisStore", "MemoryStore", "IdempotencyConflict", "BlobBudgetExceeded", "JobFinished",
+           "TERMINAL", "ACTIVE", "STAGE_BUCKETS", "open_store"]
+
+#: grace period of an input blob after its last job released it (an identical upload may be between
+#: its ``put_blob`` and its ``create_job``)
+INPUT_GRACE_S = 60
 
 
 class IdempotencyConflict(Exception):
@@ -39,6 +47,19 @@ class IdempotencyConflict(Exception):
     def __init__(self, job_id: str) -> None:
         super().__init__(job_id)
         self.job_id = job_id
+
+
+class BlobBudgetExceeded(Exception):
+    """A job would hold more claim-check bytes in the store than ``max_blob_bytes_per_job`` (→ 413)."""
+
+    def __init__(self, job_id: str, used: int, requested: int, limit: int) -> None:
+        super().__init__(f"job {job_id} would hold {used + requested} bytes of blobs in the store "
+                         f"(limit {limit}: HIMO_MAX_BLOB_BYTES_PER_JOB)")
+        self.job_id, self.used, self.requested, self.limit = job_id, used, requested, limit
+
+
+class JobFinished(Exception):
+    """A stage tried to store an output for a job that already reached a final state."""
 
 
 def _stat_field(name: str, **labels) -> str:
@@ -66,6 +87,23 @@ class Store:
     def get_blob(self, key: str) -> Optional[bytes]: raise NotImplementedError
     def has_blob(self, key: str) -> bool: raise NotImplementedError
     def touch_blob(self, key: str, ttl_s: int) -> None: raise NotImplementedError
+    # blobs held by a job: counted against ``limit`` bytes; kind "t" (intermediate: deleted when the
+    # item ends and no other job holds it), "k" (kept: results, until their TTL). put raises
+    # BlobBudgetExceeded / JobFinished; claim returns False when the blob does not exist.
+    def put_job_blob(self, job_id: str, item: int, key: str, data: bytes, ttl_s: int, limit: int,
+                     kind: str = "t") -> None: raise NotImplementedError
+    def claim_blob(self, job_id: str, item: int, key: str, limit: int, kind: str = "t") -> bool:
+        raise NotImplementedError
+    def release_blobs(self, job_id: str, item: Optional[int] = None) -> None: raise NotImplementedError
+    def job_blob_bytes(self, job_id: str) -> int: raise NotImplementedError
+    # stage leases: one execution of (job, item, stage) at a time; ("run", attempts) | ("busy", ms
+    # left) | ("done", 0) | ("gone", 0)
+    def acquire_stage(self, job_id: str, item: int, stage: str, token: str, ttl_ms: int) -> tuple[str, int]:
+        raise NotImplementedError
+    def renew_stage(self, job_id: str, item: int, stage: str, token: str, ttl_ms: int) -> bool:
+        raise NotImplementedError
+    def end_stage(self, job_id: str, item: int, stage: str, token: str, done: bool) -> None:
+        raise NotImplementedError
     # jobs
     def create_job(self, job: dict, ttl_s: int, idem: Optional[tuple[str, str]] = None) -> tuple[dict, bool]:
         raise NotImplementedError
@@ -109,6 +147,100 @@ end
 return 1
 """
 
+_ACQUIRE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return {'gone', 0} end
+if redis.call('HEXISTS', KEYS[1], ARGV[3]) == 1 then return {'done', 0} end
+local cur = redis.call('GET', KEYS[2])
+if cur and cur ~= ARGV[1] then return {'busy', redis.call('PTTL', KEYS[2])} end
+redis.call('SET', KEYS[2], ARGV[1], 'PX', ARGV[2])
+if redis.call('HGET', KEYS[1], ARGV[5]) == ARGV[6] then  -- the same delivery again: not a new attempt
+  return {'run', tonumber(redis.call('HGET', KEYS[1], ARGV[4]) or '0')}
+end
+redis.call('HSET', KEYS[1], ARGV[5], ARGV[6])
+return {'run', redis.call('HINCRBY', KEYS[1], ARGV[4], 1)}
+"""
+
+_RENEW = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[1], ARGV[2]) end
+return 0
+"""
+
+_END = """
+if ARGV[2] == '1' then redis.call('HSET', KEYS[1], ARGV[3], ARGV[4]) end
+if redis.call('GET', KEYS[2]) == ARGV[1] then redis.call('DEL', KEYS[2]) end
+return 1
+"""
+
+# KEYS: job hash, jobblobs, jobbytes, blob, blobrefs; ARGV: jid, field value "{item}|{kind}", limit,
+# ttl, [data]. put: returns -1 over budget (with the bytes held), -2 job final, 1 ok
+_PUT_BLOB = """
+local st = redis.call('HGET', KEYS[1], 'state')
+if (not st) or st == '"succeeded"' or st == '"failed"' or st == '"cancelled"' then return {-2, 0} end
+local size = string.len(ARGV[5])
+local used = tonumber(redis.call('GET', KEYS[3]) or '0')
+local limit = tonumber(ARGV[3])
+local known = redis.call('SISMEMBER', KEYS[5], ARGV[1]) == 1
+if (not known) and limit > 0 and used + size > limit then return {-1, used} end
+redis.call('SET', KEYS[4], ARGV[5], 'EX', ARGV[4])
+if not known then
+  redis.call('SADD', KEYS[5], ARGV[1])
+  redis.call('INCRBY', KEYS[3], size)
+end
+redis.call('EXPIRE', KEYS[5], ARGV[4])
+if string.sub(ARGV[2], -1) ~= 'k' then redis.call('HSET', KEYS[2], KEYS[4], ARGV[2]) end
+local ttl = redis.call('TTL', KEYS[1])
+if ttl > 0 then redis.call('EXPIRE', KEYS[2], ttl); redis.call('EXPIRE', KEYS[3], ttl) end
+return {1, used + size}
+"""
+
+# claim: the same without data; returns 0 when the blob does not exist
+_CLAIM_BLOB = """
+local size = redis.call('STRLEN', KEYS[4])
+if size == 0 then return {0, 0} end
+local used = tonumber(redis.call('GET', KEYS[3]) or '0')
+local limit = tonumber(ARGV[3])
+local known = redis.call('SISMEMBER', KEYS[5], ARGV[1]) == 1
+if (not known) and limit > 0 and used + size > limit then return {-1, used, size} end
+if not known then
+  redis.call('SADD', KEYS[5], ARGV[1])
+  redis.call('INCRBY', KEYS[3], size)
+end
+local bttl = redis.call('TTL', KEYS[4])
+if tonumber(ARGV[4]) > 0 and bttl < tonumber(ARGV[4]) then
+  redis.call('EXPIRE', KEYS[4], ARGV[4]); bttl = tonumber(ARGV[4])
+end
+if redis.call('TTL', KEYS[5]) < bttl then redis.call('EXPIRE', KEYS[5], bttl) end
+if string.sub(ARGV[2], -1) ~= 'k' then redis.call('HSET', KEYS[2], KEYS[4], ARGV[2]) end
+local ttl = redis.call('TTL', KEYS[1])
+if ttl > 0 then redis.call('EXPIRE', KEYS[2], ttl); redis.call('EXPIRE', KEYS[3], ttl) end
+return {1, used + size, size}
+"""
+
+# release the job's blobs (of one item, or all with ARGV[2] == '*'): a blob no job holds any more
+# is deleted (inputs: expire after a grace period)
+_RELEASE = """
+local fields = redis.call('HGETALL', KEYS[1])
+for i = 1, #fields, 2 do
+  local blob, v = fields[i], fields[i + 1]
+  local sep = string.find(v, '|', 1, true)
+  local item, kind = string.sub(v, 1, sep - 1), string.sub(v, sep + 1)
+  if ARGV[2] == '*' or item == ARGV[2] then
+    local refs = 'himo:blobrefs:' .. string.sub(blob, 11)
+    redis.call('SREM', refs, ARGV[1])
+    redis.call('HDEL', KEYS[1], blob)
+    if redis.call('SCARD', refs) == 0 then
+      if kind == 'i' then
+        local t = redis.call('TTL', blob)
+        if t < 0 or t > tonumber(ARGV[3]) then redis.call('EXPIRE', blob, ARGV[3]) end
+      else
+        redis.call('DEL', blob)
+      end
+    end
+  end
+end
+return 1
+"""
+
 
 class RedisStore(Store):
     kind = "redis"
@@ -120,6 +252,56 @@ class RedisStore(Store):
         self.r = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=2,
                                       health_check_interval=10, retry_on_timeout=True)
         self._set_state = self.r.register_script(_SET_STATE)
+        self._acquire = self.r.register_script(_ACQUIRE)
+        self._renew = self.r.register_script(_RENEW)
+        self._end = self.r.register_script(_END)
+        self._put_blob = self.r.register_script(_PUT_BLOB)
+        self._claim_blob = self.r.register_script(_CLAIM_BLOB)
+        self._release = self.r.register_script(_RELEASE)
+
+    @staticmethod
+    def _blob_keys(job_id: str, key: str) -> list[str]:
+        return [f"himo:job:{job_id}", f"himo:jobblobs:{job_id}", f"himo:jobbytes:{job_id}", f"himo:blob:{key}",
+                f"himo:blobrefs:{key}"]
+
+    def put_job_blob(self, job_id, item, key, data, ttl_s, limit, kind="t"):
+        res = self._put_blob(keys=self._blob_keys(job_id, key),
+                             args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s), data])
+        if res[0] == -2:
+            raise JobFinished(job_id)
+        if res[0] == -1:
+            raise BlobBudgetExceeded(job_id, int(res[1]), len(data), int(limit))
+
+    def claim_blob(self, job_id, item, key, limit, kind="t", ttl_s: int = 0):
+        res = self._claim_blob(keys=self._blob_keys(job_id, key),
+                               args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s)])
+        if res[0] == -1:
+            raise BlobBudgetExceeded(job_id, int(res[1]), int(res[2]), int(limit))
+        return res[0] == 1
+
+    def release_blobs(self, job_id, item=None):
+        self._release(keys=[f"himo:jobblobs:{job_id}"],
+                      args=[job_id, "*" if item is None else str(item), INPUT_GRACE_S])
+
+    def job_blob_bytes(self, job_id):
+        return int(self.r.get(f"himo:jobbytes:{job_id}") or 0)
+
+    @staticmethod
+    def _lease_keys(job_id, item, stage):
+        return [f"himo:job:{job_id}", f"himo:lease:{job_id}:{item}:{stage}"]
+
+    def acquire_stage(self, job_id, item, stage, token, ttl_ms):
+        st, n = self._acquire(keys=self._lease_keys(job_id, item, stage),
+                              args=[token, int(ttl_ms), f"stage_done:{item}:{stage}", f"attempts:{item}:{stage}",
+                                    f"lease_token:{item}:{stage}", json.dumps(token)])
+        return (st.decode() if isinstance(st, bytes) else st), int(n)
+
+    def renew_stage(self, job_id, item, stage, token, ttl_ms):
+        return bool(self._renew(keys=[f"himo:lease:{job_id}:{item}:{stage}"], args=[token, int(ttl_ms)]))
+
+    def end_stage(self, job_id, item, stage, token, done):
+        self._end(keys=self._lease_keys(job_id, item, stage),
+                  args=[token, "1" if done else "0", f"stage_done:{item}:{stage}", json.dumps(time.time())])
 
     def put_blob(self, key, data, ttl_s):
         self.r.set(f"himo:blob:{key}", data, ex=int(ttl_s))
@@ -137,19 +319,33 @@ class RedisStore(Store):
     def _enc(fields: dict) -> dict:
         return {k: json.dumps(v) for k, v in fields.items()}
 
-    def create_job(self, job, ttl_s, idem=None):
+    def _inputs(self, job: dict) -> list[tuple[int, str]]:
+        return [(i, it["source"]["blob"]) for i, it in enumerate(job.get("items") or ())
+                if isinstance(it.get("source"), dict) and "blob" in it["source"]]
+
+    def create_job(self, job, ttl_s, idem=None, blob_limit: int = 0, blob_ttl_s: int = 3600):
+        """Create the record; its uploaded inputs count against ``blob_limit`` bytes (0: no limit,
+        :class:`BlobBudgetExceeded` above it) and are held by the job until its items end."""
         jid = job["id"]
         k = f"himo:job:{jid}"
+        inputs = self._inputs(job)
+        if blob_limit and inputs:
+            sizes = {key: int(self.r.strlen(f"himo:blob:{key}")) for _, key in inputs}
+            if sum(sizes.values()) > blob_limit:
+                raise BlobBudgetExceeded(jid, 0, sum(sizes.values()), blob_limit)
         p = self.r.pipeline()
         p.hset(k, mapping=self._enc(job))
         p.expire(k, int(ttl_s))
         p.sadd(f"himo:jobs:{job['state']}", jid)
         p.execute()
+        for i, key in inputs:
+            self.claim_blob(jid, i, key, 0, kind="i", ttl_s=blob_ttl_s)
         if idem is None:
             return job, True
         key, fingerprint = idem
         if self.r.set(f"himo:idem:{key}", jid, nx=True, ex=int(ttl_s)):
             return job, True
+        self.release_blobs(jid)
         self.delete_job(jid)
         for _ in range(50):  # the winner writes its record before its key: it exists
             other = self.r.get(f"himo:idem:{key}")
@@ -208,6 +404,8 @@ class RedisStore(Store):
         for k, v in fields.items():
             args += [k, json.dumps(v)]
         res = self._set_state(keys=[f"himo:job:{job_id}", job_id], args=args)
+        if res == 1 and state in TERMINAL:  # intermediates and inputs go now; results stay (TTL)
+            self.release_blobs(job_id)
         return res == 1
 
     def incr(self, job_id, field, n=1):
@@ -221,7 +419,7 @@ class RedisStore(Store):
 
     def delete_job(self, job_id):
         p = self.r.pipeline()
-        p.delete(f"himo:job:{job_id}")
+        p.delete(f"himo:job:{job_id}", f"himo:jobbytes:{job_id}")
         for s in ACTIVE:
             p.srem(f"himo:jobs:{s}", job_id)
         p.execute()
@@ -291,7 +489,106 @@ class MemoryStore(Store):
         self._workers: dict[str, tuple[dict, float]] = {}
         self._stats: dict[str, float] = {}
         self._active: dict[str, set] = {s: set() for s in ACTIVE}
+        self._leases: dict[str, tuple[str, float]] = {}
+        self._jobblobs: dict[str, dict[str, str]] = {}
+        self._jobbytes: dict[str, int] = {}
+        self._refs: dict[str, set] = {}
         self._last_gc = time.monotonic()
+
+    # job-held blobs and stage leases: the same semantics as the Redis scripts
+    def put_job_blob(self, job_id, item, key, data, ttl_s, limit, kind="t"):
+        with self._lock:
+            v = self._jobs.get(job_id)
+            if v is None or v[0]["state"] in TERMINAL:
+                raise JobFinished(job_id)
+            refs = self._refs.setdefault(key, set())
+            used = self._jobbytes.get(job_id, 0)
+            if job_id not in refs:
+                if limit and used + len(data) > limit:
+                    raise BlobBudgetExceeded(job_id, used, len(data), limit)
+                refs.add(job_id)
+                self._jobbytes[job_id] = used + len(data)
+            self.put_blob(key, data, ttl_s)
+            if kind != "k":
+                self._jobblobs.setdefault(job_id, {})[key] = f"{item}|{kind}"
+
+    def claim_blob(self, job_id, item, key, limit, kind="t", ttl_s: int = 0):
+        with self._lock:
+            data = self.get_blob(key)
+            if data is None:
+                return False
+            refs = self._refs.setdefault(key, set())
+            used = self._jobbytes.get(job_id, 0)
+            if job_id not in refs:
+                if limit and used + len(data) > limit:
+                    raise BlobBudgetExceeded(job_id, used, len(data), limit)
+                refs.add(job_id)
+                self._jobbytes[job_id] = used + len(data)
+            if ttl_s:
+                self._blobs[key] = (self._blobs[key][0], max(self._blobs[key][1], time.monotonic() + ttl_s))
+            if kind != "k":
+                self._jobblobs.setdefault(job_id, {})[key] = f"{item}|{kind}"
+            return True
+
+    def release_blobs(self, job_id, item=None):
+        with self._lock:
+            held = self._jobblobs.get(job_id, {})
+            for key, v in list(held.items()):
+                it, kind = v.split("|")
+                if item is not None and it != str(item):
+                    continue
+                del held[key]
+                refs = self._refs.get(key, set())
+                refs.discard(job_id)
+                if not refs:
+                    self._refs.pop(key, None)
+                    if kind == "i":
+                        if key in self._blobs:
+                            self._blobs[key] = (self._blobs[key][0],
+                                                min(self._blobs[key][1], time.monotonic() + INPUT_GRACE_S))
+                    else:
+                        self._blobs.pop(key, None)
+
+    def job_blob_bytes(self, job_id):
+        with self._lock:
+            return self._jobbytes.get(job_id, 0)
+
+    def acquire_stage(self, job_id, item, stage, token, ttl_ms):
+        with self._lock:
+            v = self._jobs.get(job_id)
+            if v is None:
+                return "gone", 0
+            job = v[0]
+            if f"stage_done:{item}:{stage}" in job:
+                return "done", 0
+            lk = f"{job_id}:{item}:{stage}"
+            now = time.monotonic()
+            cur = self._leases.get(lk)
+            if cur is not None and cur[1] > now and cur[0] != token:
+                return "busy", int((cur[1] - now) * 1000)
+            self._leases[lk] = (token, now + ttl_ms / 1000)
+            if job.get(f"lease_token:{item}:{stage}") == token:
+                return "run", int(job.get(f"attempts:{item}:{stage}", 0))
+            job[f"lease_token:{item}:{stage}"] = token
+            return "run", self.incr(job_id, f"attempts:{item}:{stage}")
+
+    def renew_stage(self, job_id, item, stage, token, ttl_ms):
+        with self._lock:
+            lk = f"{job_id}:{item}:{stage}"
+            cur = self._leases.get(lk)
+            if cur is None or cur[0] != token:
+                return False
+            self._leases[lk] = (token, time.monotonic() + ttl_ms / 1000)
+            return True
+
+    def end_stage(self, job_id, item, stage, token, done):
+        with self._lock:
+            if done and job_id in self._jobs:
+                self._jobs[job_id][0][f"stage_done:{item}:{stage}"] = time.time()
+            lk = f"{job_id}:{item}:{stage}"
+            cur = self._leases.get(lk)
+            if cur is not None and cur[0] == token:
+                del self._leases[lk]
 
     def _gc(self) -> None:
         now = time.monotonic()
@@ -320,9 +617,15 @@ class MemoryStore(Store):
             if key in self._blobs:
                 self._blobs[key] = (self._blobs[key][0], time.monotonic() + ttl_s)
 
-    def create_job(self, job, ttl_s, idem=None):
+    def create_job(self, job, ttl_s, idem=None, blob_limit: int = 0, blob_ttl_s: int = 3600):
         with self._lock:
             self._gc()
+            inputs = [(i, it["source"]["blob"]) for i, it in enumerate(job.get("items") or ())
+                      if isinstance(it.get("source"), dict) and "blob" in it["source"]]
+            if blob_limit and inputs:
+                total = sum(len(self.get_blob(k) or b"") for _, k in inputs)
+                if total > blob_limit:
+                    raise BlobBudgetExceeded(job["id"], 0, total, blob_limit)
             if idem is not None:
                 key, fingerprint = idem
                 other = self._idem.get(key)
@@ -334,6 +637,8 @@ class MemoryStore(Store):
                 self._idem[key] = job["id"]
             self._jobs[job["id"]] = (json.loads(json.dumps(job)), time.monotonic() + ttl_s)
             self._active[job["state"]].add(job["id"])
+            for i, key in inputs:
+                self.claim_blob(job["id"], i, key, 0, kind="i", ttl_s=blob_ttl_s)
             return job, True
 
     def get_job(self, job_id):
@@ -366,6 +671,7 @@ class MemoryStore(Store):
                 self._active[state].add(job_id)
             else:
                 self.inc_stat("jobs_total", 1, state=state)
+                self.release_blobs(job_id)
             return True
 
     def incr(self, job_id, field, n=1):
@@ -390,6 +696,7 @@ class MemoryStore(Store):
     def delete_job(self, job_id):
         with self._lock:
             self._jobs.pop(job_id, None)
+            self._jobbytes.pop(job_id, None)
             for s in self._active.values():
                 s.discard(job_id)
 

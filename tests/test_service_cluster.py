@@ -8,7 +8,6 @@ SIGKILLed mid-job → the job completes on the other worker with one result; Red
 
 from __future__ import annotations
 
-import time
 
 import httpx
 import numpy as np
@@ -18,7 +17,7 @@ from himo_lib import wire
 from himo_lib.io.h5 import write_scene
 from himo_lib.pipeline import undistort_scene
 from himo_lib.sim import simulate
-from services.devcluster import REDIS, Cluster, child_pid, until
+from services.devcluster import REDIS, Cluster, descendants, until
 
 pytestmark = pytest.mark.slow
 if REDIS is None:
@@ -26,6 +25,19 @@ if REDIS is None:
 
 ENV = {"HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
        "HIMO_TASK_TIME_LIMIT_S": "300"}
+
+
+@pytest.fixture(autouse=True)
+def _dump_logs_on_failure(request):
+    """When a test fails, print the logs of every process (redis-server, API, workers) of every
+    cluster it used: those still running and those it started."""
+    before = len(Cluster.registry)
+    failed = request.session.testsfailed
+    yield
+    if request.session.testsfailed > failed:
+        for c in Cluster.registry:
+            if not c.stopped or Cluster.registry.index(c) >= before:
+                print(f"\n===== logs of the cluster in {c.tmp} =====\n{c.logs()}")
 
 
 @pytest.fixture(scope="module")
@@ -38,9 +50,6 @@ def cluster(tmp_path_factory):
     try:
         c.ready(2)
         yield c
-    except BaseException:
-        print(c.logs())
-        raise
     finally:
         c.stop()
 
@@ -99,7 +108,8 @@ def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
     job = until(lambda: (lambda j: j if j["stage"] == "flow" and j["progress"]["frames_done"] >= 1 else None)(
         httpx.get(f"{cluster.url}/v1/jobs/{jid}").json()), 120, "flow stage running", every=0.1)
     victim = job["worker"]
-    name = next(n for n, p in cluster.workers.items() if victim.endswith(":" + str(child_pid(p.pid))))
+    name = next(n for n, p in cluster.workers.items()
+                if any(victim.endswith(f":{d}") for d in descendants(p.pid)))
     cluster.kill_worker(name)
     survivor = next(iter(cluster.workers))
     j = _wait_job(cluster.url, jid, timeout=240)
@@ -151,13 +161,19 @@ def test_python_client_and_himo_submit(cluster, tmp_path):
 
 
 def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
-    scenes = [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
+    """service-notes test 11: Redis dies with one job mid-stage and others queued; once it is
+    back every accepted job completes, once."""
+    scenes = [simulate("av2", frames=4, seed=45, column_scale=0.8)]  # the one mid-flow
+    scenes += [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
     ids = []
     for s in scenes:
         r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(s, wire.ARRAYS),
                        headers={"content-type": wire.ARRAYS}, timeout=30)
         assert r.status_code == 202
         ids.append(r.json()["id"])
+        if len(ids) == 1:
+            until(lambda: (lambda j: j["stage"] == "flow" and j["progress"]["frames_done"] >= 1)(
+                httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").json()), 120, "first job mid-flow", every=0.1)
     cluster.redis.kill()  # appendfsync always: everything acknowledged is on disk
     r = until(lambda: (lambda r: r if r.status_code == 503 else None)(httpx.get(cluster.url + "/readyz", timeout=10)),
               5, "readyz to fail")  # readiness is cached for 1 s
@@ -167,12 +183,11 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
                    headers={"content-type": wire.ARRAYS}, timeout=30)
     assert r.status_code == 503 and r.headers["retry-after"], r.text
     assert httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").status_code == 503
-    time.sleep(2)
     cluster.redis.start()
     until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
     for jid, s in zip(ids, scenes):
         j = _wait_job(cluster.url, jid, timeout=240)
-        assert j["state"] == "succeeded", (j, cluster.logs())
+        assert j["state"] == "succeeded", j
         assert j["progress"]["items_done"] == 1
         arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
         for fr in undistort_scene(s, "rigid").frames:
@@ -198,8 +213,5 @@ def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
         r = httpx.post(c.url + "/v1/undistort", params={"wait": 60}, content=wire.encode_scene(small, wire.ARRAYS),
                        headers={"content-type": wire.ARRAYS}, timeout=90)
         assert r.status_code == 200, r.text
-    except BaseException:
-        print(c.logs())
-        raise
     finally:
         c.stop()

@@ -2,10 +2,18 @@
 
 Settings follow service-notes §3.2: late ack + reject on worker loss (a SIGKILLed worker's task is
 redelivered), prefetch 1, JSON only (no pickle), hard/soft time limits (prefork pool only),
-visibility timeout above the hard limit, bounded retries for transient Redis errors, and an
-attempt counter per stage in the job record that dead-letters an input after
-``HIMO_MAX_ATTEMPTS`` executions (Celery requeues worker-lost tasks unconditionally, so without it
-an input that kills its worker would loop forever).
+visibility timeout above the hard limit, transient Redis errors (down, loading, out of memory)
+retried in the worker until Redis answers, and an attempt counter per stage in the job record that
+dead-letters an input after ``HIMO_MAX_ATTEMPTS`` executions (Celery requeues worker-lost tasks
+unconditionally, so without it an input that kills its worker would loop forever). Attempts count
+executions, not deliveries: a stage holds a lease while it runs (services/jobs.py), so a duplicate
+delivery is re-checked later instead of run twice.
+
+Each stage task sends the next one itself (after its output is stored, before its late ack) with
+retries, instead of a Celery chain whose publish failure would drop the rest of the pipeline.
+``on_error`` is every stage's errback. ``run_worker`` supervises the Celery worker process and
+restarts it when it exits (``himo worker``). The Redis transport is kombu's with OOM-tolerant
+delivery bookkeeping (``Transport``).
 
 The estimator is built in ``worker_process_init`` — in each child, after the fork, never in the
 parent (CUDA and ONNX Runtime do not survive a fork). Queues: ``himo.cpu`` (ground, compensate,
@@ -17,18 +25,23 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 import threading
 import time
+import uuid
 from pathlib import Path
 from typing import Optional
 
-from celery import Celery, chain, signals
+from celery import Celery, signals
 from celery.exceptions import SoftTimeLimitExceeded
+from kombu.exceptions import OperationalError as KombuOperationalError
+from kombu.transport import redis as _kredis
 from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import OutOfMemoryError, ReadOnlyError, TryAgainError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from ..config import QUEUE_CPU, QUEUE_FLOW, QUEUES, Settings
-from ..jobs import STAGE_QUEUE, WorkerEnv, fail_unexpected, run_stage
+from ..config import QUEUE_CPU, QUEUES, Settings
+from ..jobs import NEXT_STAGE, STAGE_QUEUE, StageBusy, WorkerEnv, fail_unexpected, run_stage
 from ..store import RedisStore
 
 log = logging.getLogger("himo.worker")
@@ -64,12 +77,18 @@ def configure(settings: Settings) -> Celery:
                                   "unacked_restore_throttle": 1,
                                   "socket_timeout": 5, "socket_connect_timeout": 2,
                                   "retry_on_timeout": True},
+        broker_transport="services.worker.celery_app:Transport",
         broker_connection_retry_on_startup=True,
         broker_connection_max_retries=None,
         task_publish_retry=True,
         task_publish_retry_policy={"max_retries": 2, "interval_start": 0, "interval_step": 0.2,
                                    "interval_max": 0.5},
-        worker_cancel_long_running_tasks_on_connection_loss=True,
+        # a stage running when the broker connection drops keeps going: its store calls retry until
+        # Redis is back (``_retrying``), it sends the next stage and finishes. Its late ack may be
+        # lost with the old connection; the redelivered copy then finds the stage done and is
+        # dropped (stage leases, services/jobs.py). Cancelling it instead (True) would leave the job
+        # waiting a whole visibility timeout (2 h by default) after every Redis blip.
+        worker_cancel_long_running_tasks_on_connection_loss=False,
         worker_max_tasks_per_child=200,
         worker_send_task_events=False,
         worker_hijack_root_logger=False,
@@ -124,22 +143,62 @@ def _child_start(**_):
     threading.Thread(target=beat, name="himo-heartbeat", daemon=True).start()
 
 
-# transient store errors are retried (bounded, with backoff); input errors never (run_stage fails the job)
-_RETRY = dict(autoretry_for=(RedisConnectionError, RedisTimeoutError), max_retries=2, retry_backoff=1,
-              retry_backoff_max=10, retry_jitter=True)
+# Transient store errors: connection loss, timeouts, Redis loading its AOF after a restart, and
+# Redis out of memory (noeviction). They are retried *in the worker process* with capped backoff
+# until the store answers (bounded by the task's soft time limit), never through Celery's retry:
+# that needs the broker, which is the thing that is down, and a failed retry publish drops the task.
+TRANSIENT = (RedisConnectionError, RedisTimeoutError, OutOfMemoryError, ReadOnlyError, TryAgainError,
+             KombuOperationalError)
+
+
+def _retrying(fn, what: str, give_up_after: Optional[float] = None):
+    delay, t0 = 0.25, time.monotonic()
+    while True:
+        try:
+            return fn()
+        except TRANSIENT as exc:
+            if give_up_after is not None and time.monotonic() - t0 > give_up_after:
+                raise
+            log.warning("%s: store unavailable (%s: %s); retrying in %.1f s", what, type(exc).__name__, exc, delay)
+            time.sleep(delay)
+            delay = min(delay * 2, 5.0)
+
+
+def _sig(stage: str, ctx: dict):
+    return app.signature(f"himo.{stage}", args=(ctx,), queue=STAGE_QUEUE[stage],
+                         link_error=[on_error.s(ctx["job_id"], ctx["item"]).set(queue=QUEUE_CPU)])
+
+
+def _send(stage: str, ctx: dict, countdown: Optional[float] = None) -> None:
+    """Publish a stage task (retried until the broker takes it: the current task is acked only
+    after this returns, so a stage is never lost between two tasks)."""
+    _retrying(lambda: _sig(stage, ctx).apply_async(countdown=countdown), f"publish himo.{stage}")
 
 
 def _task(stage: str):
-    @app.task(name=f"himo.{stage}", bind=True, acks_late=True, reject_on_worker_lost=True, **_RETRY)
+    @app.task(name=f"himo.{stage}", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
     def _run(self, ctx):
-        try:
-            return run_stage(stage, ctx, env())
-        except SoftTimeLimitExceeded:
-            if ctx:
-                fail_unexpected(env(), ctx["job_id"], ctx["item"],
-                                f"stage '{stage}' exceeded its time limit "
-                                f"({env().settings.task_time_limit_s} s)", code="timeout")
+        if not ctx:
             return None
+        e = env()
+        token = f"{e.worker_id}:{uuid.uuid4().hex[:12]}"  # this delivery
+        try:
+            out = _retrying(lambda: run_stage(stage, ctx, e, token=token), f"stage {stage}")
+            nxt = NEXT_STAGE[stage]
+            if out is not None and nxt is not None:
+                _send(nxt, out)
+        except StageBusy as busy:
+            # a duplicate delivery while the stage runs elsewhere: a copy re-checks later (if that
+            # execution dies its lease lapses and the copy runs it: redelivered once, not lost)
+            log.info("himo.%s of %s/%s runs elsewhere; re-checking in %.1f s", stage, ctx["job_id"],
+                     ctx["item"], busy.retry_in_s)
+            _send(stage, ctx, countdown=busy.retry_in_s)
+        except SoftTimeLimitExceeded:
+            _retrying(lambda: fail_unexpected(e, ctx["job_id"], ctx["item"],
+                                              f"stage '{stage}' exceeded its time limit "
+                                              f"({e.settings.task_time_limit_s} s)", code="timeout"),
+                      "fail job", give_up_after=60)
+        return None
 
     return _run
 
@@ -151,14 +210,139 @@ metrics = _task("metrics")
 
 
 @app.task(name="himo.on_error", acks_late=True)
-def on_error(task_id, job_id, item):
-    """Errback (hard time limit, unexpected exception): the job fails visibly instead of hanging."""
-    fail_unexpected(env(), job_id, item, f"task {task_id} failed or exceeded its hard time limit")
+def on_error(request, exc, traceback, job_id, item):
+    """Errback of each stage task (an unexpected exception, the hard time limit): the item fails
+    visibly instead of hanging. Celery calls a link_error task whose signature takes more than one
+    argument in the failing worker as ``errback(request, exc, traceback, *its own args)``
+    (``celery.backends.base.Backend._call_task_errbacks``); a one-argument errback would instead be
+    sent as a task with the failed task's id."""
+    from celery.exceptions import TimeLimitExceeded
+
+    task = getattr(request, "task", None) or "stage"
+    code = "timeout" if isinstance(exc, TimeLimitExceeded) else "internal"
+    what = (f"{task} exceeded its hard time limit ({env().settings.task_time_limit_s} s)" if code == "timeout"
+            else f"{task} crashed: {type(exc).__name__}: {exc}")
+    _retrying(lambda: fail_unexpected(env(), job_id, item, what, code=code), "fail job", give_up_after=30)
 
 
 def chain_for(job_id: str, item: int):
+    """The first stage of item ``item`` (each stage sends the next one itself, see ``_send``)."""
     _ensure_configured()
-    ctx = {"job_id": job_id, "item": item}
-    return chain(ground.s(ctx).set(queue=QUEUE_CPU), flow.s().set(queue=QUEUE_FLOW),
-                 compensate.s().set(queue=QUEUE_CPU), metrics.s().set(queue=QUEUE_CPU)
-                 ).on_error(on_error.s(job_id, item).set(queue=QUEUE_CPU))
+    return _sig("ground", {"job_id": job_id, "item": item})
+
+
+# ----------------------------------------------------------------------------- broker OOM
+
+class _QoS(_kredis.QoS):
+    """kombu's Redis QoS, except that recording a delivered message in the unacked set is retried
+    while Redis is out of memory. Stock kombu BRPOPs the message off the queue first and then
+    writes it to ``unacked``: under OOM that write fails, the message existed nowhere any more and
+    the consumer died with ``Unrecoverable error: OutOfMemoryError``."""
+
+    def append(self, message, delivery_tag):
+        delay = 0.25
+        while True:
+            try:
+                return super().append(message, delivery_tag)
+            except (OutOfMemoryError, ReadOnlyError) as exc:
+                log.warning("broker cannot record a delivery (%s); retrying in %.1f s", exc, delay)
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
+    def restore_visible(self, *args, **kwargs):
+        # the sweep takes a mutex with SET NX: under OOM that raised out of the event loop and
+        # killed the consumer. Skip the sweep instead (its restores are MULTI transactions that
+        # Redis aborts whole under OOM: nothing is lost) and try again at the next interval.
+        try:
+            return super().restore_visible(*args, **kwargs)
+        except (OutOfMemoryError, ReadOnlyError) as exc:
+            log.warning("broker cannot restore unacked messages now (%s)", exc)
+
+
+class _Channel(_kredis.Channel):
+    QoS = _QoS
+
+
+class Transport(_kredis.Transport):
+    """The Redis transport with :class:`_QoS` (``broker_transport`` of :func:`configure`)."""
+
+    Channel = _Channel
+
+
+# ----------------------------------------------------------------------------- supervision
+
+def _celery_argv(queues: str, concurrency: int, node: str, log_level: str) -> list[str]:
+    return [sys.executable, "-m", "celery", "-A", "services.worker.celery_app", "worker", "-Q", queues,
+            "-c", str(concurrency), "-n", node, "-P", "prefork", "--loglevel", log_level,
+            "--without-gossip", "--without-mingle"]
+
+
+def run_worker(redis_url: str, queues: str = ",".join(QUEUES), concurrency: int = 1, node: Optional[str] = None,
+               log_level: str = "info", estimator: Optional[str] = None, max_backoff_s: float = 30.0) -> int:
+    """Run a Celery worker under supervision (what ``himo worker`` should call).
+
+    The worker is a child process (``celery -A services.worker.celery_app worker …``); when it
+    exits on its own — e.g. ``Unrecoverable error`` from the broker (Redis out of memory, a bad
+    reply) — it is started again after a backoff (1 s doubling to ``max_backoff_s``; back to 1 s
+    after a minute of running). SIGTERM / SIGINT / SIGQUIT are passed to it (warm / cold shutdown)
+    and end the loop; the return value is the worker's exit status.
+    """
+    import signal
+    import subprocess
+
+    env = {**os.environ, "HIMO_REDIS_URL": redis_url, "HIMO_WORKER_QUEUES": queues}
+    if estimator:
+        env["HIMO_ESTIMATOR"] = estimator
+    node = node or f"himo-{os.getpid()}@{socket.gethostname()}"
+    argv = _celery_argv(queues, concurrency, node, log_level)
+    state = {"stop": None, "child": None}
+
+    def forward(sig, _frame):
+        state["stop"] = sig
+        child = state["child"]
+        if child is not None and child.poll() is None:
+            child.send_signal(sig)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGTERM, signal.SIGINT, signal.SIGQUIT)}
+    backoff = 1.0
+    try:
+        while True:
+            t0 = time.monotonic()
+            state["child"] = child = subprocess.Popen(argv, env=env)
+            rc = child.wait()
+            if state["stop"] is not None:
+                return rc
+            if time.monotonic() - t0 > 60:
+                backoff = 1.0
+            log.error("celery worker %s exited with status %s; restarting in %.0f s", node, rc, backoff)
+            print(f"himo worker: celery worker exited with status {rc}; restarting in {backoff:.0f} s",
+                  file=sys.stderr, flush=True)
+            deadline = time.monotonic() + backoff
+            while time.monotonic() < deadline and state["stop"] is None:
+                time.sleep(0.1)
+            if state["stop"] is not None:
+                return rc
+            backoff = min(backoff * 2, max_backoff_s)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    """``python -m services.worker.celery_app --redis-url URL [-Q queues] [-c N] [-n node]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=run_worker.__doc__)
+    ap.add_argument("--redis-url", default=os.environ.get("HIMO_REDIS_URL"), required=not os.environ.get("HIMO_REDIS_URL"))
+    ap.add_argument("-Q", "--queues", default=",".join(QUEUES))
+    ap.add_argument("-c", "--concurrency", type=int, default=1)
+    ap.add_argument("-n", "--name", default=None)
+    ap.add_argument("--estimator", default=None)
+    ap.add_argument("--log-level", default="info")
+    a = ap.parse_args(argv)
+    logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    sys.exit(run_worker(a.redis_url, a.queues, a.concurrency, a.name, a.log_level, a.estimator))
+
+
+if __name__ == "__main__":
+    main()
