@@ -250,3 +250,43 @@ def test_sigterm_stops_serve_within_grace_while_a_job_is_stuck(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_grpc_of_himo_serve_uses_the_same_api_keys(tmp_path):
+    """The gRPC server inside `himo serve` gets HIMO_API_KEYS: no key -> UNAUTHENTICATED, health exempt."""
+    grpc = pytest.importorskip("grpc")
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    from services.grpc.client import undistort as grpc_undistort
+
+    with socket.socket() as a, socket.socket() as b:
+        a.bind(("127.0.0.1", 0))
+        b.bind(("127.0.0.1", 0))
+        port, gport = a.getsockname()[1], b.getsockname()[1]
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("HIMO_")},
+           "HIMO_API_KEYS": ",".join(KEYS), "HIMO_ESTIMATOR": "none"}
+    log = open(tmp_path / "serve.log", "w")
+    proc = subprocess.Popen([HIMO, "serve", "--port", str(port), "--grpc-port", str(gport)], stdout=log,
+                            stderr=subprocess.STDOUT, env=env, start_new_session=True)
+    target = f"127.0.0.1:{gport}"
+    try:
+        def serving():
+            with grpc.insecure_channel(target) as ch:
+                r = health_pb2_grpc.HealthStub(ch).Check(health_pb2.HealthCheckRequest(service=""), timeout=5)
+                return r.status == health_pb2.HealthCheckResponse.SERVING
+        until(serving, 120, "gRPC health SERVING without a key")
+        with pytest.raises(grpc.RpcError) as ei:
+            grpc_undistort(moving_car_scene(), target, timeout=60)
+        assert ei.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        res = grpc_undistort(moving_car_scene(), target, timeout=120, api_key="key-b")
+        assert len(res.frames) == 2
+    except BaseException:
+        print((tmp_path / "serve.log").read_text())
+        raise
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(60)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
