@@ -141,6 +141,7 @@ class Soak:
         self.run_id = f"{int(time.time())}-{random.randrange(1 << 16):04x}"
         self.lock = threading.Lock()
         self.accepted = 0  # jobs with a first 200/202 answer (drives the chaos)
+        self.posts_in_flight = 0
         self.results: dict[int, dict] = {}
         self.events: list[tuple[float, str]] = []
         self.counters = collections.Counter()
@@ -226,7 +227,13 @@ class Soak:
         try:
             def post():
                 rec["posts"] += 1
-                r = c.request("POST", "/v1/jobs", params={"estimator": est}, body=body, headers=headers)
+                with self.lock:
+                    self.posts_in_flight += 1
+                try:
+                    r = c.request("POST", "/v1/jobs", params={"estimator": est}, body=body, headers=headers)
+                finally:
+                    with self.lock:
+                        self.posts_in_flight -= 1
                 return r.status_code, r.json()
 
             status, job = self._call(rec, "submit", post, deadline)
@@ -333,7 +340,12 @@ class Soak:
         os.kill(pool, signal.SIGKILL)
 
     def restart_redis(self) -> None:
-        self.event(f"Redis killed at {self.accepted} accepted")
+        # clients poll their job through the outage, so only a POST in flight at the kill meets it:
+        # wait (up to 15 s) for two, so that the same-Idempotency-Key retry path is exercised
+        t_end = time.monotonic() + 15
+        while self.posts_in_flight < 2 and time.monotonic() < t_end:
+            time.sleep(0.002)
+        self.event(f"Redis killed at {self.accepted} accepted, {self.posts_in_flight} POSTs in flight")
         self.cluster.redis.kill()
         time.sleep(self.args.redis_down_s)
         self.cluster.redis.start()
@@ -467,6 +479,9 @@ class Soak:
                   f"| jobs whose submission was retried (503/conn) | {self.counters['submit_retried_jobs']} "
                   f"({self.counters['submit_answered_by_idempotency']} answered 200 by the Idempotency-Key) |",
                   f"| jobs with a redelivered stage (attempts > 1) | {len(redelivered)} |",
+                  f"| jobs slower than 10 s: latency, start (stage attempts) | " + (", ".join(
+                      f"{r['latency']:.1f} s from t = {r['t_final'] - r['latency']:.1f} s ({r.get('attempts')})" for r in sorted(ok, key=lambda r: -r['latency'])
+                      if r["latency"] > 10) or "none") + " |",
                   "| retried requests by cause | " + (", ".join(f"{k} {v}" for k, v in sorted(self.counters.items())
                                                          if "retry" in k or "http" in k or k == "poll_404") or "none")
                   + " |"]
