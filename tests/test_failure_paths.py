@@ -168,9 +168,11 @@ def test_redis_out_of_memory_workers_survive_and_accepted_jobs_finish(stack):
         while n < 1000:
             r.set(f"filler:{n}", os.urandom(1 << 20))
             n += 1
+    # hold the OOM while we look (finished jobs free their intermediates, which would end it)
+    r.config_set("maxmemory", 1 << 20)
     # the workers hit OOM (stage outputs, heartbeats, deliveries) and must stay up
-    until(lambda: any("OutOfMemoryError" in p.read_text(errors="replace") or "OOM" in p.read_text(errors="replace")
-                      for p in stack.tmp.glob("worker-*.log")), 120, "a worker to meet the OOM")
+    until(lambda: all("maxmemory" in p.read_text(errors="replace") for p in stack.tmp.glob("worker-*.log")),
+          120, "every worker to meet the OOM")
     # a new request during OOM is refused with 503 + Retry-After (the API maps the store error)
     resp = _post(stack, simulate("av2", frames=2, seed=99, column_scale=0.05))
     assert resp.status_code == 503 and resp.headers.get("retry-after"), resp.text  # API's part (app.py)

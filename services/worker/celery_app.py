@@ -137,7 +137,7 @@ def _child_start(**_):
                 if e.settings.estimator in e.loaded_estimators:
                     ready_file.touch()
             except Exception as exc:  # Redis down: keep trying, the probe goes stale meanwhile
-                log.warning("heartbeat failed: %s", exc)
+                log.warning("heartbeat failed: %s: %s", type(exc).__name__, exc)
             time.sleep(5)
 
     threading.Thread(target=beat, name="himo-heartbeat", daemon=True).start()
