@@ -97,20 +97,12 @@ def _redact(url: Optional[str]) -> str:
 @click.option("--log-level", default="info", show_default=True)
 def worker(redis_url: str, queues: str, concurrency: int, estimator: Optional[str], name: Optional[str],
            log_level: str) -> None:
-    """Run a Celery worker (prefork pool; the estimator is loaded in each child)."""
-    os.environ["HIMO_REDIS_URL"] = redis_url
-    os.environ["HIMO_WORKER_QUEUES"] = queues
-    if estimator:
-        os.environ["HIMO_ESTIMATOR"] = estimator
-    from services.config import Settings
-    from services.worker.celery_app import configure
+    """Run a Celery worker (prefork pool; the estimator is loaded in each child), supervised:
+    restarted with backoff if it exits on its own (e.g. Redis out of memory)."""
+    from services.worker.celery_app import run_worker
 
-    app = configure(Settings.from_env())
-    import socket
-
-    node = name or f"himo-{os.getpid()}@{socket.gethostname()}"
-    app.worker_main(["worker", "-Q", queues, "-c", str(concurrency), "-n", node, "-P", "prefork",
-                     "--loglevel", log_level, "--without-gossip", "--without-mingle"])
+    sys.exit(run_worker(redis_url, queues=queues, concurrency=concurrency, node=name, log_level=log_level,
+                        estimator=estimator))
 
 
 @main.command()

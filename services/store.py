@@ -160,6 +160,11 @@ redis.call('HSET', KEYS[1], ARGV[5], ARGV[6])
 return {'run', redis.call('HINCRBY', KEYS[1], ARGV[4], 1)}
 """
 
+_CAS_DEL = """
+if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+return 0
+"""
+
 _RENEW = """
 if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('PEXPIRE', KEYS[1], ARGV[2]) end
 return 0
@@ -323,7 +328,7 @@ class RedisStore(Store):
         return [(i, it["source"]["blob"]) for i, it in enumerate(job.get("items") or ())
                 if isinstance(it.get("source"), dict) and "blob" in it["source"]]
 
-    def create_job(self, job, ttl_s, idem=None, blob_limit: int = 0, blob_ttl_s: int = 3600):
+    def create_job(self, job, ttl_s, idem=None, blob_limit: int = 0, blob_ttl_s: int = 3600, _depth: int = 0):
         """Create the record; its uploaded inputs count against ``blob_limit`` bytes (0: no limit,
         :class:`BlobBudgetExceeded` above it) and are held by the job until its items end."""
         jid = job["id"]
@@ -347,6 +352,7 @@ class RedisStore(Store):
             return job, True
         self.release_blobs(jid)
         self.delete_job(jid)
+        other = None
         for _ in range(50):  # the winner writes its record before its key: it exists
             other = self.r.get(f"himo:idem:{key}")
             existing = self.get_job(other.decode()) if other else None
@@ -355,6 +361,12 @@ class RedisStore(Store):
                     raise IdempotencyConflict(existing["id"])
                 return existing, False
             time.sleep(0.01)
+        # the key names a job that is gone (its request could not be dispatched and was answered
+        # 503, or the record expired): this request takes the key over
+        if _depth < 3:
+            if other is not None:
+                self.r.eval(_CAS_DEL, 1, f"himo:idem:{key}", other)
+            return self.create_job(job, ttl_s, idem, blob_limit, blob_ttl_s, _depth=_depth + 1)
         raise RuntimeError("idempotency key points to a vanished job")
 
     def get_job(self, job_id):

@@ -49,7 +49,7 @@ from himo_lib.metrics import PRESETS
 from ..config import Settings
 from ..decode import DecodeFailure, DecodeSandbox
 from ..jobs import digest, job_view, make_dispatcher, new_job
-from ..store import TERMINAL, IdempotencyConflict, open_store
+from ..store import TERMINAL, BlobBudgetExceeded, IdempotencyConflict, open_store
 from .metrics import ApiMetrics
 from .schema import RESULT, job_response, problems, scene_body
 
@@ -492,18 +492,35 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         job["owner"] = owner
         try:  # idempotency keys are scoped by tenant: B reusing A's key gets its own job
             job, created = store.create_job(job, settings.result_ttl_s,
-                                            (f"{owner}:{idem}", fingerprint) if idem else None)
+                                            (f"{owner}:{idem}", fingerprint) if idem else None,
+                                            blob_limit=settings.max_blob_bytes_per_job,
+                                            blob_ttl_s=settings.blob_ttl_s)
         except IdempotencyConflict as exc:
             raise Problem(409, "Conflict", "this Idempotency-Key was already used for a different request",
                           field="Idempotency-Key", fix="use a new key for a new request") from exc
+        except BlobBudgetExceeded as exc:
+            raise Problem(413, "Payload too large", str(exc), field="body",
+                          fix="send fewer frames per job (HIMO_MAX_BLOB_BYTES_PER_JOB)") from exc
         if created and settings.max_active_per_key > 0:
             active.setdefault(owner, set()).add(job["id"])
-        if created:
+        if created or (job["state"] == "queued" and not job.get("dispatched")
+                       and time.time() - float(job.get("created_at") or 0) > 2.0):
+            # a replay of a request whose job was recorded but never dispatched (its first answer
+            # was a 503) dispatches it now; a duplicate dispatch is harmless (stage leases, outputs
+            # by key), a lost one is not
             try:
                 disp.submit(job)
             except Exception:
-                store.delete_job(job["id"])  # not accepted: the client gets 503 and retries
+                if created:
+                    try:
+                        store.delete_job(job["id"])  # not accepted: the client gets 503 and retries
+                    except Exception:  # store down: the record stays undispatched; a retry dispatches it
+                        log.warning("job %s recorded but not dispatched (store unreachable)", job["id"])
                 raise
+            try:
+                store.update_job(job["id"], dispatched=True)
+            except Exception:  # dispatched: the record's flag is only an optimisation for replays
+                log.warning("job %s dispatched; could not mark it", job["id"])
         return job, created
 
     async def _accept_upload(request: Request, kind: str, params: dict, body: bytes, enc: str) -> tuple[dict, bool]:
