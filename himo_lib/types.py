@@ -42,6 +42,10 @@ SWEEP_TOLERANCE = 1.25
 #: the garbage coordinates (1e30, a lone point at 3 km) that otherwise only waste memory and time.
 MAX_COORD_M = 2000.0
 
+#: Accepted sensor period in seconds (rate 1..100 Hz) for every encoding that carries one (see
+#: :mod:`himo_lib.wire`; the HDF5 attribute ``sensor_period_s`` too).
+SENSOR_PERIOD_RANGE_S = (0.01, 1.0)
+
 #: Largest accepted |translation| of a pose, metres. Poses are in a world/map frame whose origin
 #: may be far away (UTM northings reach 1e7 m, ECEF 6.4e6 m), so this bound is much looser than
 #: :data:`MAX_COORD_M`; it only keeps products of poses far from float64 overflow.

@@ -45,7 +45,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from .errors import FormatError, HimoError, InputError
-from .types import Frame, FrameGT, Scene, SceneResult, _key, _timestamp
+from .types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, Scene, SceneResult, _key, _timestamp
 
 __all__ = ["HDF5", "ARRAYS", "JSON", "CONTENT_TYPES", "encoding_for", "decode_scene",
            "encode_scene", "encode_result", "decode_result", "pack_arrays", "unpack_arrays",
@@ -60,11 +60,10 @@ _ALIASES = {"application/x-hdf": HDF5, "application/hdf5": HDF5, "application/oc
 MAGIC = b"HIMOARR1"
 _ALLOWED_KINDS = set("biuf")  # bool, int, uint, float: never object / void / str
 
-#: Accepted sensor period, seconds (and rate 1/period: 1..100 Hz). Real spinning and solid-state
-#: LiDARs run at 5–20 Hz (AV2 10 Hz, Ouster 10/20 Hz); the REST API caps ``sensor_hz`` at 100.
-#: Every period/rate this module reads (header ``sensor_period_s`` / ``sensor_hz``, the caller's
-#: override, the one inferred from the timestamps) must lie in this range.
-SENSOR_PERIOD_RANGE_S = (0.01, 1.0)
+# SENSOR_PERIOD_RANGE_S (himo_lib.types, 0.01..1 s, i.e. 1..100 Hz): real spinning and solid-state
+# LiDARs run at 5–20 Hz (AV2 10 Hz, Ouster 10/20 Hz); the REST API caps ``sensor_hz`` at 100.
+# Every period/rate this module reads (header ``sensor_period_s`` / ``sensor_hz``, the caller's
+# override, the one inferred from the timestamps) must lie in this range.
 #: Largest binary header (JSON), bytes. A frame's array table is ~1.5 KB, so 16 MiB describes
 #: ~10,000 frames — far more than one request carries.
 MAX_HEADER_BYTES = 16 << 20

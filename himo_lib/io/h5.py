@@ -40,7 +40,7 @@ from typing import Iterable, Optional
 import numpy as np
 
 from ..errors import FormatError, InputError
-from ..types import Frame, FrameGT, Scene, SceneResult
+from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, Scene, SceneResult
 
 __all__ = ["read_scene", "check_file", "MAX_EXPANSION", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
            "RESULT_DATASETS"]
@@ -224,8 +224,6 @@ def _scalar_attrs(h5file) -> dict:
         attrs[k] = v
     period = attrs.get("sensor_period_s")
     if period is not None:
-        from ..wire import SENSOR_PERIOD_RANGE_S  # one bound for every encoding (1..100 Hz)
-
         lo, hi = SENSOR_PERIOD_RANGE_S
         if isinstance(period, bool) or not isinstance(period, (int, float)) or not lo <= float(period) <= hi:
             raise InputError("@sensor_period_s", f"attribute must be a number of seconds in [{lo:g}, {hi:g}], "
