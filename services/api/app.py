@@ -333,17 +333,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     async def _on_http(request: Request, exc: StarletteHTTPException):
         headers = dict(exc.headers or {})
         if exc.status_code == 405:  # every method of the path, not only the first route's
-            from starlette.routing import Match
-
-            allowed = set()
-            for route in app.router.routes:
-                match, _ = route.matches({**request.scope, "method": "GET", "type": "http"})
-                if match != Match.NONE and getattr(route, "methods", None):
-                    try:
-                        if route.path_regex.match(request.url.path):
-                            allowed |= set(route.methods)
-                    except AttributeError:
-                        pass
+            path = request.url.path
+            allowed = {m for r in app.router.routes if getattr(r, "methods", None)
+                       and getattr(r, "path_regex", None) is not None and r.path_regex.match(path) for m in r.methods}
             headers["Allow"] = ", ".join(sorted(allowed))
         title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "HTTP error")
         return _problem(Problem(exc.status_code, title, str(exc.detail), headers=headers or None,
