@@ -45,7 +45,7 @@ class Redis:
                                       "--appendonly", "yes", "--appendfsync", "always", "--save", "",
                                       "--maxmemory-policy", "noeviction", "--logfile", ""],
                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        until(lambda: self.cli("ping") == "PONG", 30, "redis up")
+        until(lambda: self.cli("ping") == "PONG", 60, "redis up")
 
     def cli(self, *args: str) -> str:
         return subprocess.run(["redis-cli", "-p", str(self.port), *args], capture_output=True, text=True,
@@ -63,6 +63,10 @@ class Redis:
             self.proc.wait()
 
 
+class ProcessExited(AssertionError):
+    """A process the condition waits on has exited: waiting longer cannot help."""
+
+
 def until(pred, timeout: float, what: str, every: float = 0.1):
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -70,6 +74,8 @@ def until(pred, timeout: float, what: str, every: float = 0.1):
             v = pred()
             if v:
                 return v
+        except ProcessExited:
+            raise
         except Exception:
             pass
         time.sleep(every)
@@ -125,15 +131,19 @@ class Cluster:
         self.api = subprocess.Popen([HIMO, "serve", "--port", str(self.port), "--grpc-port", "-1", *redis],
                                     env=env, stdout=log,
                                     stderr=subprocess.STDOUT, start_new_session=True)
-        until(lambda: httpx.get(self.url + "/healthz").status_code == 200, 30, "api up")
+        def up():
+            if self.api.poll() is not None:  # exited: fail now, with its log, not after the deadline
+                raise ProcessExited(f"himo serve exited with {self.api.returncode}:\n{(self.tmp / 'api.log').read_text()[-4000:]}")
+            return httpx.get(self.url + "/healthz", timeout=10).status_code == 200
+        until(up, 120, "api up")  # generous: a loaded 2-core machine imports slowly
 
     def ready(self, n_workers: int) -> None:
         def ok():
-            r = httpx.get(self.url + "/readyz", timeout=5)
+            r = httpx.get(self.url + "/readyz", timeout=15)
             if self.embedded:
                 return r.status_code == 200
             return r.status_code == 200 and sum(r.json()["checks"]["workers"]["detail"].values()) >= 2 * n_workers
-        until(ok, 60, f"{n_workers} workers ready", every=0.3)
+        until(ok, 180, f"{n_workers} workers ready", every=0.3)
 
     def pids(self) -> list[int]:
         """Every process this cluster started and their descendants (alive now)."""
