@@ -19,17 +19,26 @@ reference implementation, and where we differ:
   right with the true interval (AV2 sweeps are 100.2 ms apart; other rigs run at 20 Hz).
 * r is a displacement in the next frame's axes applied in the current frame's axes; the small
   ego-rotation mismatch is ignored, as in the reference.
+
+**Rotation-aware compensation (beyond the paper).** ``D = r/T·ΔT`` moves every point of a turning
+object along the chord of its one-period motion, scaled linearly. When the estimator also reports
+each object's rigid motion over one period ``M_k`` (a 4×4 transform in frame t's ego axes,
+:class:`himo_lib.estimators.base.ObjectMotions`), :func:`compensate_points` with ``motion=`` moves
+each point by ``M_k^(ΔT/T)``, the motion interpolated along its screw (constant-twist motion, exact
+for a car on a circular arc), so ``p' = M_k^(ΔT/T)·p`` and ``D = p' − p`` (``comp_dis`` keeps its
+meaning, so leaderboard files are unchanged). Points outside every object keep the linear form.
+The metrics' ``reference`` mode assumes the linear form; :func:`correction_vectors` stays it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .geometry import pose_flow, relative_pose
+from .geometry import pose_flow, relative_pose, screw_points
 from .types import Frame, Scene
 
-__all__ = ["time_to_last_point", "correction_vectors", "compensate_points", "next_T_cur",
-           "residual_from_full_flow"]
+__all__ = ["time_to_last_point", "correction_vectors", "rigid_correction_vectors", "compensate_points",
+           "next_T_cur", "residual_from_full_flow"]
 
 
 def time_to_last_point(lidar_dt_s: np.ndarray) -> np.ndarray:
@@ -52,10 +61,47 @@ def correction_vectors(residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
     return (r * (dT / float(sensor_period_s))[:, None]).astype(np.float32)
 
 
-def compensate_points(points: np.ndarray, residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
-                      sensor_period_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Undistorted points ``p + D`` and ``D`` itself, both (N, 3) float32."""
+def rigid_correction_vectors(points: np.ndarray, residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
+                             sensor_period_s: float, cluster: np.ndarray,
+                             transforms: np.ndarray) -> np.ndarray:
+    """Rotation-aware D (module doc): ``M_k^(ΔT/T)·p − p`` on the points of object k, the linear
+    ``r/T·ΔT`` elsewhere; (N, 3) float32 metres.
+
+    Args:
+        points: (N, 3) frame t's points.
+        residual_flow, lidar_dt_s, sensor_period_s: as :func:`correction_vectors`.
+        cluster: (N,) int, the object of each point (index into ``transforms``), −1 = none.
+        transforms: (K, 4, 4) each object's rigid motion over one sensor period, frame t's axes.
+    """
     d = correction_vectors(residual_flow, lidar_dt_s, sensor_period_s)
+    cluster = np.asarray(cluster)
+    transforms = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
+    if not transforms.shape[0]:
+        return d
+    frac = time_to_last_point(lidar_dt_s).astype(np.float64) / float(sensor_period_s)
+    p = np.asarray(points, np.float64)
+    order = np.argsort(cluster, kind="stable")
+    bounds = np.searchsorted(cluster[order], np.arange(transforms.shape[0] + 1))
+    for k in range(transforms.shape[0]):
+        rows = order[bounds[k]:bounds[k + 1]]
+        if rows.size:
+            d[rows] = (screw_points(p[rows], frac[rows], transforms[k]) - p[rows]).astype(np.float32)
+    return d
+
+
+def compensate_points(points: np.ndarray, residual_flow: np.ndarray, lidar_dt_s: np.ndarray,
+                      sensor_period_s: float, *, motion=None) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted points ``p + D`` and ``D`` itself, both (N, 3) float32.
+
+    ``motion``: None for HiMo's linear ``D = r/T·ΔT``; else a pair ``(cluster, transforms)`` (or an
+    :class:`~himo_lib.estimators.base.ObjectMotions`) for the rotation-aware form
+    (:func:`rigid_correction_vectors`).
+    """
+    if motion is None:
+        d = correction_vectors(residual_flow, lidar_dt_s, sensor_period_s)
+    else:
+        cluster, transforms = (motion.cluster, motion.transforms) if hasattr(motion, "cluster") else motion
+        d = rigid_correction_vectors(points, residual_flow, lidar_dt_s, sensor_period_s, cluster, transforms)
     return (np.asarray(points, dtype=np.float32) + d).astype(np.float32), d
 
 

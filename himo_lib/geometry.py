@@ -10,7 +10,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = ["se3", "inv_se3", "transform_points", "pose_flow", "relative_pose",
-           "interpolate_poses", "quat_to_matrix", "yaw_matrix"]
+           "interpolate_poses", "quat_to_matrix", "yaw_matrix", "se3_log", "se3_exp", "se3_power",
+           "screw_points"]
 
 
 def se3(rotation: np.ndarray | None = None, translation=None) -> np.ndarray:
@@ -93,3 +94,70 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query: np.ndarray) -
     delta = (r0.inv() * r1).as_rotvec()
     out[:, :3, :3] = (r0 * Rotation.from_rotvec(delta * alpha[:, None])).as_matrix()
     return out
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _left_jacobian(phi: np.ndarray) -> np.ndarray:
+    """SO(3) left Jacobian V(φ) = I + (1−cos θ)/θ² [φ]× + (θ − sin θ)/θ³ [φ]×² (series near 0)."""
+    theta = float(np.linalg.norm(phi))
+    k = _skew(phi)
+    if theta < 1e-6:
+        return np.eye(3) + 0.5 * k + k @ k / 6.0
+    return (np.eye(3) + (1.0 - np.cos(theta)) / theta**2 * k
+            + (theta - np.sin(theta)) / theta**3 * (k @ k))
+
+
+def se3_log(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Twist (φ, ρ) of a rigid transform: ``t = exp([φ, ρ])`` with rotation vector φ (rad) and
+    ρ = V(φ)⁻¹ · translation. Rotation angles must be below π (true for any motion over one sweep)."""
+    from scipy.spatial.transform import Rotation
+
+    phi = Rotation.from_matrix(np.asarray(t, np.float64)[:3, :3]).as_rotvec()
+    rho = np.linalg.solve(_left_jacobian(phi), np.asarray(t, np.float64)[:3, 3])
+    return phi, rho
+
+
+def se3_exp(phi: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """(4, 4) rigid transform of the twist (φ, ρ): rotation exp([φ]×), translation V(φ)·ρ."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(np.asarray(phi, np.float64)).as_matrix()
+    out[:3, 3] = _left_jacobian(np.asarray(phi, np.float64)) @ np.asarray(rho, np.float64)
+    return out
+
+
+def se3_power(t: np.ndarray, s: float) -> np.ndarray:
+    """``t^s`` on the screw (geodesic) of SE(3): the motion a body under constant twist makes in
+    ``s`` times the time it took to make ``t`` (s = 0 → identity, 1 → t, 0.5 → half-way)."""
+    phi, rho = se3_log(t)
+    return se3_exp(s * phi, s * rho)
+
+
+def screw_points(points: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Each point moved by ``t^s_i`` (its own fraction ``s_i`` of the rigid motion ``t``, along the
+    screw): (N, 3) float64. Vectorised Rodrigues for R(s_i φ) and the left Jacobian V(s_i φ)."""
+    p = np.asarray(points, np.float64)
+    s = np.asarray(s, np.float64)
+    phi, rho = se3_log(t)
+    theta = float(np.linalg.norm(phi))
+    if theta < 1e-9:  # pure translation: V = I
+        return p + s[:, None] * rho[None, :]
+    axis = phi / theta
+    a = s * theta  # (N,) angle of each point's partial rotation
+    k = _skew(axis)
+    k2 = k @ k
+    sin_a, cos_a = np.sin(a), np.cos(a)
+    # R(a)·p = p + sin a · K p + (1 − cos a) · K² p
+    kp, k2p = p @ k.T, p @ k2.T
+    rotated = p + sin_a[:, None] * kp + (1.0 - cos_a)[:, None] * k2p
+    # V(a·axis)·(s ρ) = s ρ + (1 − cos a)/a · K (s ρ) + (a − sin a)/a · K² (s ρ); with s ρ per point
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c1 = np.where(a > 1e-9, (1.0 - cos_a) / a, 0.5 * a)
+        c2 = np.where(a > 1e-9, (a - sin_a) / a, a * a / 6.0)
+    srho = s[:, None] * rho[None, :]
+    trans = srho + c1[:, None] * (srho @ k.T) + c2[:, None] * (srho @ k2.T)
+    return rotated + trans

@@ -93,3 +93,69 @@ def test_none_leaves_points_unchanged():
     for f, r in zip(s.frames, res.frames):
         np.testing.assert_array_equal(r.points_undistorted, f.points)
         assert not r.comp_dis.any()
+
+
+# ---------------------------------------------------------------- rotation-aware compensation
+from himo_lib.compensation import rigid_correction_vectors  # noqa: E402
+from himo_lib.estimators.base import ObjectMotions  # noqa: E402
+from himo_lib.geometry import screw_points, se3_exp, se3_log, se3_power  # noqa: E402
+
+
+def _turn(theta: float, centre=(10.0, 5.0)) -> np.ndarray:
+    """Rotation by theta about the vertical axis through ``centre``."""
+    m = se3(yaw_matrix(theta))
+    c = np.array([centre[0], centre[1], 0.0])
+    m[:3, 3] = c - m[:3, :3] @ c
+    return m
+
+
+def test_se3_log_exp_round_trip_and_power():
+    m = _turn(0.3)
+    m[:3, 3] += [0.5, -0.2, 0.1]
+    phi, rho = se3_log(m)
+    np.testing.assert_allclose(se3_exp(phi, rho), m, atol=1e-12)
+    half = se3_power(m, 0.5)
+    np.testing.assert_allclose(half @ half, m, atol=1e-12)
+    np.testing.assert_allclose(se3_power(m, 0.0), np.eye(4), atol=1e-12)
+
+
+def test_screw_points_equals_per_point_power():
+    rng = np.random.default_rng(0)
+    m = se3_exp(np.array([0.02, -0.01, 0.25]), np.array([1.0, 0.3, 0.05]))
+    p = rng.uniform(-20, 20, (50, 3))
+    s = rng.uniform(0, 1, 50)
+    slow = np.array([se3_power(m, si)[:3, :3] @ pi + se3_power(m, si)[:3, 3] for pi, si in zip(p, s)])
+    np.testing.assert_allclose(screw_points(p, s, m), slow, atol=1e-9)
+    # pure translation takes the V = I branch
+    t = se3(None, [1.0, 2.0, 0.0])
+    np.testing.assert_allclose(screw_points(p, s, t), p + s[:, None] * [1.0, 2.0, 0.0], atol=1e-12)
+
+
+def test_rotation_aware_moves_points_along_the_arc():
+    """A body turning about (10, 5) by 0.06 rad per 0.1 s: each point must land where the body
+    point is at the sweep's last firing time, on the arc — the linear form cuts the chord."""
+    T, m = 0.1, _turn(0.06)
+    p = np.array([[14.0, 5.0, 0.5], [10.0, 9.0, 0.5], [6.0, 5.0, 0.5]])
+    dt = np.array([0.0, 0.05, 0.1])
+    flow = p @ m[:3, :3].T + m[:3, 3] - p
+    d = rigid_correction_vectors(p, flow, dt, T, np.zeros(3, np.int32), m[None])
+    expected = np.array([_turn(0.06 * (0.1 - t) / 0.1)[:3, :3] @ q + _turn(0.06 * (0.1 - t) / 0.1)[:3, 3]
+                         for q, t in zip(p, dt)]) - p
+    np.testing.assert_allclose(d, expected, atol=1e-6)
+    lin = correction_vectors(flow, dt, T)
+    np.testing.assert_allclose(lin[0], flow[0], atol=1e-6)  # ΔT = T: both forms agree at s = 1
+    np.testing.assert_allclose(d[2], 0.0, atol=1e-7)  # the last point does not move
+    # half-way the chord is off the arc by r·(1 − cos(θ/2))·... : measurably different
+    assert np.linalg.norm(lin[1] - d[1]) > 1e-3
+
+
+def test_rotation_aware_leaves_non_object_points_linear():
+    T = 0.1
+    p = np.array([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+    flow = np.array([[1.0, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    dt = np.array([0.0, 0.1])
+    motion = ObjectMotions(np.array([-1, -1], np.int32), np.zeros((0, 4, 4)))
+    _, d = compensate_points(p, flow, dt, T, motion=motion)
+    np.testing.assert_allclose(d, correction_vectors(flow, dt, T), atol=0)
+    _, d2 = compensate_points(p, flow, dt, T, motion=(np.array([0, -1]), se3(None, [1.0, 0, 0])[None]))
+    np.testing.assert_allclose(d2[0], [1.0, 0.0, 0.0], atol=1e-7)

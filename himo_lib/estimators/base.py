@@ -17,7 +17,7 @@ from ..compensation import next_T_cur
 from ..geometry import relative_pose
 from ..types import Frame, Scene
 
-__all__ = ["FrameWindow", "FlowEstimate", "Estimator", "window"]
+__all__ = ["FrameWindow", "FlowEstimate", "ObjectMotions", "Estimator", "window"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -44,6 +44,26 @@ class FrameWindow:
 
 
 @dataclass(frozen=True, eq=False)
+class ObjectMotions:
+    """The rigid motion of each moving object an estimator found (optional estimator output).
+
+    Attributes:
+        cluster: (N,) int32, the object of each point of frame t (index into ``transforms``),
+            −1 = not part of a moving object.
+        transforms: (K, 4, 4) float64, object k's rigid motion over one sensor period in frame t's
+            ego axes (x ↦ M_k·x); on the last frame, as for the flow, the backward-extrapolated
+            forward motion. ``residual_flow = M_k·p − p`` on its points.
+    """
+
+    cluster: np.ndarray
+    transforms: np.ndarray
+
+    @staticmethod
+    def empty(n: int) -> "ObjectMotions":
+        return ObjectMotions(np.full(n, -1, np.int32), np.zeros((0, 4, 4)))
+
+
+@dataclass(frozen=True, eq=False)
 class FlowEstimate:
     """Estimator output for frame t.
 
@@ -51,10 +71,13 @@ class FlowEstimate:
         residual_flow: (N, 3) float32 metres over one sensor period, ego motion removed, in frame
             t's ego frame (for the last frame: the backward motion under constant velocity).
         dynamic: (N,) bool, True where the estimator considers the point moving.
+        motion: the objects' rigid motions when the estimator models them (``rigid``), else None;
+            used by rotation-aware compensation (:mod:`himo_lib.compensation`).
     """
 
     residual_flow: np.ndarray
     dynamic: np.ndarray
+    motion: Optional[ObjectMotions] = None
 
 
 @runtime_checkable
