@@ -445,7 +445,8 @@ def read_av2_log(log_dir: Union[str, Path], *, box_expansion: str = "velocity",
 
     ``attrs``: ``source="av2"``, ``log_id``, ``eval_preset="av2"``, ``box_expansion``,
     ``track_uuids`` (instance id k is ``track_uuids[k - 1]``) and, when the calibration file has
-    it, ``ego_T_up_lidar_t`` (the up_lidar translation in the ego frame, metres).
+    it, ``ego_T_up_lidar_t`` (the up_lidar translation in the ego frame, metres) and
+    ``lidar_origins_m`` (JSON ``{"1": up_lidar xyz, "2": down_lidar xyz}``, ego frame, metres).
 
     ``sensor_period_s`` is the median spacing of the annotation timestamps (10 Hz frames), else
     of the sweep timestamps.
@@ -513,4 +514,11 @@ def read_av2_log(log_dir: Union[str, Path], *, box_expansion: str = "velocity",
             r = names.index("up_lidar")
             attrs["ego_T_up_lidar_t"] = [float(_col(table, c, np.float64)[r])
                                          for c in ("tx_m", "ty_m", "tz_m")]
+        # each LiDAR's optical centre in the ego frame, keyed by our lidar_id (1 = up, 2 = down):
+        # the ray origins of the auto-labeller's DUFOMap (himo_lib.autolabel.dufo)
+        origins = {str(lid): [float(_col(table, c, np.float64)[names.index(name)])
+                              for c in ("tx_m", "ty_m", "tz_m")]
+                   for lid, name in ((1, "up_lidar"), (2, "down_lidar")) if name in names}
+        if origins:
+            attrs["lidar_origins_m"] = json.dumps(origins)
     return Scene(frames=tuple(frames), sensor_period_s=period, scene_id=log_dir.name, attrs=attrs)

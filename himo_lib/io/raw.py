@@ -24,6 +24,7 @@ it is imported lazily inside the function.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 from pathlib import Path
@@ -272,6 +273,21 @@ def _period_from_info(info) -> Optional[float]:
     return None
 
 
+def _lidar_origin(info, ego_T_sensor: np.ndarray) -> list[float]:
+    """The LiDAR's optical centre in the ego frame, metres (the ray origin the auto-labeller's
+    DUFOMap needs): ``ego_T_sensor`` applied to the translation of ouster-sdk's
+    ``lidar_to_sensor_transform`` (millimetres; 36 mm up for the OS-1). The beams start a further
+    ~16 mm off that axis (``lidar_origin_to_beam_origin_mm``), far below a map voxel; ignored."""
+    try:
+        lts = np.asarray(info.lidar_to_sensor_transform, dtype=np.float64)[:3, 3] * 1e-3
+        if not np.all(np.isfinite(lts)):
+            raise ValueError
+    except (AttributeError, TypeError, ValueError, IndexError):
+        lts = np.zeros(3)
+    o = ego_T_sensor[:3, :3] @ lts + ego_T_sensor[:3, 3]
+    return [float(v) for v in o]
+
+
 def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike | None = None,
                 poses_path: str | os.PathLike | None = None, pose_time: str = "mid",
                 sensor_period_s: Optional[float] = None, use_extrinsics: bool = True) -> Scene:
@@ -426,6 +442,7 @@ def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike 
         "sensor_period_source": period_src,
         "reference_time": "sweep start (first valid column time, sensor clock)",
         "ego_frame": "ouster body frame (sensor_to_body)" if use_extrinsics else "ouster sensor frame",
+        "lidar_origins_m": json.dumps({"1": _lidar_origin(info, ego_T_sensor)}),
     }
     return Scene(frames=tuple(frames), sensor_period_s=float(period),
                  scene_id=source_path.stem, attrs=attrs)
