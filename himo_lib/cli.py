@@ -1,4 +1,4 @@
-"""The ``himo`` command line: simulate, undistort, eval, export-zip, plot and the embedded demo.
+"""The ``himo`` command line: simulate, undistort, autolabel, eval, export-zip, plot and the embedded demo.
 
 Every command maps library errors to one line ``error: <field>: <problem> (fix: ...)`` and exit
 status 2; there are no tracebacks for bad input.
@@ -109,6 +109,47 @@ def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optiona
     t = result.timings_s["per_frame"]
     click.echo(f"wrote {output}: {len(result.frames)} frames, estimator {result.estimator}, "
                f"median {sorted(t)[len(t) // 2] * 1e3:.1f} ms per frame")
+
+
+@main.command()
+@click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="Labelled file: the scene plus per-frame dufo, cluster, dufocluster, nnd and label.")
+@click.option("--preset", type=click.Choice(["av2", "scania", "highway"]), default=None,
+              help="Auto-label thresholds. Default: the scene's 'eval_preset' attribute (or rig), else av2.")
+@click.option("--label-fn", type=click.Choice(["seflow_auto", "seflowpp_auto"]), default=None,
+              help="Label function (preset default: seflowpp_auto).")
+@click.option("--window", type=click.IntRange(1, 100_000), default=None,
+              help="DUFOMap sliding window in frames (default 160: a whole AV2 log in one map).")
+@_SENSOR_HZ
+@_friendly
+def autolabel(scene_path: Path, output: Path, preset: Optional[str], label_fn: Optional[str],
+              window: Optional[int], sensor_hz: Optional[float]) -> None:
+    """SeFlow++ auto-labels (DUFOMap, HDBSCAN, NND) for every frame of SCENE (an .h5 scene, an AV2
+    log folder or an Ouster recording), for self-supervised training."""
+    from .autolabel import autolabel_scene, get_autolabel_preset, write_labeled_scene
+    from .io import load_scene
+
+    if preset is not None:
+        get_autolabel_preset(preset)  # fail on a bad name before reading anything
+    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    cfg = get_autolabel_preset(preset, scene).with_(label_fn=label_fn, window_frames=window)
+    labels = autolabel_scene(scene, cfg, progress=True)
+    write_labeled_scene(scene, labels, output)
+    t = labels.timings_s
+    click.echo(f"{'frame':>20} {'points':>8} {'dufo':>7} {'nnd':>7} {'label':>7} {'clusters':>8} "
+               f"{'dyn.cl':>6} {'dufomap':>8} {'cluster':>8} {'nnd':>6} {'total s':>8}")
+    for fl, st, cost in zip(labels.frames, t["per_frame_stages"], t["per_frame"]):
+        c = fl.counts()
+        click.echo(f"{fl.key:>20} {c['points']:>8} {c['dufo']:>7} {c['nnd']:>7} {c['label']:>7} "
+                   f"{c['clusters']:>8} {c['dynamic_clusters']:>6} {st['dufomap']:>8.2f} "
+                   f"{st['cluster']:>8.2f} {st['nnd']:>6.2f} {cost:>8.2f}")
+    per = sorted(t["per_frame"])
+    click.echo(f"wrote {output}: {len(labels.frames)} frames, preset {cfg.name}, {cfg.label_fn}, "
+               f"{t['windows']} DUFOMap window(s) of <= {cfg.window_frames} frames; "
+               f"median {per[len(per) // 2]:.2f} s per frame (DUFOMap {t['dufomap']:.1f} s, "
+               f"clustering {t['cluster']:.1f} s, NND {t['nnd']:.1f} s, total {t['total']:.1f} s); "
+               f"origins: {t['origins']}")
 
 
 @main.command(name="eval")
