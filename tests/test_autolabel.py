@@ -1,0 +1,448 @@
+"""The SeFlow++ auto-labeller (himo_lib.autolabel) and ``himo autolabel``.
+
+Hand-computed label functions and NND, the written file (dtypes, point order, read back through
+the hostile-file checker), determinism, the DUFOMap sliding window, label quality on a simulated
+highway scene, CLI errors, and the real AV2 log (``realdata``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from himo_lib.autolabel import (AUTOLABEL_PRESETS, AutoLabelConfig, AutoLabels, FrameLabels,
+                                autolabel_scene, get_autolabel_preset, seflow_auto, seflowpp_auto,
+                                shift_cluster_id, write_labeled_scene)
+from himo_lib.autolabel.dufo import DufoRunner, plan_windows, sensor_origins
+from himo_lib.autolabel.nnd import nnd_labels, other_T_frame
+from himo_lib.cli import main as cli
+from himo_lib.errors import ConfigError, InputError
+from himo_lib.geometry import pose_flow, se3
+from himo_lib.io.h5 import read_scene, write_scene
+from himo_lib.sim import simulate
+from himo_lib.types import Frame, Scene
+
+from .conftest import moving_car_scene, shared_data_dir
+
+AV2_LOG = "av2_sensor_test_logs/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
+
+
+# --------------------------------------------------------------------------------------------
+# label functions, by hand
+
+
+def test_shift_cluster_id():
+    out = shift_cluster_id(np.array([0, 1, 2, 0, 7]))
+    assert out.dtype == np.int16
+    assert out.tolist() == [0, 2, 3, 0, 8]  # 0 stays 0, k >= 1 -> k + 1 (1 is reserved)
+
+
+def test_seflow_auto():
+    dufo = np.array([1, 1, 0, 1, 0, 1], np.uint8)
+    dufocluster = np.array([1, 2, 0, 0, 0, 1], np.int16)
+    # shift -> [2, 3, 0, 0, 0, 2]; zero where dufo == 0 (index 2, 4): DUFO noise point 3 stays 0
+    out = seflow_auto(dufo, dufocluster)
+    assert out.dtype == np.int16
+    assert out.tolist() == [2, 3, 0, 0, 0, 2]
+
+
+def _cluster_of(n: int, n_dufo: int, n_nnd: int, cid: int):
+    dufo = np.zeros(n, np.uint8)
+    dufo[:n_dufo] = 1
+    nnd = np.zeros(n, np.uint8)
+    nnd[n - n_nnd:] = 1  # from the other end: the two sets need not overlap
+    return np.full(n, cid, np.int16), dufo, nnd
+
+
+@pytest.mark.parametrize("n_dufo,n_nnd,dynamic", [
+    (1, 20, False),   # r_dufo = 1/20 = 0.05: min is not > tau1 = 0.05 (strict, as the code)
+    (2, 20, True),    # r_dufo = 0.10 > 0.05, max 1.0 > 0.30
+    (20, 1, False),   # symmetric: min(r) = r_nnd = 0.05
+    (2, 6, False),    # min 0.10 > 0.05 but max = 6/20 = 0.30 is not > tau2 = 0.30
+    (2, 7, True),     # max 0.35 > 0.30
+    (7, 2, True),
+    (0, 20, False),   # no DUFO evidence at all
+])
+def test_seflowpp_auto_min_max_rule(n_dufo, n_nnd, dynamic):
+    c, d, nn = _cluster_of(20, n_dufo, n_nnd, cid=3)
+    out = seflowpp_auto(d, c, nn, tau1=0.05, tau2=0.30)
+    assert out.dtype == np.int16
+    assert out.tolist() == ([4] * 20 if dynamic else [0] * 20)  # the shifted id 3 + 1
+
+
+def test_seflowpp_auto_several_clusters_and_noise():
+    c1, d1, n1 = _cluster_of(20, 10, 10, cid=1)    # dynamic
+    c2, d2, n2 = _cluster_of(30, 0, 0, cid=2)      # static
+    c0, d0, n0 = _cluster_of(5, 5, 5, cid=0)       # noise, all flagged: never labelled
+    out = seflowpp_auto(np.r_[d1, d2, d0], np.r_[c1, c2, c0], np.r_[n1, n2, n0])
+    assert out.tolist() == [2] * 20 + [0] * 30 + [0] * 5
+    # the highway thresholds are looser: 1 of 30 DUFO (0.033 > 0.01) and 2 of 30 NND (0.067 > 0.05)
+    c, d, nn = _cluster_of(30, 1, 2, cid=5)
+    assert set(seflowpp_auto(d, c, nn, tau1=0.01, tau2=0.05).tolist()) == {6}
+    assert set(seflowpp_auto(d, c, nn, tau1=0.05, tau2=0.30).tolist()) == {0}
+
+
+# --------------------------------------------------------------------------------------------
+# NND
+
+
+def _grid(spacing: float = 0.05, size: float = 2.0) -> np.ndarray:
+    g = np.arange(0.0, size, spacing)
+    xx, yy = np.meshgrid(g, g)
+    return np.c_[xx.ravel(), yy.ravel(), np.zeros(xx.size)]
+
+
+@pytest.mark.parametrize("shift_m,preset,expect", [
+    (0.2, "av2", 1),       # 0.14 <= 0.2 < 4.4
+    (0.2, "highway", 0),   # 0.2 < 0.32
+    (0.2, "scania", 0),
+    (0.5, "highway", 1),
+    (4.5, "av2", 0),       # >= 4.4 m: beyond the speed bound
+    (6.0, "av2", 0),
+])
+def test_nnd_on_constructed_clouds(shift_m, preset, expect):
+    """A flat grid (5 cm spacing) plus one point 10 m above it (farther from the grid than the
+    4.4 m cut) that moves by shift_m along z; the next frame's ego is 1 m further along x, so the
+    clouds only match after the ego move."""
+    cfg = AUTOLABEL_PRESETS[preset]
+    tau, top = cfg.nnd_thresholds(0.1)
+    grid = _grid()
+    p0 = np.r_[grid, [[1.0, 1.0, 10.0]]]
+    p1_world = np.r_[grid, [[1.0, 1.0, 10.0 + shift_m]]]
+    w0, w1 = se3(translation=(10.0, 0, 0)), se3(translation=(11.0, 0, 0))
+    p1 = p1_world - [1.0, 0, 0]  # the same world points, in ego frame 1
+    f0 = Frame.build(timestamp_ns=0, points=p0, lidar_dt_s=np.zeros(len(p0)), world_T_ego=w0)
+    f1 = Frame.build(timestamp_ns=100_000_000, points=p1, lidar_dt_s=np.zeros(len(p1)), world_T_ego=w1)
+    j, t = other_T_frame((f0, f1), 0)
+    assert j == 1
+    lab = nnd_labels(f0.points, f1.points, t, tau=tau, upper=top)
+    assert lab.dtype == np.uint8
+    assert lab[-1] == expect
+    assert lab[:-1].sum() == 0  # the static grid matches itself
+    # the last frame looks back: frame 1 against frame 0
+    j, t = other_T_frame((f0, f1), 1)
+    assert j == 0
+    assert nnd_labels(f1.points, f0.points, t, tau=tau, upper=top)[-1] == expect
+
+
+def test_nnd_interval_is_closed_open():
+    """``tau <= d < upper``, checked with distances that are exact in binary (0.25, 4.5)."""
+    other = np.zeros((1, 3))
+    pts = np.array([[0.0, 0, 0.125], [0.0, 0, 0.25], [0.0, 0, 4.25], [0.0, 0, 4.5], [0.0, 0, 9.0]])
+    lab = nnd_labels(pts, other, np.eye(4), tau=0.25, upper=4.5)
+    assert lab.tolist() == [0, 1, 1, 0, 0]
+    ground = np.array([False, True, False, False, False])
+    assert nnd_labels(pts, other, np.eye(4), tau=0.25, upper=4.5, ground=ground).tolist() == [0, 0, 1, 0, 0]
+
+
+def test_nnd_threshold_scaling():
+    cfg = AUTOLABEL_PRESETS["av2"]
+    assert cfg.nnd_thresholds(0.1) == pytest.approx((0.14, 4.4))
+    assert cfg.nnd_thresholds(0.05) == pytest.approx((0.14, 2.2))  # tau fixed, bound is a speed
+    assert cfg.with_(nnd_scale_tau=True).nnd_thresholds(0.05) == pytest.approx((0.07, 2.2))
+
+
+# --------------------------------------------------------------------------------------------
+# presets, origins, windows
+
+
+def test_presets_and_scene_attrs():
+    assert get_autolabel_preset(None).name == "av2"
+    assert get_autolabel_preset("scania").nnd_tau_m == 0.32
+    assert (get_autolabel_preset("av2").tau1, get_autolabel_preset("av2").tau2) == (0.05, 0.30)
+    assert (get_autolabel_preset("highway").tau1, get_autolabel_preset("highway").tau2) == (0.01, 0.05)
+    sc = moving_car_scene()
+    mk = lambda **a: Scene(frames=sc.frames, sensor_period_s=0.1, attrs=a)  # noqa: E731
+    assert get_autolabel_preset(None, mk(eval_preset="highway")).name == "highway"
+    assert get_autolabel_preset(None, mk(rig="truck")).name == "scania"
+    assert get_autolabel_preset(None, mk(rig="unknown-rig")).name == "av2"
+    assert get_autolabel_preset("av2", mk(eval_preset="highway")).name == "av2"
+    with pytest.raises(ConfigError, match="preset: unknown auto-label preset 'urban'"):
+        get_autolabel_preset("urban")
+    with pytest.raises(ConfigError, match="eval_preset"):
+        get_autolabel_preset(None, mk(eval_preset="mars"))
+    with pytest.raises(ConfigError, match="label_fn"):
+        AutoLabelConfig(label_fn="magic")
+    with pytest.raises(ConfigError, match="window_frames"):
+        AutoLabelConfig().with_(window_frames=0)
+    cfg = AutoLabelConfig().with_(label_fn="seflow_auto", window_frames=None)
+    assert cfg.label_fn == "seflow_auto" and cfg.window_frames == 160
+    assert AutoLabelConfig.from_json(cfg.to_json()) == cfg
+
+
+def test_sensor_origins():
+    sc = moving_car_scene()  # lidar ids 1 and 2
+    cfg = AUTOLABEL_PRESETS["av2"]
+    mk = lambda **a: Scene(frames=sc.frames, sensor_period_s=0.1, attrs=a)  # noqa: E731
+    o, src = sensor_origins(mk(lidar_origins_m=json.dumps({"1": [1.35, 0, 2.0], "2": [1.35, 0, 1.8]})), cfg)
+    assert src == "lidar_origins_m"
+    np.testing.assert_allclose(o[2], [1.35, 0, 1.8])
+    o, src = sensor_origins(mk(), cfg)
+    assert "fallback" in src
+    np.testing.assert_allclose(o[1], [0, 0, cfg.fallback_sensor_height_m])
+    o, src = sensor_origins(mk(lidar_origins_m={"1": [0, 0, 2]}), cfg)  # a dict works too
+    assert "fallback for lidar ids [2]" in src
+    for bad in ("{not json", "[1, 2, 3]", json.dumps({"1": [0, 0]}), json.dumps({"1": [0, 0, 1e9]}),
+                json.dumps({"x": [0, 0, 1]})):
+        with pytest.raises(InputError, match="lidar_origins_m"):
+            sensor_origins(mk(lidar_origins_m=bad), cfg)
+
+
+@pytest.mark.parametrize("n,w", [(1, 4), (4, 4), (5, 4), (10, 4), (37, 8), (9, 1), (9, 2), (20, 160)])
+def test_plan_windows(n, w):
+    wins = plan_windows(n, w)
+    cores = [i for win in wins for i in range(win.core_start, win.core_stop)]
+    assert cores == list(range(n))  # every frame segmented exactly once, in order
+    for win in wins:
+        assert win.start <= win.core_start < win.core_stop <= win.stop
+        assert win.stop - win.start == min(n, w)  # every map holds W frames (or the scene)
+        assert 0 <= win.start and win.stop <= n
+
+
+def _small_sim(frames: int = 4, column_scale: float = 0.15, rig: str = "av2") -> Scene:
+    return simulate(rig=rig, frames=frames, seed=0, column_scale=column_scale)
+
+
+def test_sliding_window_equals_single_map_on_the_same_frames():
+    """n = 5, W = 4: windows [0,4) (core 0-1) and [1,5) (core 2-3 and 4). Frames 2-4 must be
+    exactly what one map over frames 1..4 gives (the window normalises poses to its own first
+    frame, as the reference does per scene), and a window covering the scene is one map."""
+    scene = _small_sim(frames=5)
+    cfg = get_autolabel_preset(None, scene)
+    ground = [f.ground_mask for f in scene.frames]
+    assert [(w.start, w.stop) for w in plan_windows(5, 4)] == [(0, 4), (1, 5), (1, 5)]
+
+    def dufo(sc: Scene, w: int) -> dict[int, np.ndarray]:
+        runner = DufoRunner(sc, cfg.with_(window_frames=w), [f.ground_mask for f in sc.frames])
+        out = {}
+        for win in plan_windows(len(sc), w):
+            out.update(runner.segment_window(win))
+        return out
+
+    windowed = dufo(scene, 4)
+    sub = Scene(frames=scene.frames[1:5], sensor_period_s=scene.sensor_period_s, attrs=scene.attrs)
+    single = dufo(sub, 160)
+    for i in (2, 3, 4):
+        np.testing.assert_array_equal(windowed[i], single[i - 1])
+    full = dufo(scene, 5)
+    np.testing.assert_array_equal(np.concatenate(list(full.values())),
+                                  np.concatenate(list(dufo(scene, 160).values())))
+    assert all(not d[g].any() for d, g in zip(full.values(), ground))  # ground forced to 0
+
+
+# --------------------------------------------------------------------------------------------
+# the whole pipeline on a simulated scene
+
+
+@pytest.fixture(scope="module")
+def sim_scene() -> Scene:
+    return simulate(rig="av2", frames=5, seed=0, column_scale=0.3)
+
+
+@pytest.fixture(scope="module")
+def sim_labels(sim_scene) -> AutoLabels:
+    return autolabel_scene(sim_scene)
+
+
+def _truth(frame: Frame, period: float, max_range: float = 35.0):
+    """(truly dynamic ≥ 3 m/s, evaluated) masks: non-ground points within 35 m xy."""
+    r = frame.gt.flow - pose_flow(frame.points, frame.ego_next_T_ego)
+    speed = np.linalg.norm(r, axis=1) / period
+    near = (np.hypot(frame.points[:, 0], frame.points[:, 1]) <= max_range) & ~frame.ground_mask
+    return (speed >= 3.0) & near, near
+
+
+def _precision_recall(scene: Scene, labels: AutoLabels, name: str) -> tuple[float, float]:
+    tp = fp = fn = 0
+    for f, fl in zip(scene.frames, labels.frames):
+        truth, near = _truth(f, scene.sensor_period_s)
+        pred = (getattr(fl, name) > 0) & near
+        tp += int((pred & truth).sum())
+        fp += int((pred & ~truth).sum())
+        fn += int((~pred & truth).sum())
+    return tp / max(1, tp + fp), tp / max(1, tp + fn)
+
+
+def test_sim_scene_labels(sim_scene, sim_labels):
+    """Moving vehicles are mostly dynamic, static structures mostly not.
+
+    Measured (av2 rig, column_scale 0.3, 5 frames, highway preset): dufo precision 1.00 / recall
+    0.30, label precision 1.00 / recall 0.72; DUFOMap cannot see a vehicle driving away from the
+    sensor as dynamic in the last frames (its new position was never seen free), which the label
+    function's cluster vote partly recovers through NND.
+    """
+    assert sim_labels.config.name == "highway"  # the simulator's eval_preset
+    assert len(sim_labels.frames) == len(sim_scene)
+    p, r = _precision_recall(sim_scene, sim_labels, "dufo")
+    assert p > 0.95 and r > 0.15, (p, r)
+    p, r = _precision_recall(sim_scene, sim_labels, "label")
+    assert p > 0.95 and r > 0.5, (p, r)
+    # static structures (guard rails, signs, poles: not ground, instance 0) are almost never dynamic
+    static = np.concatenate([(~f.ground_mask) & (f.gt.instance_id == 0) for f in sim_scene.frames])
+    for name in ("dufo", "label"):
+        pred = np.concatenate([getattr(fl, name) > 0 for fl in sim_labels.frames])
+        assert pred[static].mean() < 0.02, name
+    for f, fl in zip(sim_scene.frames, sim_labels.frames):
+        assert not fl.dufo[f.ground_mask].any() and not fl.cluster[f.ground_mask].any()
+        assert not fl.nnd[f.ground_mask].any()
+        assert set(np.unique(fl.label)) <= set(np.unique(shift_cluster_id(fl.cluster)))
+        assert (fl.label != 1).all()  # 1 is reserved
+    t = sim_labels.timings_s
+    assert len(t["per_frame"]) == len(sim_scene) and t["total"] > 0
+    assert {"dufomap", "cluster", "nnd", "total", "per_frame_stages", "windows"} <= set(t)
+    assert t["origins"] == "lidar_origins_m"  # the simulator records its mounts
+
+
+def test_written_file_dtypes_order_and_read_back(tmp_path, sim_scene, sim_labels):
+    path = write_labeled_scene(sim_scene, sim_labels, tmp_path / "labeled.h5")
+    assert path.exists() and not (tmp_path / "labeled.h5.tmp").exists()
+    want = {"dufo": np.uint8, "cluster": np.int16, "dufocluster": np.int16, "nnd": np.uint8,
+            "label": np.int16}
+    with h5py.File(path, "r") as h:
+        cfg = AutoLabelConfig.from_json(h.attrs["autolabel_config"])
+        assert cfg == sim_labels.config
+        assert json.loads(h.attrs["autolabel_timings_s"])["windows"] == 1
+        for f, fl in zip(sim_scene.frames, sim_labels.frames):
+            g = h[f.key]
+            np.testing.assert_array_equal(g["lidar"][()], f.points)  # point order kept
+            assert g.attrs["autolabel_cost_s"] > 0
+            for name, dt in want.items():
+                assert g[name].dtype == dt and g[name].shape == (f.num_points,)
+                np.testing.assert_array_equal(g[name][()], getattr(fl, name))
+    back = read_scene(path)  # the hostile-file checker accepts the labelled file
+    assert len(back) == len(sim_scene)
+    for a, b in zip(back.frames, sim_scene.frames):
+        np.testing.assert_array_equal(a.points, b.points)
+    # a labelled file can itself be labelled again (the label datasets are replaced)
+    write_labeled_scene(back, sim_labels, path)
+    with pytest.raises(InputError, match="labels"):
+        write_labeled_scene(Scene(frames=sim_scene.frames[:2], sensor_period_s=0.1), sim_labels,
+                            tmp_path / "x.h5")
+    assert not (tmp_path / "x.h5").exists()
+
+
+def test_deterministic_bytes(tmp_path):
+    scene = _small_sim(frames=3)
+    a = autolabel_scene(scene, "highway")
+    b = autolabel_scene(scene, AUTOLABEL_PRESETS["highway"].with_(dufo_num_threads=1))
+    for fa, fb in zip(a.frames, b.frames):
+        for name, arr in fa.arrays().items():
+            assert arr.tobytes() == getattr(fb, name).tobytes(), name
+    pa = write_labeled_scene(scene, a, tmp_path / "a.h5")
+    pb = write_labeled_scene(scene, b, tmp_path / "b.h5")
+    with h5py.File(pa, "r") as ha, h5py.File(pb, "r") as hb:
+        for key in ha:
+            for name in ("dufo", "cluster", "dufocluster", "nnd", "label"):
+                assert ha[key][name][()].tobytes() == hb[key][name][()].tobytes()
+
+
+def test_seflow_auto_variant_and_frame_labels_api(sim_scene, sim_labels):
+    cfg = sim_labels.config.with_(label_fn="seflow_auto")
+    from himo_lib.autolabel import apply_label_fn
+
+    for fl in sim_labels.frames:
+        lab = apply_label_fn(cfg, fl.dufo, fl.cluster, fl.dufocluster, fl.nnd)
+        np.testing.assert_array_equal(lab, seflow_auto(fl.dufo, fl.dufocluster))
+        assert isinstance(fl, FrameLabels) and fl.counts()["points"] == fl.label.size
+
+
+def test_library_errors():
+    one = Scene(frames=moving_car_scene().frames[:1], sensor_period_s=0.1)
+    with pytest.raises(InputError, match="frames"):
+        autolabel_scene(one)
+    with pytest.raises(ConfigError):
+        autolabel_scene(moving_car_scene(), "nope")
+
+
+def test_on_frame_callback_and_progress():
+    scene = moving_car_scene(n_frames=3)  # tiny: ~100 points, too few to cluster
+    calls = []
+    labels = autolabel_scene(scene, "av2", progress=True, on_frame=lambda d, n: calls.append((d, n)))
+    assert calls == [(1, 3), (2, 3), (3, 3)]
+    for f, fl in zip(scene.frames, labels.frames):
+        assert fl.key == f.key and fl.cluster.shape == (f.num_points,)
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+
+
+def _invoke(*args):
+    return CliRunner(mix_stderr=False).invoke(cli, [str(a) for a in args])
+
+
+def test_cli_one_frame_scene_exits_2(tmp_path):
+    p = tmp_path / "one.h5"
+    write_scene(Scene(frames=moving_car_scene().frames[:1], sensor_period_s=0.1), p)
+    res = _invoke("autolabel", p, "-o", tmp_path / "l.h5")
+    assert res.exit_code == 2, res.output
+    assert res.stderr.startswith("error: frames:") and "at least 2" in res.stderr
+    assert not (tmp_path / "l.h5").exists()
+
+
+def test_cli_poseless_file_exits_2(tmp_path):
+    p = tmp_path / "nopose.h5"
+    write_scene(moving_car_scene(), p)
+    with h5py.File(p, "r+") as h:
+        for key in h:
+            del h[key]["pose"]
+    res = _invoke("autolabel", p, "-o", tmp_path / "l.h5")
+    assert res.exit_code == 2
+    assert "pose" in res.stderr and "missing" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_cli_bad_origins_and_preset_exit_2(tmp_path):
+    p = tmp_path / "s.h5"
+    write_scene(Scene(frames=moving_car_scene().frames, sensor_period_s=0.1,
+                      attrs={"lidar_origins_m": "{broken"}), p)
+    res = _invoke("autolabel", p, "-o", tmp_path / "l.h5")
+    assert res.exit_code == 2 and res.stderr.startswith("error: lidar_origins_m:")
+    res = _invoke("autolabel", p, "-o", tmp_path / "l.h5", "--preset", "mars")
+    assert res.exit_code == 2  # click's own usage error
+
+
+def test_cli_small_scene(tmp_path):
+    p = tmp_path / "s.h5"
+    write_scene(_small_sim(frames=3), p)
+    out = tmp_path / "l.h5"
+    res = _invoke("autolabel", p, "-o", out, "--label-fn", "seflow_auto", "--window", "2")
+    assert res.exit_code == 0, res.stderr + res.output
+    assert "wrote" in res.output and "seflow_auto" in res.output and "dufo" in res.output
+    with h5py.File(out, "r") as h:
+        assert json.loads(h.attrs["autolabel_config"])["window_frames"] == 2
+        assert json.loads(h.attrs["autolabel_timings_s"])["windows"] == 2
+
+
+# --------------------------------------------------------------------------------------------
+# real data
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_cli_on_real_av2_log(tmp_path):
+    root = shared_data_dir()
+    if root is None or not (root / AV2_LOG).is_dir():
+        pytest.skip("real AV2 log not found: expected ../shared/data/" + AV2_LOG +
+                    " beside the repo or under $HIMO_SHARED_DATA")
+    out = tmp_path / "av2_labeled.h5"
+    res = _invoke("autolabel", root / AV2_LOG, "-o", out)
+    assert res.exit_code == 0, res.stderr + res.output
+    assert "preset av2" in res.output and "origins: lidar_origins_m" in res.output
+    with h5py.File(out, "r") as h:
+        keys = sorted(h.keys(), key=int)
+        assert keys == ["315966265259836000", "315966265360032000"]
+        assert json.loads(h.attrs["lidar_origins_m"])["1"] == pytest.approx([1.35018, 0.0, 1.64042], abs=1e-4)
+        for k in keys:
+            g = h[k]
+            n = g["lidar"].shape[0]
+            for name in ("dufo", "cluster", "dufocluster", "nnd", "label"):
+                assert g[name].shape == (n,)
+            assert g["cluster"][()].max() > 50  # a city block has many objects
+            assert not g["dufo"][()][g["ground_mask"][()]].any()
+    back = read_scene(out)
+    assert [f.num_points for f in back.frames] == [99_229, 99_466]
