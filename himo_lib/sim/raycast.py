@@ -1,7 +1,8 @@
 """Ray casting of rolling-shutter LiDAR firings against the ground plane and moving boxes.
 
-Every firing has its own time, origin and azimuth; the boxes are evaluated at that firing's time,
-which is what produces non-ego motion distortion (paper Sec. III). A box test is the slab method in
+Every firing has its own time, origin and azimuth; the boxes are posed at that firing's time
+(centre and yaw, CTRV motion of :class:`~.traffic.Boxes`), which is what produces non-ego motion
+distortion (paper Sec. III). A box test is the slab method in
 the box's own frame. :func:`cast_rays` culls boxes per group of consecutive firings by azimuth
 sector and range; :func:`cast_rays_reference` is its slow, obviously-correct twin (every ray against
 every box) used by the tests.
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .traffic import Boxes
+from .traffic import Boxes, ctrv_offset
 
 __all__ = ["RayBundle", "Hits", "ray_directions", "cast_rays", "cast_rays_reference"]
 
@@ -75,18 +76,28 @@ def _ground_t(rays: RayBundle) -> np.ndarray:
 
 
 def _slab(time_s, origin_m, azimuth_rad, elevation_rad, boxes: Boxes, idx: np.ndarray):
-    """Entry distance (G, B, K) of rays (G firings × B beams) into boxes ``idx`` (K,); inf = miss."""
+    """Entry distance (G, B, K) of rays (G firings × B beams) into boxes ``idx`` (K,); inf = miss.
+
+    Each box is posed at each firing's own time: centre on its CTRV arc and yaw ``yaw + w·t``.
+    """
     c = boxes.center_m[idx]
     v = boxes.velocity_mps[idx]
     yaw = boxes.yaw_rad[idx]
+    w = boxes.yaw_rate_rps[idx]
     h = boxes.half_size_m[idx]
+    if w.any():  # turning boxes: yaw and arc offset per (firing, box)
+        disp = ctrv_offset(v[None], w[None], time_s[:, None])           # (G, K, 3)
+        yaw_t = yaw[None] + w[None] * time_s[:, None]                   # (G, K)
+    else:  # constant velocity (the highway): the same arithmetic as before yaw rates existed
+        disp = v[None] * time_s[:, None, None]
+        yaw_t = yaw[None]
     # ray origin relative to each box centre at the firing's own time: (G, K, 3)
-    rel = origin_m[:, None, :] - c[None] - v[None] * time_s[:, None, None]
-    cy, sy = np.cos(yaw)[None], np.sin(yaw)[None]
+    rel = origin_m[:, None, :] - c[None] - disp
+    cy, sy = np.cos(yaw_t), np.sin(yaw_t)
     ox = cy * rel[..., 0] + sy * rel[..., 1]
     oy = -sy * rel[..., 0] + cy * rel[..., 1]
     oz = rel[..., 2]
-    rel_az = azimuth_rad[:, None] - yaw[None]  # ray azimuth in each box frame (G, K)
+    rel_az = azimuth_rad[:, None] - yaw_t  # ray azimuth in each box frame (G, K)
     ce = np.cos(elevation_rad)[None, :, None]
     se = np.sin(elevation_rad)[None, :, None]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -119,14 +130,17 @@ def cast_rays(rays: RayBundle, boxes: Boxes, *, max_range_m: float, group: int =
 
     Boxes are culled per group of ``group`` consecutive firings: a box is tested only if its
     footprint circle (padded by the relative motion within the group) overlaps the group's azimuth
-    sector and lies within ``max_range_m``. Memory is bounded by ``group × B × K`` per step.
+    sector and lies within ``max_range_m``. The circle is centred on the box's CTRV centre at the
+    group's mid time; it holds the box at every yaw, and an arc is no longer than the speed times the
+    time, so the pad ``speed · Δt / 2`` also bounds turning boxes. Memory is bounded by
+    ``group × B × K`` per step.
     """
     t_best = _ground_t(rays)
     box_best = np.full(t_best.shape, -1, dtype=np.int64)
     if boxes.size == 0:
         return _finish(t_best, box_best, max_range_m)
     radius = boxes.radius_xy_m
-    speed = np.linalg.norm(boxes.velocity_mps, axis=1)
+    speed = boxes.speed_mps
     n = rays.time_s.size
     for g0 in range(0, n, group):
         sl = slice(g0, min(n, g0 + group))
@@ -137,7 +151,7 @@ def cast_rays(rays: RayBundle, boxes: Boxes, *, max_range_m: float, group: int =
         az_half = 0.5 * abs(az[-1] - az[0]) + 1e-3
         # relative motion of box vs origin within half the group, plus slack for rotation
         pad = speed * 0.5 * (ts[-1] - ts[0]) + 0.5 * np.linalg.norm(org[-1] - org[0]) + 0.05
-        rel = boxes.center_m[:, :2] + boxes.velocity_mps[:, :2] * t_mid - o_mid[:2]
+        rel = boxes.centers_at(t_mid)[:, :2] - o_mid[:2]
         rho = np.hypot(rel[:, 0], rel[:, 1])
         r = radius + pad
         with np.errstate(divide="ignore", invalid="ignore"):

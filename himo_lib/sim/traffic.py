@@ -1,7 +1,9 @@
 """The simulated world: a straight multi-lane highway along world +x, its static structures and traffic.
 
 Everything the LiDARs can hit besides the ground plane z = 0 is an oriented 3-D box
-(:class:`Boxes`) moving at constant world velocity (zero for static structures). Vehicles drive at
+(:class:`Boxes`). A box moves at constant speed with a constant yaw rate (CTRV, :func:`ctrv_offset`);
+on the highway every yaw rate is zero, i.e. constant world velocity (zero for static structures),
+and the urban world (:mod:`.urban`) adds turning boxes. Highway vehicles drive at
 constant speed along their lanes: right-hand traffic, the ego's direction (+x) on y < 0, oncoming
 traffic (−x) on y > 0. All vehicles of a lane share the lane speed, so same-lane vehicles keep their
 gaps and never intersect; lanes are far enough apart that vehicles of different lanes cannot
@@ -17,21 +19,62 @@ import numpy as np
 from ..categories import CATEGORY_INDEX
 
 __all__ = ["Boxes", "Road", "VehicleClass", "VEHICLE_CLASSES", "build_static_structures",
-           "build_traffic"]
+           "build_traffic", "ctrv_offset", "rotate_xy"]
+
+
+def rotate_xy(vec: np.ndarray, angle_rad) -> np.ndarray:
+    """``vec`` (..., 3) rotated about z by ``angle_rad`` (broadcast against ``vec[..., 0]``)."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    out = np.empty(np.broadcast_shapes(np.shape(vec), np.shape(angle_rad) + (3,)))
+    out[..., 0] = c * vec[..., 0] - s * vec[..., 1]
+    out[..., 1] = s * vec[..., 0] + c * vec[..., 1]
+    out[..., 2] = vec[..., 2]
+    return out
+
+
+def ctrv_offset(velocity_mps: np.ndarray, yaw_rate_rps: np.ndarray, t_s) -> np.ndarray:
+    """Displacement (..., 3) after ``t_s`` of a point moving with constant speed and yaw rate (CTRV).
+
+    The world velocity starts at ``velocity_mps`` (..., 3) and turns about z at ``yaw_rate_rps``
+    (...), so the xy path is a circular arc: ``∫₀ᵗ Rz(w·s) v ds``; z moves linearly. Rows with
+    ``w == 0`` get exactly ``v · t`` (bit-identical to the constant-velocity model), and when no row
+    turns the result is that product. ``t_s`` broadcasts against ``yaw_rate_rps``.
+    """
+    v = np.asarray(velocity_mps, dtype=np.float64)
+    w = np.asarray(yaw_rate_rps, dtype=np.float64)
+    t = np.asarray(t_s, dtype=np.float64)
+    lin = v * t[..., None]
+    turning = w != 0.0
+    if not turning.any():
+        return lin
+    ws = np.where(turning, w, 1.0)
+    a = np.sin(ws * t) / ws                       # ∫₀ᵗ cos(w s) ds
+    b = 2.0 * np.sin(0.5 * ws * t) ** 2 / ws      # ∫₀ᵗ sin(w s) ds = (1 − cos(w t)) / w
+    arc = np.empty(np.broadcast_shapes(lin.shape, a.shape + (3,)))
+    arc[..., 0] = a * v[..., 0] - b * v[..., 1]
+    arc[..., 1] = b * v[..., 0] + a * v[..., 1]
+    arc[..., 2] = v[..., 2] * t
+    return np.where(turning[..., None], arc, lin)
 
 
 @dataclass(frozen=True, eq=False)
 class Boxes:
-    """M oriented boxes in the world frame, each moving at constant velocity.
+    """M oriented boxes in the world frame, each moving at constant speed and yaw rate (CTRV).
+
+    At simulation time ``t`` a box has yaw ``yaw_rad + yaw_rate_rps · t``, velocity
+    ``Rz(yaw_rate_rps · t) · velocity_mps`` and centre ``center_m + ctrv_offset(velocity_mps,
+    yaw_rate_rps, t)`` (a circular arc; a straight line when the yaw rate is 0). A point fixed on the
+    box turns with it: body coordinates are ``Rz(yaw(t))ᵀ · (p − centre(t))``.
 
     Attributes:
         center_m: (M, 3) float64, box centre at simulation time 0, world frame, metres.
-        velocity_mps: (M, 3) float64, world velocity, m/s (zero for static structures).
-        yaw_rad: (M,) float64, heading about world z.
+        velocity_mps: (M, 3) float64, world velocity at time 0, m/s (zero for static structures).
+        yaw_rad: (M,) float64, heading about world z at time 0.
         half_size_m: (M, 3) float64, half length / width / height along the box's own axes.
         instance_id: (M,) int32, 0 = static background, else the track id (1..K).
         category: (M,) uint8, :data:`himo_lib.categories.CATEGORY_INDEX` value (0 = background).
         reflectivity: (M,) float64 in [0, 1], used for the simulated intensity.
+        yaw_rate_rps: (M,) float64, yaw rate about world z, rad/s (None = zeros: no box turns).
     """
 
     center_m: np.ndarray
@@ -41,6 +84,11 @@ class Boxes:
     instance_id: np.ndarray
     category: np.ndarray
     reflectivity: np.ndarray
+    yaw_rate_rps: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.yaw_rate_rps is None:
+            object.__setattr__(self, "yaw_rate_rps", np.zeros(self.yaw_rad.shape[0]))
 
     @property
     def size(self) -> int:
@@ -51,9 +99,28 @@ class Boxes:
         """(M,) radius of each box's footprint's circumscribed circle."""
         return np.hypot(self.half_size_m[:, 0], self.half_size_m[:, 1])
 
+    @property
+    def speed_mps(self) -> np.ndarray:
+        """(M,) speed (constant in time under CTRV)."""
+        return np.linalg.norm(self.velocity_mps, axis=1)
+
     def centers_at(self, t_s: float) -> np.ndarray:
-        """(M, 3) box centres at simulation time ``t_s``."""
-        return self.center_m + self.velocity_mps * t_s
+        """(M, 3) box centres at simulation time ``t_s`` (``center + v·t`` where the yaw rate is 0)."""
+        return self.center_m + ctrv_offset(self.velocity_mps, self.yaw_rate_rps, np.float64(t_s))
+
+    def yaws_at(self, t_s) -> np.ndarray:
+        """(M,) box yaws at simulation time ``t_s``."""
+        return self.yaw_rad + self.yaw_rate_rps * t_s
+
+    def poses_at(self, t_s: np.ndarray, index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centres (N, 3) and yaws (N,) of boxes ``index`` (N,) at their own times ``t_s`` (N,)."""
+        t = np.asarray(t_s, dtype=np.float64)
+        c = self.center_m[index] + ctrv_offset(self.velocity_mps[index], self.yaw_rate_rps[index], t)
+        return c, self.yaw_rad[index] + self.yaw_rate_rps[index] * t
+
+    def velocities_at(self, t_s: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """World velocities (N, 3) of boxes ``index`` (N,) at times ``t_s`` (N,)."""
+        return rotate_xy(self.velocity_mps[index], self.yaw_rate_rps[index] * np.asarray(t_s))
 
     def take(self, index) -> "Boxes":
         """The boxes selected by ``index`` (a slice, mask or index array)."""
@@ -62,19 +129,23 @@ class Boxes:
     @staticmethod
     def empty() -> "Boxes":
         return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)),
-                     np.zeros(0, np.int32), np.zeros(0, np.uint8), np.zeros(0))
+                     np.zeros(0, np.int32), np.zeros(0, np.uint8), np.zeros(0), np.zeros(0))
 
     @staticmethod
     def from_rows(rows: list[tuple]) -> "Boxes":
-        """Rows of ``(cx, cy, cz, vx, vy, yaw, L, W, H, instance, category, reflectivity)``."""
+        """Rows of ``(cx, cy, cz, vx, vy, yaw, L, W, H, instance, category, reflectivity)``,
+        optionally followed by a 13th column, the yaw rate (rad/s)."""
         if not rows:
             return Boxes.empty()
-        a = np.asarray(rows, dtype=np.float64)
+        width = max(len(r) for r in rows)
+        a = np.asarray([tuple(r) + (0.0,) * (width - len(r)) for r in rows], dtype=np.float64)
         vel = np.zeros((len(rows), 3))
         vel[:, :2] = a[:, 3:5]
+        rate = a[:, 12].copy() if width > 12 else np.zeros(len(rows))
         return Boxes(center_m=a[:, 0:3].copy(), velocity_mps=vel, yaw_rad=a[:, 5].copy(),
                      half_size_m=a[:, 6:9] / 2.0, instance_id=a[:, 9].astype(np.int32),
-                     category=a[:, 10].astype(np.uint8), reflectivity=a[:, 11].copy())
+                     category=a[:, 10].astype(np.uint8), reflectivity=a[:, 11].copy(),
+                     yaw_rate_rps=rate)
 
     @staticmethod
     def concat(*parts: "Boxes") -> "Boxes":
@@ -82,7 +153,7 @@ class Boxes:
 
 
 _FIELDS = ("center_m", "velocity_mps", "yaw_rad", "half_size_m", "instance_id", "category",
-           "reflectivity")
+           "reflectivity", "yaw_rate_rps")
 
 
 @dataclass(frozen=True)
