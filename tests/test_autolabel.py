@@ -396,6 +396,20 @@ def test_cli_poseless_file_exits_2(tmp_path):
     assert "pose" in res.stderr and "missing" in res.stderr and "Traceback" not in res.stderr
 
 
+def test_cli_nan_points_exit_2(tmp_path):
+    p = tmp_path / "nan.h5"
+    write_scene(moving_car_scene(), p)
+    with h5py.File(p, "r+") as h:
+        key = sorted(h.keys(), key=int)[1]
+        pts = h[key]["lidar"][()]
+        pts[3, 1] = np.nan
+        del h[key]["lidar"]
+        h[key].create_dataset("lidar", data=pts)
+    res = _invoke("autolabel", p, "-o", tmp_path / "l.h5")
+    assert res.exit_code == 2
+    assert res.stderr.startswith(f"error: {key}/lidar: ") and "NaN" in res.stderr
+
+
 def test_cli_bad_origins_and_preset_exit_2(tmp_path):
     p = tmp_path / "s.h5"
     write_scene(Scene(frames=moving_car_scene().frames, sensor_period_s=0.1,
