@@ -330,3 +330,15 @@ def test_h5_round_trip(tmp_path):
         np.testing.assert_allclose(a.ego_next_T_ego, b.ego_next_T_ego, atol=1e-5)
         for field in ("flow", "flow_is_valid", "instance_id", "category", "undistorted"):
             np.testing.assert_array_equal(getattr(a.gt, field), getattr(b.gt, field))
+
+
+def test_scene_attrs_record_scenario_and_lidar_origins(av2, truck):
+    """Every simulated scene names its scenario and each LiDAR's mount in the ego frame (JSON,
+    keyed by lidar_id), which the auto-labeller ray-casts from."""
+    import json
+
+    for name, scene in (("av2", av2), ("truck", truck)):
+        assert scene.attrs["scenario"] == "highway"
+        origins = json.loads(scene.attrs["lidar_origins_m"])
+        assert origins == {str(k + 1): list(l.position_m) for k, l in enumerate(RIGS[name].lidars)}
+        assert "ego_T_up_lidar_t" not in scene.attrs  # the highway preset has no sensor offset
