@@ -129,6 +129,8 @@ def test_scenario_is_validated():
         simulate("av2", frames=1, scenario="moon")
     with pytest.raises(ConfigError):
         simulate("av2", frames=1, scenario="urban", parking_fraction=2.0)
+    with pytest.raises(ConfigError, match="ego_yaw_rate_rps"):
+        simulate("av2", frames=1, scenario="urban", ego_yaw_rate_rps=3.0)
 
 
 def test_deterministic_by_seed():

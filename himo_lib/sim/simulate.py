@@ -7,9 +7,9 @@ pedestrians, :mod:`.urban`). Boxes move at constant speed with a constant yaw ra
 highway every yaw rate is zero.
 
 Each beam is ray-cast at its own firing time from the LiDAR's position at that time, against the
-ground plane z = 0, static structures and moving boxes posed (centre and yaw) at that same time. Frame ``i``
-(reference time ``t_i = i·T``) then stores, as AV2 does, points that are ego-motion compensated to
-``t_i`` but still carry the other objects' motion:
+ground plane z = 0, static structures and moving boxes posed (centre and yaw) at that same time.
+Frame ``i`` (reference time ``t_i = i·T``) then stores, as AV2 does, points that are ego-motion
+compensated to ``t_i`` but still carry the other objects' motion:
 
 * ``points = inv(world_T_ego(t_i)) · p_w`` for world hit ``p_w`` (float32);
 * ``lidar_dt_s = firing time − t_i`` in ``[0, T)``; ``lidar_id`` = rig index + 1;
@@ -130,8 +130,6 @@ class SimOptions:
             raise ConfigError(f"vehicle_gap_m={self.vehicle_gap_m!r} must be (min, max), 2 <= min <= max")
         if not self.column_scale > 0 or not self.cull_group >= 1:
             raise ConfigError("column_scale must be > 0 and cull_group >= 1")
-        if self.ego_yaw_rate_rps is not None and not abs(self.ego_yaw_rate_rps) <= 1.0:
-            raise ConfigError(f"ego_yaw_rate_rps={self.ego_yaw_rate_rps!r} must be in -1..1 rad/s")
         if not 0.0 <= self.parking_fraction <= 1.0:
             raise ConfigError(f"parking_fraction={self.parking_fraction!r} must be in 0..1")
         for name in ("pedestrians", "cyclists"):
@@ -225,6 +223,8 @@ def build_world(rig: str | RigSpec = "av2", frames: int = 5, seed: int = 0, *,
 def _build_urban_world(spec: RigSpec, frames: int, seed: int, period: float, duration: float,
                        speed: float, opts: SimOptions) -> World:
     yaw_rate = URBAN_EGO_YAW_RATE_RPS if opts.ego_yaw_rate_rps is None else float(opts.ego_yaw_rate_rps)
+    if not abs(yaw_rate) <= 1.0:
+        raise ConfigError(f"ego_yaw_rate_rps={yaw_rate!r} must be in -1..1 rad/s in the city")
     ego = EgoTrajectory(0.0, 0.0, speed, yaw_rate)
     rng = np.random.default_rng([seed, 2])  # a stream of its own: highway worlds stay as they were
     city = build_urban(spec, ego, duration_s=duration, rng=rng, max_range_m=opts.max_range_m,

@@ -584,7 +584,7 @@ def build_urban(rig: RigSpec, ego: EgoTrajectory, *, duration_s: float, rng: np.
     phi = 0.5 * ego.yaw_rate_rps * duration_s
     lane_w = float(rng.uniform(3.3, 3.5))
     ego_lane = int(rng.integers(0, 2))
-    yaw_e, pos_e = ego.yaw_xy(times)
+    _, pos_e = ego.yaw_xy(times)
     c, s = math.cos(phi), math.sin(phi)
     rel = np.stack([c * pos_e[:, 0] + s * pos_e[:, 1], -s * pos_e[:, 0] + c * pos_e[:, 1]], 1)
     y_lane = -(ego_lane + 0.5) * lane_w
@@ -645,7 +645,7 @@ def build_urban(rig: RigSpec, ego: EgoTrajectory, *, duration_s: float, rng: np.
     # road users, in priority order
     t_mid = 0.5 * duration_s
     mv = _Rows()
-    car, bus = URBAN_CLASSES["car"], URBAN_CLASSES["bus"]
+    car = URBAN_CLASSES["car"]
     v_e = ego.speed_mps
     lane_speed = float(np.clip(v_e + rng.uniform(-1.0, 1.0), *car.speed_mps))
     drift = (lane_speed - v_e) * duration_s
@@ -675,15 +675,14 @@ def build_urban(rig: RigSpec, ego: EgoTrajectory, *, duration_s: float, rng: np.
     lane_fill(ego_behind, main, 0, ego_y, behind, w_lo, lane_speed)
     mv.rows += ego_ahead.rows[:1] + ego_behind.rows[:1]
 
-    n_turn = 0
     for _ in range(2):  # a bus or box truck turning left through the main intersection
-        n_turn += _turn(mv, rng, main, cross, int(rng.integers(0, 4)), True,
+        _turn(mv, rng, main, cross, int(rng.integers(0, 4)), True,
                         URBAN_CLASSES["bus" if rng.random() < 0.6 else "box_truck"], t_mid,
                         duration_s)
     for k_in in range(4):
         for left in (True, False):
             if rng.random() < 0.75:
-                n_turn += _turn(mv, rng, main, cross, k_in, left, car, t_mid, duration_s)
+                _turn(mv, rng, main, cross, k_in, left, car, t_mid, duration_s)
     for _ in range(4):  # crossing the main intersection on the cross street
         k = int(rng.choice(cross.directions))
         speed = rng.uniform(5.0, 13.0)
@@ -734,7 +733,7 @@ def build_urban(rig: RigSpec, ego: EgoTrajectory, *, duration_s: float, rng: np.
             for k_in in range(4):
                 for left in (True, False):
                     if rng.random() < 0.2:
-                        n_turn += _turn(mv, rng, a, b, k_in, left, car, t_mid, duration_s)
+                        _turn(mv, rng, a, b, k_in, left, car, t_mid, duration_s)
     # the lanes' traffic, both directions, every street in the traffic window
     mv.rows += ego_ahead.rows[1:] + ego_behind.rows[1:]
     for st in streets:
