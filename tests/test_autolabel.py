@@ -8,7 +8,6 @@ highway scene, CLI errors, and the real AV2 log (``realdata``).
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import h5py
 import numpy as np

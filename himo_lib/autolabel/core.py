@@ -18,6 +18,12 @@ timing, hdbscan runs with a fixed job count, the KD-tree is exact).
 
 Ground: ``frame.ground_mask`` when the frame has one, else :func:`himo_lib.ground.ground_mask_grid`
 on the ego-frame points (the reference runs linefit there).
+
+Cost (measured on a shared 2-core VM, CPU seconds per frame, which contention does not inflate;
+wall time was 1.5-2.5x that under load): simulated av2 rig (96k points, 70k non-ground) DUFOMap
+0.66 s, ``cluster`` 8.4 s, ``dufocluster`` 1.8 s (24k DUFO points), NND 0.6 s; the real AV2 sweep
+(99k points, 82k non-ground) DUFOMap 0.8 s, ``cluster`` 8.0 s, NND 0.4 s. HDBSCAN on all
+non-ground points dominates, as in the reference (1.6 s per 85k-point frame on its desktop).
 """
 
 from __future__ import annotations
