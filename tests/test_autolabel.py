@@ -271,7 +271,7 @@ def test_sim_scene_labels(sim_scene, sim_labels):
     """Moving vehicles are mostly dynamic, static structures mostly not.
 
     Measured (av2 rig, column_scale 0.3, 5 frames, highway preset): dufo precision 1.00 / recall
-    0.30, label precision 1.00 / recall 0.72; DUFOMap cannot see a vehicle driving away from the
+    0.39, label precision 1.00 / recall 0.77 (full resolution: 1.00 / 0.53 and 1.00 / 0.96); DUFOMap cannot see a vehicle driving away from the
     sensor as dynamic in the last frames (its new position was never seen free), which the label
     function's cluster vote partly recovers through NND.
     """
