@@ -8,7 +8,13 @@ compiled dependency and is robust to the large vehicles of highway scenes:
    removes everything narrower than the window that stands above its surroundings — cars and
    trucks (≤ 3 m wide), poles, rails — and keeps the smooth ground surface, slopes included;
 3. cells without returns take the height of the nearest filled cell;
-4. a point is ground when it is less than ``height_m`` above that surface (or below it).
+4. **occlusion check** (added for city scenes): where no ground is visible within the window —
+   a car behind parked cars, a bus beside a building — the opening's minimum is the object itself.
+   A second, coarse opening over ``wide_window_m`` (on 4×-coarser cells) sees the ground farther
+   away; where the fine surface stands more than ``step_m`` above the coarse one, the coarse one
+   is used. ``step_m`` (0.8 m) exceeds what a slope shifts the coarse surface (a 5 % grade moves
+   it by ≤ 0.75 m at a 30 m half-window), so hills keep the fine surface;
+5. a point is ground when it is less than ``height_m`` above that surface (or below it).
 
 Tested against AV2's map-based ground labels (see ``benchmarks/`` and ``tests/test_ground.py``).
 """
@@ -21,8 +27,23 @@ from scipy import ndimage
 __all__ = ["ground_mask_grid", "ensure_ground_mask"]
 
 
+def _opening(zmin: np.ndarray, k: int) -> np.ndarray:
+    """Grey opening of the lowest-z raster (inf = no return), NaN where the erosion saw no data,
+    holes filled from the nearest surface cell."""
+    eroded = ndimage.minimum_filter(zmin, size=k, mode="nearest")
+    filled = np.isfinite(eroded)
+    surface = ndimage.maximum_filter(np.where(filled, eroded, -np.inf), size=k, mode="nearest")
+    # the max filter may reach into empty regions; keep it only where the erosion saw data
+    surface = np.where(filled & np.isfinite(surface), surface, np.nan)
+    if np.isnan(surface).any() and (~np.isnan(surface)).any():
+        idx = ndimage.distance_transform_edt(np.isnan(surface), return_distances=False, return_indices=True)
+        surface = surface[tuple(idx)]
+    return surface
+
+
 def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float = 10.0,
-                     height_m: float = 0.2, max_range_m: float = 150.0) -> np.ndarray:
+                     height_m: float = 0.2, max_range_m: float = 150.0, wide_window_m: float = 40.0,
+                     step_m: float = 0.8) -> np.ndarray:
     """(N,) bool ground mask of ``points`` (N, 3) metres in a frame with z up (ego or world).
 
     Args:
@@ -30,6 +51,8 @@ def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float
         window_m: opening window; must exceed the width of the widest object to be removed.
         height_m: points less than this above the fitted surface are ground.
         max_range_m: points farther than this in xy are never ground (and ignored by the fit).
+        wide_window_m, step_m: the occlusion check (module doc, step 4); ``wide_window_m=0`` turns
+            it off.
     """
     p = np.asarray(points, dtype=np.float64)
     n = p.shape[0]
@@ -50,14 +73,15 @@ def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float
     np.minimum.at(zmin, flat, q[:, 2])
     zmin = zmin.reshape(shape)
     k = max(3, int(round(window_m / cell_m)) | 1)
-    eroded = ndimage.minimum_filter(zmin, size=k, mode="nearest")
-    filled = np.isfinite(eroded)
-    surface = ndimage.maximum_filter(np.where(filled, eroded, -np.inf), size=k, mode="nearest")
-    # the max filter may reach into empty regions; keep it only where the erosion saw data
-    surface = np.where(filled & np.isfinite(surface), surface, np.nan)
-    if np.isnan(surface).any() and (~np.isnan(surface)).any():
-        idx = ndimage.distance_transform_edt(np.isnan(surface), return_distances=False, return_indices=True)
-        surface = surface[tuple(idx)]
+    surface = _opening(zmin, k)
+    if wide_window_m > 0:
+        f = 4  # coarse cells of 4×4 fine cells
+        pad = (-shape[0] % f, -shape[1] % f)
+        z = np.pad(zmin, ((0, pad[0]), (0, pad[1])), constant_values=np.inf)
+        coarse = z.reshape(z.shape[0] // f, f, z.shape[1] // f, f).min(axis=(1, 3))
+        wide = _opening(coarse, max(3, int(round(wide_window_m / (f * cell_m))) | 1))
+        wide = np.repeat(np.repeat(wide, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
+        surface = np.where(surface - wide > step_m, wide, surface)
     h = surface.reshape(-1)[flat]
     out[np.nonzero(near)[0]] = q[:, 2] - h < height_m
     return out

@@ -59,6 +59,12 @@ class EvalConfig:
         min_speed_mps: instances with lower mean GT speed are skipped.
         use_flow_is_valid: mask points whose GT flow is invalid (Scania: yes, AV2: no).
         velocity_bins_mps: bin edges on instance speed.
+        target: what the estimate is scored against. ``"linear"`` (the reference's, the default):
+            the GT flow through HiMo's linear form, ``p + r_gt/T·ΔT`` — exact for objects moving
+            straight, and the target the paper's tables use. ``"exact"``: the scene's
+            ``gt_undistorted`` (each surface point at the sweep's last firing time, from the exact
+            rigid motion; the simulator writes it), which also scores turning objects correctly
+            and is the target under which rotation-aware compensation can be judged.
     """
 
     name: str = "av2"
@@ -69,6 +75,7 @@ class EvalConfig:
     min_speed_mps: float = 3.0
     use_flow_is_valid: bool = False
     velocity_bins_mps: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0, INF)
+    target: str = "linear"
 
     def with_(self, **kw) -> "EvalConfig":
         vals = asdict(self)
@@ -173,7 +180,15 @@ def instance_scores(scene: Scene, comp_dis_est: Mapping[str, np.ndarray], cfg: E
     out: list[InstanceScore] = []
     for f, d_est, r_gt in _scored_frames(scene, comp_dis_est, "comp_dis"):
         gt = f.gt
-        d_gt = correction_vectors(r_gt, f.lidar_dt_s, T)
+        if cfg.target == "exact":
+            if gt.undistorted is None:
+                raise InputError(f"{f.key}/gt_undistorted", "is missing, and the 'exact' target needs it",
+                                 "use the default 'linear' target, or a simulated scene")
+            d_gt = np.asarray(gt.undistorted, np.float64) - f.points.astype(np.float64)
+        elif cfg.target == "linear":
+            d_gt = correction_vectors(r_gt, f.lidar_dt_s, T)
+        else:
+            raise ConfigError(f"target={cfg.target!r}: choose 'linear' or 'exact'")
         mask = eval_mask(f.points, f.ground_mask, gt.flow_is_valid, cfg)
         for bucket, cats in BUCKETS.items():
             in_bucket = mask & np.isin(gt.category, list(cats)) & (gt.instance_id != 0)

@@ -152,3 +152,20 @@ def test_ground_is_fitted_when_the_input_has_no_mask():
     # (the opening needs some ground return within its window): a small, known fraction
     high = (np.hypot(f.points[:, 0], f.points[:, 1]) < 40) & (f.points[:, 2] > 0.3)
     assert m[high].mean() < 0.01
+
+
+def test_twist_transform_is_the_exponential_of_the_velocity_field():
+    from himo_lib.estimators.rigid import Twist, twist_transform
+    from himo_lib.geometry import se3_exp
+
+    c = np.array([12.0, -3.0, 0.8])
+    for w in (0.0, 0.4, -0.6, 1e-12):
+        m = Twist(np.array([8.0, 1.5, 0.0]), w, c)
+        v0 = m.velocity(np.zeros((1, 3)))[0]  # linear velocity of the body point at the origin
+        exp = se3_exp(np.array([0.0, 0.0, w * 0.1]), v0 * 0.1)
+        np.testing.assert_allclose(twist_transform(m, 0.1), exp, atol=1e-9)
+        np.testing.assert_allclose(twist_transform(m, 0.05) @ twist_transform(m, 0.05),
+                                   twist_transform(m, 0.1), atol=1e-9)
+        # the centre moves with velocity v at first order
+        step = twist_transform(m, 1e-4)
+        np.testing.assert_allclose((step[:3, :3] @ c + step[:3, 3] - c) / 1e-4, m.v, atol=1e-3)

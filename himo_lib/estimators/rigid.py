@@ -48,9 +48,9 @@ from ..errors import ConfigError
 from ..geometry import inv_se3, transform_points
 from ..ground import ground_mask_grid
 from ..types import Frame
-from .base import FlowEstimate, FrameWindow
+from .base import FlowEstimate, FrameWindow, ObjectMotions
 
-__all__ = ["RigidConfig", "RigidFlowEstimator", "build", "build_da"]
+__all__ = ["RigidConfig", "RigidFlowEstimator", "Twist", "twist_transform", "build", "build_da"]
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +86,18 @@ class RigidConfig:
     max_object_width_m: float = 6.0
     max_object_height_m: float = 5.5
     use_input_ground: bool = True
+    prior_reach_m: float = 2.0  #: a frame t−1 object claims the frame-t cluster this close
+    prior_agree_mps: float = 1.5  #: a motion this close to the prior agrees with it
+    prior_slack: float = 0.02  #: an agreeing motion may explain this much less than static
+    match_candidates: int = 4  #: slowest centre-matching candidates per neighbour frame
+    max_moving_cost: float = 0.5  #: a motion that leaves more of the cluster unexplained is no motion
+    separate_margin_m: float = 0.05  #: distance gain that makes a point "static" or "moving"
+    resplit_depth: int = 1  #: halve the voxel this often for clusters no motion explains
+    resplit_min_far_frac: float = 0.05  #: motion evidence a sub-cluster needs to be tried
+    yaw_rate: bool = True  #: fit a yaw rate with the velocity (SE(2) twist), not a translation only
+    max_yaw_rate_rps: float = 1.2  #: |ω| beyond this is clipped (road users turn at ≤ ~0.8 rad/s)
+    min_yaw_rate_rps: float = 0.05  #: smaller fitted yaw rates are noise: translation only
+    yaw_margin: float = 0.005  #: score a yaw rate must gain over translation alone to be kept
     seed: int = 0
 
 
@@ -99,6 +111,9 @@ class _FrameData:
     tree: cKDTree
     labels: np.ndarray  # (M,) voxel-component label
     index: np.ndarray  # (M,) rows of these points in the frame
+    #: the moving objects estimated on this frame, (centroid (3,), Twist), once it was estimated:
+    #: the motion prior of the next frame (module doc, step 8)
+    objects: list | None = None
 
 
 @dataclass
@@ -108,6 +123,58 @@ class _Region:
     points: np.ndarray
     times: np.ndarray  # seconds after frame t's start
     labels: np.ndarray
+    #: points that can be the object: no frame-t point of *another* cluster within
+    #: ``static_screen_m`` (static background — walls, parked cars, poles — is left out of the vote)
+    votable: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Twist:
+    """A planar rigid motion with constant twist in frame t's ego frame: velocity field
+    ``u(x) = v + ω·J·(x − c)`` (J = rotation by +90° about z; vertical velocity ``v[2]`` only).
+
+    ``ω = 0`` is the translation-only model. Over the short times of a window (≤ 0.2 s at 10 Hz)
+    a point seen at τ is compared at time 0 as ``x − τ·u(x)`` (first order; the second-order error
+    ½·ω·|v|·τ² is 6 mm for a car at 10 m/s turning at 0.6 rad/s over 0.1 s)."""
+
+    v: np.ndarray  # (3,) m/s, velocity of the point c
+    w: float  # yaw rate, rad/s
+    c: np.ndarray  # (3,) reference point (the cluster centre), metres
+
+    def velocity(self, x: np.ndarray) -> np.ndarray:
+        """(N, 3) velocity of the body points x."""
+        u = np.broadcast_to(self.v, x.shape).copy()
+        if self.w:
+            u[:, 0] -= self.w * (x[:, 1] - self.c[1])
+            u[:, 1] += self.w * (x[:, 0] - self.c[0])
+        return u
+
+    def at0(self, x: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Points seen at times t (s) moved back to time 0 under this motion."""
+        return x - t[:, None] * self.velocity(x)
+
+    @property
+    def speed(self) -> float:
+        return float(np.linalg.norm(self.v))
+
+
+def twist_transform(m: Twist, dt: float) -> np.ndarray:
+    """(4, 4) exact rigid transform of constant twist ``m`` over ``dt`` seconds: rotation by
+    θ = ω·dt about z through the motion's centre of rotation (a straight translation when ω = 0)."""
+    theta = m.w * dt
+    c, s = np.cos(theta), np.sin(theta)
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    if abs(theta) < 1e-9:
+        sinc, cosc = 1.0, 0.0
+    else:
+        sinc, cosc = s / theta, (1.0 - c) / theta
+    # x ↦ R(x − c) + c + dt·S(θ)·v with S(θ) = [[sinθ/θ, −(1−cosθ)/θ], [(1−cosθ)/θ, sinθ/θ]]
+    vx, vy = dt * m.v[0], dt * m.v[1]
+    shift = np.array([sinc * vx - cosc * vy, cosc * vx + sinc * vy])
+    out[:2, 3] = m.c[:2] - out[:2, :2] @ m.c[:2] + shift
+    out[2, 3] = dt * m.v[2]
+    return out
 
 
 class RigidFlowEstimator:
@@ -172,32 +239,163 @@ class RigidFlowEstimator:
                             (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
 
         k = int(labels.max()) if labels.size else 0
+        priors = self._priors(window, d0, k)
         counts = np.bincount(labels, minlength=k + 1)
         far_frac = np.zeros(k + 1)
+        far_masks = []  # per neighbour: points with no partner there (ego motion removed)
         for dn, nb_T_cur, _, _ in nbs:
             d, _ = dn.tree.query(transform_points(nb_T_cur, pts), k=1,
                                  distance_upper_bound=cfg.static_screen_m)
-            far = np.bincount(labels, weights=(~np.isfinite(d)).astype(float), minlength=k + 1)
+            far_masks.append(~np.isfinite(d))
+            far = np.bincount(labels, weights=far_masks[-1].astype(float), minlength=k + 1)
             far_frac = np.maximum(far_frac, far / np.maximum(counts, 1))
+        # the other direction: a neighbour-frame cluster touching ours with points that have no
+        # partner in frame t. An object sliding along its own visible side (a car passing
+        # broadside) leaves every one of its frame-t points a partner; only its new front, in
+        # the neighbour frame, has none
+        far_frac = np.maximum(far_frac, self._reverse_screen(d0, nbs, k))
         order = np.argsort(labels, kind="stable")
         bounds = np.searchsorted(labels[order], np.arange(k + 2))
         todo = [lab for lab in np.nonzero(counts >= cfg.min_cluster_points)[0]
                 if not (nbs and far_frac[lab] <= cfg.static_screen_frac)]
         self.stats["clusters"] += int((counts >= cfg.min_cluster_points).sum())
         self.stats["estimated"] += len(todo)
-        for lab in todo:
-            members = order[bounds[lab]:bounds[lab + 1]]
-            rng = np.random.default_rng((cfg.seed, int(lab)))
-            v = self._cluster_velocity(pts[members], times[members], nbs, T, rng)
-            if v is None:
+        cluster = np.full(cur.num_points, -1, np.int32)
+        transforms, objects = [], []
+        jobs = [(order[bounds[lab]:bounds[lab + 1]], int(lab), 0) for lab in todo]
+        while jobs:
+            members, lab, depth = jobs.pop(0)
+            rng = np.random.default_rng((cfg.seed, lab, depth))
+            own = (d0.tree, d0.labels, lab)
+            prior = priors.get(lab)
+            m, regions = self._cluster_velocity(pts[members], times[members], nbs, T, rng, own=own,
+                                                prior=prior)
+            if m is None:
+                if depth < cfg.resplit_depth:
+                    jobs += self._resplit(pts, members, lab, depth, far_masks)
                 continue
+            keep = self._moving_part(m, pts[members], times[members], regions, depth)
+            if keep is not None:  # part of the cluster is static background: fit the rest again
+                members = members[keep]
+                m, _ = self._cluster_velocity(pts[members], times[members], nbs, T, rng, own=own,
+                                              prior=prior)
+                if m is None:
+                    continue
             self.stats["moving"] += 1
-            residual[rows[members]] = (v * T).astype(np.float32)
+            motion = twist_transform(m, T)
+            p = pts[members]
+            residual[rows[members]] = (p @ motion[:3, :3].T + motion[:3, 3] - p).astype(np.float32)
             dynamic[rows[members]] = True
-        return FlowEstimate(residual, dynamic)
+            cluster[rows[members]] = len(transforms)
+            transforms.append(motion)
+            objects.append((p.mean(axis=0), m))
+        d0.objects = objects
+        motions = ObjectMotions(cluster, np.asarray(transforms, np.float64).reshape(-1, 4, 4))
+        return FlowEstimate(residual, dynamic, motions)
+
+    def _priors(self, window: FrameWindow, d0: _FrameData, k: int) -> dict[int, Twist]:
+        """Motion priors per frame-t cluster from the objects estimated on frame t−1 (when this
+        estimator did so, i.e. when frames are processed in order, as every path of this project
+        does): each object's centre is carried forward by its own motion into frame t's ego frame
+        and claims the cluster nearest to it (within ``prior_reach_m``)."""
+        prev = window.prev
+        if prev is None or window.cur_T_prev is None:
+            return {}
+        dp = self._cache.get(id(prev))
+        if dp is None or dp.frame is not prev or not dp.objects or not d0.points.shape[0]:
+            return {}
+        dt = (window.cur.timestamp_ns - prev.timestamp_ns) * 1e-9
+        rot = window.cur_T_prev[:3, :3]
+        out: dict[int, Twist] = {}
+        for centre, m in dp.objects:
+            moved = twist_transform(m, dt)
+            c_t = transform_points(window.cur_T_prev, (moved[:3, :3] @ centre + moved[:3, 3])[None])[0]
+            d, j = d0.tree.query(c_t.astype(np.float64), k=1, distance_upper_bound=self.cfg.prior_reach_m)
+            if not np.isfinite(d):
+                continue
+            lab = int(d0.labels[j])
+            if lab <= k and lab not in out:
+                out[lab] = Twist(rot @ m.v, m.w, c_t.astype(np.float64))
+        return out
+
+    def _reverse_screen(self, d0: _FrameData, nbs, k: int) -> np.ndarray:
+        """(k + 1,) per frame-t cluster: the largest fraction, over the neighbour-frame clusters
+        touching it, of points without a frame-t partner within ``static_screen_m``."""
+        cfg = self.cfg
+        out = np.zeros(k + 1)
+        for dn, _, cur_T_nb, _ in nbs:
+            if not dn.points.shape[0] or not d0.points.shape[0]:
+                continue
+            d, j = d0.tree.query(transform_points(cur_T_nb, dn.points), k=1,
+                                 distance_upper_bound=cfg.static_screen_m)
+            near = np.isfinite(d)
+            kn = int(dn.labels.max())
+            cnt = np.bincount(dn.labels, minlength=kn + 1)
+            far = np.bincount(dn.labels, weights=(~near).astype(float), minlength=kn + 1)
+            frac = far / np.maximum(cnt, 1)
+            cur_lab = d0.labels[j[near]]
+            keep = cur_lab <= k
+            np.maximum.at(out, cur_lab[keep], frac[dn.labels[near][keep]])
+        return out
+
+    def _moving_part(self, m: Twist, a: np.ndarray, ta: np.ndarray, regions: list[_Region],
+                     depth: int) -> np.ndarray | None:
+        """Rows of the cluster that move with m, when a sizeable part of it is static instead.
+
+        A moving car that touches a parked car, a pole or a kerb-side tree is one voxel cluster;
+        the union's best motion is the car's (or a compromise with a spurious yaw rate). Each
+        point is explained by "static" or by m (distance to its nearest neighbour-frame point,
+        each compensated under that hypothesis); the half-voxel sub-clusters that static explains
+        better are removed. None when nothing (or too little) is static."""
+        cfg = self.cfg
+        if not regions or a.shape[0] < 2 * cfg.min_cluster_points:
+            return None
+        g = cfg.inlier_m
+        d_static = np.full(a.shape[0], np.inf)
+        d_moving = np.full(a.shape[0], np.inf)
+        am = m.at0(a, ta)
+        for r in regions:
+            d, _ = cKDTree(r.points).query(a, k=1, distance_upper_bound=2 * g)
+            d_static = np.minimum(d_static, d)
+            d, _ = cKDTree(m.at0(r.points, r.times)).query(am, k=1, distance_upper_bound=2 * g)
+            d_moving = np.minimum(d_moving, d)
+        d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
+        static_better = d_static + cfg.separate_margin_m < d_moving
+        moving_better = d_moving + cfg.separate_margin_m < d_static
+        sub = voxel_components(a, cfg.voxel_m / 2 ** (depth + 1))
+        n = int(sub.max()) + 1
+        votes_static = np.bincount(sub, weights=static_better.astype(float), minlength=n)
+        votes_moving = np.bincount(sub, weights=moving_better.astype(float), minlength=n)
+        static_sub = votes_static > votes_moving
+        keep = ~static_sub[sub]
+        if keep.all() or (~keep).sum() < cfg.min_cluster_points or keep.sum() < cfg.min_cluster_points:
+            return None
+        return np.nonzero(keep)[0]
+
+    def _resplit(self, pts: np.ndarray, members: np.ndarray, lab: int, depth: int,
+                 far_masks: list[np.ndarray]) -> list[tuple[np.ndarray, int, int]]:
+        """Sub-clusters of a cluster no motion explains, at half the voxel size: a moving car
+        beside a parked one, a pole or a pedestrian is joined to it at ``voxel_m`` and the union
+        moves no single way. Only sub-clusters with motion evidence (points without a partner in
+        a neighbour frame) are returned."""
+        cfg = self.cfg
+        if members.size < 2 * cfg.min_cluster_points:
+            return []
+        sub = voxel_components(pts[members], cfg.voxel_m / 2 ** (depth + 1))
+        if sub.max() < 2:
+            return []
+        out = []
+        for s in range(1, int(sub.max()) + 1):
+            part = members[sub == s]
+            if part.size < cfg.min_cluster_points:
+                continue
+            if far_masks and max(float(f[part].mean()) for f in far_masks) <= cfg.resplit_min_far_frac:
+                continue
+            out.append((part, lab, depth + 1))
+        return out
 
     # ------------------------------------------------------------------ per cluster
-    def _regions(self, a: np.ndarray, ta: np.ndarray, nbs, T: float) -> list[_Region]:
+    def _regions(self, a: np.ndarray, ta: np.ndarray, nbs, T: float, own=None) -> list[_Region]:
         cfg = self.cfg
         centre = 0.5 * (a.min(axis=0) + a.max(axis=0))
         radius = 0.5 * float(np.linalg.norm(a.max(axis=0) - a.min(axis=0)))
@@ -210,29 +408,45 @@ class RigidFlowEstimator:
             if len(idx) < cfg.min_cluster_points:
                 continue
             idx = np.asarray(idx)
-            regions.append(_Region(transform_points(cur_T_nb, dn.points[idx]).astype(np.float64),
-                                   dn.times[idx] + offset, dn.labels[idx]))
+            pts = transform_points(cur_T_nb, dn.points[idx]).astype(np.float64)
+            votable = None
+            if own is not None:
+                tree, labels, lab = own
+                d, j = tree.query(pts, k=1, distance_upper_bound=cfg.static_screen_m)
+                hit = np.isfinite(d)
+                votable = ~hit
+                votable[hit] = labels[j[hit]] == lab
+            regions.append(_Region(pts, dn.times[idx] + offset, dn.labels[idx], votable))
         return regions
 
     def _cluster_velocity(self, a: np.ndarray, ta: np.ndarray, nbs, T: float,
-                          rng: np.random.Generator) -> np.ndarray | None:
-        """Velocity (3,) m/s of one cluster (points ``a`` fired at ``ta``), or None when static."""
+                          rng: np.random.Generator, own=None,
+                          prior: Twist | None = None) -> tuple[Twist | None, list[_Region]]:
+        """Motion of one cluster (points ``a`` fired at ``ta``), or None when static, and the
+        neighbour-frame regions it was matched against.
+
+        ``own``: (frame t's KD-tree, its point labels, this cluster's label), to leave the static
+        background of other clusters out of the velocity vote. ``prior``: the motion the object
+        had in frame t−1 (:meth:`_priors`): one more candidate, and a motion that agrees with it
+        is kept unless "static" explains the cluster clearly better — an object sliding along its
+        own visible side is ambiguous in two sweeps but not in the sequence."""
         cfg = self.cfg
+        n_all = a.shape[0]
         if a.shape[0] > cfg.max_cluster_points:
             pick = rng.choice(a.shape[0], cfg.max_cluster_points, replace=False)
             a, ta = a[pick], ta[pick]
         if not self._vehicle_sized(a):
-            return None
-        regions = self._regions(a, ta, nbs, T)
+            return None, []
+        regions = self._regions(a, ta, nbs, T, own)
         split = self._time_split(ta, T) if cfg.distortion_aware else None
         if not regions and split is None:
-            return None
+            return None, regions
         # the cluster in each neighbour's own frame, to query its KD-tree without rebuilding one:
         # (tree, a in the neighbour frame, rotation cur→nb, cur_T_nb, times of its points, offset)
         views = [(dn.tree, transform_points(nb_T_cur, a).astype(np.float64), nb_T_cur[:3, :3],
                   cur_T_nb, dn, off) for dn, nb_T_cur, cur_T_nb, off in nbs]
         sub = rng.choice(a.shape[0], min(a.shape[0], cfg.cost_samples), replace=False)
-        cands = self._vote(a, ta, regions, split, rng)
+        cands = self._vote(a, ta, regions, split, rng) + self._match_candidates(a, ta, n_all, regions)
         # choose and accept on the inter-frame score when a neighbour frame exists: the intra-frame
         # score cannot tell "static" from "sliding along itself" and would only dilute it
         score_split = split if not regions or cfg.intra_in_score else None
@@ -241,16 +455,64 @@ class RigidFlowEstimator:
             quick = [self._quick_cost(v, views, sub) for v in cands[1:]]
             keep = np.argsort(quick)[: cfg.exact_candidates] + 1
             cands = [cands[0]] + [cands[i] for i in keep]
-        costs = [self._cost(v, a, ta, regions, score_split, sub) for v in cands]
+        centre = a.mean(axis=0)
+        twists = [Twist(v, 0.0, centre) for v in cands]
+        if prior is not None:
+            # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
+            v_here = prior.velocity(centre[None])[0]
+            twists.append(Twist(np.array([v_here[0], v_here[1], 0.0]), prior.w if cfg.yaw_rate else 0.0, centre))
+        costs = [self._cost(m, a, ta, regions, score_split, sub) for m in twists]
         best = int(np.argmin(costs))
+        agrees = lambda mm: prior is not None and float(np.linalg.norm(  # noqa: E731
+            mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
+        if best == 0 and prior is not None and costs[-1] <= costs[0] + cfg.prior_slack:
+            best = len(costs) - 1  # static and the prior explain it equally: the sequence decides
         if best == 0:  # "static" explains the cluster best
-            return None
-        v = self._refine(cands[best], a, ta, regions, split)
-        if not cfg.min_speed_mps <= float(np.linalg.norm(v)) <= cfg.max_speed_mps:
-            return None
-        if costs[0] - self._cost(v, a, ta, regions, score_split, sub) < cfg.accept_margin:
-            return None
-        return v
+            return None, regions
+        m = self._refine(twists[best], a, ta, regions, split)
+        if not cfg.min_speed_mps <= m.speed <= cfg.max_speed_mps:
+            return None, regions
+        cost = self._cost(m, a, ta, regions, score_split, sub)
+        if m.w:  # keep the yaw rate only where it explains the points better than translation
+            flat = Twist(m.v, 0.0, m.c)
+            cost_flat = self._cost(flat, a, ta, regions, score_split, sub)
+            if cost_flat - cost <= cfg.yaw_margin or abs(m.w) < cfg.min_yaw_rate_rps:
+                m, cost = flat, cost_flat
+        if agrees(m):
+            if cost > costs[0] + cfg.prior_slack:
+                return None, regions
+        elif costs[0] - cost < cfg.accept_margin or cost > cfg.max_moving_cost:
+            return None, regions
+        return m, regions
+
+    def _match_candidates(self, a: np.ndarray, ta: np.ndarray, n_all: int,
+                          regions: list[_Region]) -> list[np.ndarray]:
+        """Velocities that carry the cluster's centre onto the centre of a similar-sized
+        neighbour-frame cluster nearby (time-aware: mean firing times). Votes miss objects whose
+        surface is sampled differently in each sweep (a car passing right beside the sensor);
+        centre offsets of partial views are off by a fraction of a metre, which the ICP's 1 m
+        first gate absorbs."""
+        cfg = self.cfg
+        out = []
+        ca, tca = a.mean(axis=0), float(ta.mean())
+        for r in regions:
+            ok = r.votable if r.votable is not None else np.ones(r.labels.size, bool)
+            labs, counts = np.unique(r.labels[ok], return_counts=True)
+            good = (counts >= max(cfg.min_cluster_points, 0.25 * n_all)) & (counts <= 4.0 * n_all)
+            cand = []
+            for lab in labs[good]:
+                sel = ok & (r.labels == lab)
+                dt = float(r.times[sel].mean()) - tca
+                if abs(dt) < 0.01:
+                    continue
+                v = (r.points[sel].mean(axis=0) - ca) / dt
+                v[2] = 0.0
+                sp = float(np.linalg.norm(v))
+                if cfg.min_speed_mps <= sp <= cfg.max_speed_mps:
+                    cand.append((sp, v))
+            cand.sort(key=lambda c: c[0])
+            out += [v for _, v in cand[: cfg.match_candidates]]
+        return out
 
     def _vehicle_sized(self, a: np.ndarray) -> bool:
         """Whether the cluster can be one (smeared) road user: long barriers, walls and buildings
@@ -282,7 +544,8 @@ class RigidFlowEstimator:
         vmax, b = cfg.max_speed_mps, cfg.vote_bin_mps
         nb = int(np.ceil(2 * vmax / b))
         hist = np.zeros(nb * nb)
-        targets = [(r.points, r.times) for r in regions]
+        targets = [(r.points, r.times) if r.votable is None or r.votable.sum() < cfg.min_cluster_points
+                   else (r.points[r.votable], r.times[r.votable]) for r in regions]
         if split is not None and (not regions or self.cfg.intra_in_score):
             targets.append((a, ta))
         s = rng.choice(a.shape[0], min(a.shape[0], cfg.vote_samples), replace=False)
@@ -344,15 +607,15 @@ class RigidFlowEstimator:
         near = _box_mask(bp, ap, self.cfg.local_margin_m)
         return np.nonzero(near & np.isin(labels, np.unique(labels[touch])))[0]
 
-    def _cost(self, v, a, ta, regions, split, sub) -> float:
-        """Exact score of velocity v (module doc, step 5): both directions between the cluster and
+    def _cost(self, m: Twist, a, ta, regions, split, sub) -> float:
+        """Exact score of motion m (module doc, step 5): both directions between the cluster and
         the neighbour-frame points that can belong to it, each compensated with its own firing
         time; lower is better, 0 = everything explained."""
         g = self.cfg.inlier_m
-        ap = a - ta[:, None] * v
+        ap = m.at0(a, ta)
         terms = []
         for r in regions:
-            bp = r.points - r.times[:, None] * v
+            bp = m.at0(r.points, r.times)
             loc = self._local(bp, r.labels, ap)
             if loc.size == 0:
                 terms.append(1.0 + self.cfg.tie_weight)
@@ -379,24 +642,33 @@ class RigidFlowEstimator:
         j = np.concatenate([late[np.minimum(j1, late.size - 1)], early[np.minimum(j2, early.size - 1)]])
         return i, j, np.concatenate([d1, d2])
 
-    def _refine(self, v0, a, ta, regions, split) -> np.ndarray:
-        """Time-aware ICP (module doc, step 6): closed-form velocity updates on NN pairs, both
-        directions, with the neighbour-frame points that can belong to the object fixed at v0."""
-        v = np.asarray(v0, dtype=np.float64).copy()
-        ap = a - ta[:, None] * v
+    def _refine(self, m0: Twist, a, ta, regions, split) -> Twist:
+        """Time-aware ICP (module doc, step 6): closed-form least-squares updates of the motion on
+        nearest-neighbour pairs, both directions, with the neighbour-frame points that can belong
+        to the object fixed at m0.
+
+        For a pair (p at τp, q at τq) the residual ``(p − q) − (τp − τq)·v − ω·J·w`` with
+        ``w = τp·(p − c) − τq·(q − c)`` is linear in (vx, vy, ω): 3×3 normal equations (2×2 with
+        ``yaw_rate=False``). A small ridge pulls ω to 0 where the pairs cannot tell it (a small or
+        straight-sided cluster)."""
+        cfg = self.cfg
+        m = m0
+        c = m0.c
+        ap = m.at0(a, ta)
         locals_ = []
         for r in regions:
-            loc = self._local(r.points - r.times[:, None] * v, r.labels, ap)
-            if loc.size > self.cfg.max_cluster_points:
-                loc = loc[np.linspace(0, loc.size - 1, self.cfg.max_cluster_points).astype(np.int64)]
+            loc = self._local(m.at0(r.points, r.times), r.labels, ap)
+            if loc.size > cfg.max_cluster_points:
+                loc = loc[np.linspace(0, loc.size - 1, cfg.max_cluster_points).astype(np.int64)]
             if loc.size:
                 locals_.append((r.points[loc], r.times[loc]))
-        for gate in np.linspace(1.0, self.cfg.inlier_m, self.cfg.icp_iters):
-            ap = a - ta[:, None] * v
+        n_par = 3 if cfg.yaw_rate else 2
+        for gate in np.linspace(1.0, cfg.inlier_m, cfg.icp_iters):
+            ap = m.at0(a, ta)
             a_tree = cKDTree(ap)
             pair_sets = []
             for pb, tb in locals_:
-                bp = pb - tb[:, None] * v
+                bp = m.at0(pb, tb)
                 d, j = cKDTree(bp).query(ap, k=1, distance_upper_bound=gate)
                 ok = np.isfinite(d)
                 pair_sets.append((a[ok], ta[ok], pb[j[ok]], tb[j[ok]], 1.0))
@@ -406,20 +678,44 @@ class RigidFlowEstimator:
             if split is not None:
                 i, j, d = self._intra_pairs(ap, split, gate)
                 ok = np.isfinite(d)
-                pair_sets.append((a[i[ok]], ta[i[ok]], a[j[ok]], ta[j[ok]], self.cfg.intra_weight))
-            num, den = np.zeros(2), 0.0
-            for p, tp, q, tq, w in pair_sets:
-                s = tp - tq  # residual (p − q) − v·s is linear in v
-                num += w * (s[:, None] * (p[:, :2] - q[:, :2])).sum(axis=0)
-                den += w * float((s * s).sum())
-            if den <= 1e-12:
+                pair_sets.append((a[i[ok]], ta[i[ok]], a[j[ok]], ta[j[ok]], cfg.intra_weight))
+            ata, atb = np.zeros((3, 3)), np.zeros(3)
+            for p, tp, q, tq, wt in pair_sets:
+                if not p.shape[0]:
+                    continue
+                s = tp - tq
+                w = tp[:, None] * (p[:, :2] - c[:2]) - tq[:, None] * (q[:, :2] - c[:2])
+                b = p[:, :2] - q[:, :2]
+                # rows: x → [s, 0, −w_y], y → [0, s, w_x]
+                ata[0, 0] += wt * float(s @ s)
+                ata[1, 1] += wt * float(s @ s)
+                ata[0, 2] += wt * float(-(s @ w[:, 1]))
+                ata[1, 2] += wt * float(s @ w[:, 0])
+                ata[2, 2] += wt * float((w * w).sum())
+                atb[0] += wt * float(s @ b[:, 0])
+                atb[1] += wt * float(s @ b[:, 1])
+                atb[2] += wt * float(-(w[:, 1] @ b[:, 0]) + w[:, 0] @ b[:, 1])
+            if ata[0, 0] <= 1e-12:
                 break
-            new = np.array([num[0] / den, num[1] / den, 0.0])
-            done = np.linalg.norm(new - v) < 1e-3
-            v = new
+            ata[2, 0], ata[2, 1] = ata[0, 2], ata[1, 2]
+            if n_par == 3:
+                ata[2, 2] += _YAW_RIDGE * ata[0, 0]
+                sol = np.linalg.solve(ata, atb)
+                w_new = float(np.clip(sol[2], -cfg.max_yaw_rate_rps, cfg.max_yaw_rate_rps))
+            else:
+                sol = atb[:2] / ata[0, 0]
+                w_new = 0.0
+            new = Twist(np.array([sol[0], sol[1], 0.0]), w_new, c)
+            done = np.linalg.norm(new.v - m.v) < 1e-3 and abs(new.w - m.w) < 1e-3
+            m = new
             if done:
                 break
-        return v
+        return m
+
+
+#: Ridge on ω in the ICP's normal equations, relative to the velocity terms' weight (m²·s² units
+#: of ``Σ w²`` vs ``Σ s²``): negligible for a vehicle seen over metres, decisive for a clump of points.
+_YAW_RIDGE = 0.05
 
 
 #: Voxel indices are clipped to ±this (±315 km at 0.6 m voxels): far beyond any valid point

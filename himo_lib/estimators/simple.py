@@ -7,7 +7,7 @@ import logging
 import numpy as np
 
 from ..compensation import residual_from_full_flow
-from .base import FlowEstimate, FrameWindow
+from .base import FlowEstimate, FrameWindow, ObjectMotions
 
 log = logging.getLogger(__name__)
 
@@ -26,9 +26,25 @@ class NoneEstimator:
         return FlowEstimate(np.zeros((n, 3), np.float32), np.zeros(n, bool))
 
 
+def fit_rigid(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Least-squares rigid transform M with ``M·p ≈ q`` (Kabsch; (4, 4) float64, no reflection)."""
+    p = np.asarray(p, np.float64)
+    q = np.asarray(q, np.float64)
+    cp, cq = p.mean(axis=0), q.mean(axis=0)
+    u, _, vt = np.linalg.svd((p - cp).T @ (q - cq))
+    sign = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    rot = vt.T @ np.diag([1.0, 1.0, sign]) @ u.T
+    out = np.eye(4)
+    out[:3, :3] = rot
+    out[:3, 3] = cq - rot @ cp
+    return out
+
+
 class GroundTruthEstimator:
     """Oracle: the scene's own ground-truth flow, ego motion removed. For testing and upper bounds.
 
+    With GT instance ids it also reports each moving instance's rigid motion over one period
+    (a Kabsch fit of p ↦ p + r_gt), so rotation-aware compensation can be run on the oracle too.
     Frames without GT flow (the last frame of a recorded log) get zero residual and a warning.
     """
 
@@ -43,7 +59,18 @@ class GroundTruthEstimator:
         r = residual_from_full_flow(f, f.gt.flow, window.next_T_cur)
         r[~f.gt.flow_is_valid] = 0.0
         speed = np.linalg.norm(r, axis=1) / window.sensor_period_s
-        return FlowEstimate(r, speed >= DYNAMIC_SPEED_MPS)
+        dynamic = speed >= DYNAMIC_SPEED_MPS
+        cluster = np.full(n, -1, np.int32)
+        transforms = []
+        inst = f.gt.instance_id
+        for k in np.unique(inst[dynamic & (inst > 0)]):
+            rows = np.nonzero((inst == k) & f.gt.flow_is_valid)[0]
+            if rows.size < 3:
+                continue
+            p = f.points[rows].astype(np.float64)
+            cluster[rows] = len(transforms)
+            transforms.append(fit_rigid(p, p + r[rows]))
+        return FlowEstimate(r, dynamic, ObjectMotions(cluster, np.asarray(transforms).reshape(-1, 4, 4)))
 
 
 def build_none(**_cfg) -> NoneEstimator:
