@@ -13,6 +13,7 @@ HIMO_RESULT_TTL_S              86400           results and job records
 HIMO_ESTIMATOR                 rigid           default estimator (loaded by every worker at start)
 HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
 HIMO_TASK_TIME_LIMIT_S         3600            hard limit per stage task (soft limit 30 s earlier)
+HIMO_AUTOLABEL_TIME_LIMIT_S    (unset)         hard limit of an autolabel task (one whole scene); unset = the above
 HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> time limit)
 HIMO_RESTORE_INTERVAL_S        10              how often workers sweep for unacked tasks to redeliver
 HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
@@ -42,7 +43,13 @@ from typing import Optional
 
 QUEUE_CPU = "himo.cpu"
 QUEUE_FLOW = "himo.flow"
+QUEUE_AUTOLABEL = "himo.autolabel"
+#: the undistort pipeline's queues: /readyz needs a consumer of each
 QUEUES = (QUEUE_CPU, QUEUE_FLOW)
+#: what a worker consumes by default: the pipeline's queues and the autolabel queue (its tasks run a
+#: whole scene, minutes for a long log: a queue of their own keeps them from delaying the short
+#: ground/compensate/metrics stages queued behind them, and lets them be scaled on their own)
+WORKER_QUEUES = (QUEUE_CPU, QUEUE_FLOW, QUEUE_AUTOLABEL)
 
 
 def _int(name: str, default: int) -> int:
@@ -69,6 +76,7 @@ class Settings:
     estimator: str = "rigid"
     max_attempts: int = 3
     task_time_limit_s: int = 3600
+    autolabel_time_limit_s: int = 0  # 0: task_time_limit_s
     visibility_timeout_s: int = 7200
     restore_interval_s: int = 10
     embedded_workers: int = 2
@@ -102,6 +110,7 @@ class Settings:
                 estimator=os.environ.get("HIMO_ESTIMATOR", cls.estimator),
                 max_attempts=_int("HIMO_MAX_ATTEMPTS", cls.max_attempts),
                 task_time_limit_s=_int("HIMO_TASK_TIME_LIMIT_S", cls.task_time_limit_s),
+                autolabel_time_limit_s=_int("HIMO_AUTOLABEL_TIME_LIMIT_S", cls.autolabel_time_limit_s),
                 visibility_timeout_s=_int("HIMO_VISIBILITY_TIMEOUT_S", cls.visibility_timeout_s),
                 restore_interval_s=_int("HIMO_RESTORE_INTERVAL_S", cls.restore_interval_s),
                 embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
@@ -121,3 +130,14 @@ class Settings:
                 grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
                 grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection))
         return replace(s, **{k: v for k, v in overrides.items() if v is not None})
+
+    def time_limit_s(self, stage: str) -> int:
+        """The hard time limit of one task of ``stage`` (an autolabel task labels a whole scene)."""
+        if stage == "autolabel" and self.autolabel_time_limit_s > 0:
+            return self.autolabel_time_limit_s
+        return self.task_time_limit_s
+
+
+def soft_time_limit_s(hard: int) -> int:
+    """The soft limit that goes with a hard one: 30 s earlier, or 80 % of short limits."""
+    return max(1, hard - 30) if hard > 60 else max(1, int(hard * 0.8))

@@ -16,11 +16,21 @@ counted once however often its last stage runs.
 The composition is the library's: for the same scene and estimator the points equal
 ``himo_lib.pipeline.undistort_scene`` (tests/test_service.py checks it).
 
+A job's ``params.task`` picks its pipeline: ``undistort`` (the default; the four stages above) or
+``autolabel``, one stage on its own queue (``himo.autolabel``)::
+
+    autolabel   DUFOMap + clustering + NND labels (:func:`himo_lib.autolabel.autolabel_scene`), and
+                the labelled scene as HDF5 (:func:`himo_lib.autolabel.write_labeled_scene`): the
+                same file as ``himo autolabel SCENE -o OUT.h5`` (tests/test_service_autolabel.py)
+
+It runs under the same lease, attempt counting and content-addressed result as the other stages,
+so a redelivered or duplicate autolabel task completes the job once.
+
 Job record fields (JSON values): ``id, kind (sync|batch), state (queued|running|succeeded|failed|
 cancelled), stage, params, items [{name, source, frames, points}], created_at, started_at,
 finished_at, error {code, field, problem, fix}, fingerprint``; per item ``item_progress:{i}``,
 ``item_timing:{i}:{stage}`` (seconds), ``item_size:{i}`` ({frames, points}), ``item_result:{i}`` ({key, content_type, bytes}), ``item_report:{i}``,
-``item_done:{i}``, ``item_error:{i}``; counters ``items_done``, ``items_failed`` and
+``item_done:{i}``, ``item_error:{i}``, ``item_autolabel:{i}`` ({preset, label_fn, timings_s}); counters ``items_done``, ``items_failed`` and
 ``attempts:{i}:{stage}``.
 """
 
@@ -31,6 +41,7 @@ import json
 import logging
 import os
 import socket
+import tempfile
 import threading
 import time
 import uuid
@@ -49,14 +60,20 @@ from himo_lib.estimators import build_estimator, window
 from himo_lib.ground import ensure_ground_mask
 from himo_lib.types import FrameResult, Scene, SceneResult
 
-from .config import QUEUE_CPU, QUEUE_FLOW, Settings
+from .config import QUEUE_AUTOLABEL, QUEUE_CPU, QUEUE_FLOW, Settings
 from .store import TERMINAL, BlobBudgetExceeded, JobFinished, Store
 
 log = logging.getLogger("himo.jobs")
 
-STAGES = ("ground", "flow", "compensate", "metrics")
-STAGE_QUEUE = {"ground": QUEUE_CPU, "flow": QUEUE_FLOW, "compensate": QUEUE_CPU, "metrics": QUEUE_CPU}
-NEXT_STAGE = {"ground": "flow", "flow": "compensate", "compensate": "metrics", "metrics": None}
+TASK_UNDISTORT, TASK_AUTOLABEL = "undistort", "autolabel"
+TASKS = (TASK_UNDISTORT, TASK_AUTOLABEL)
+STAGES = ("ground", "flow", "compensate", "metrics")  # the undistort pipeline
+TASK_STAGES = {TASK_UNDISTORT: STAGES, TASK_AUTOLABEL: ("autolabel",)}
+ALL_STAGES = STAGES + TASK_STAGES[TASK_AUTOLABEL]
+STAGE_QUEUE = {"ground": QUEUE_CPU, "flow": QUEUE_FLOW, "compensate": QUEUE_CPU, "metrics": QUEUE_CPU,
+               "autolabel": QUEUE_AUTOLABEL}
+NEXT_STAGE = {"ground": "flow", "flow": "compensate", "compensate": "metrics", "metrics": None,
+              "autolabel": None}
 CODE_VERSION = f"himo-{LIB_VERSION}"
 #: a stage execution holds ``himo:lease:{job}:{item}:{stage}`` for this long, renewed every quarter
 #: of it while it runs: a duplicate delivery (visibility-timeout restore of a task still running)
@@ -79,6 +96,15 @@ class StageBusy(Exception):
     def __init__(self, retry_in_s: float) -> None:
         super().__init__(f"stage is running elsewhere; re-check in {retry_in_s:.1f} s")
         self.retry_in_s = retry_in_s
+
+
+def task_of(job: dict) -> str:
+    """The job's pipeline (``undistort`` for records without ``params.task``: jobs from before it)."""
+    return (job.get("params") or {}).get("task") or TASK_UNDISTORT
+
+
+def first_stage(job: dict) -> str:
+    return TASK_STAGES[task_of(job)][0]
 
 
 def digest(*parts: Any) -> str:
@@ -186,7 +212,8 @@ class WorkerEnv:
             from himo_lib.io import load_scene
 
             scene = load_scene(src["path"], sensor_period_s=period)
-        scene.require_frames(2, "scene-flow-based undistortion")
+        if task_of(job) == TASK_UNDISTORT:  # autolabel_scene checks its own input (InputError)
+            scene.require_frames(2, "scene-flow-based undistortion")
         self.remember(key, scene)
         return scene
 
@@ -344,6 +371,74 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     return {**ctx, "result": key}
 
 
+def autolabel_key(job: dict, i: int) -> str:
+    """The content-addressed key of item ``i``'s labelled scene (input, preset, label function, code)."""
+    p = job["params"]
+    return digest(job["items"][i]["digest"], "autolabel", p.get("preset"), p.get("label_fn"), CODE_VERSION)
+
+
+def _autolabel_config(params: dict, scene: Scene):
+    """The library's configuration for the job's ``preset`` (None: chosen for the scene, as
+    ``himo autolabel`` does) with its ``label_fn`` override; an unknown name is a ConfigError
+    (the API validated both)."""
+    from himo_lib.autolabel import get_autolabel_preset
+
+    return get_autolabel_preset(params.get("preset"), scene).with_(label_fn=params.get("label_fn"))
+
+
+def _stage_autolabel(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
+    """Label the scene (DUFOMap, clusters, NND and the combined label per point) and store the
+    labelled HDF5 as the item's result: the bytes ``himo autolabel`` writes for the same scene.
+
+    Progress is recorded per labelled frame, and cancellation honoured there. The library's
+    timings (per frame, per phase) are kept beside the result (``.info``), so a redelivery or an
+    identical later request that finds the result still reports what the labelling cost.
+    """
+    from himo_lib.autolabel import autolabel_scene, write_labeled_scene
+
+    key = autolabel_key(job, i)
+    info_key = key + ".info"
+    nbytes = None
+    if _have(env, job, i, key, kind="k"):  # a redelivery, or the same request before: reuse both
+        raw = env.store.get_blob(info_key) if _have(env, job, i, info_key, kind="k") else None
+        info = json.loads(raw) if raw else None
+    else:
+        scene = env.scene(job, i)
+        cfg = _autolabel_config(job["params"], scene)
+
+        def on_frame(frames_done: int, frames_total: int) -> None:  # each frame whose labels are complete
+            _check_live(env, job["id"])  # cancellation is honoured between frames
+            env.store.update_job(job["id"], **{f"item_progress:{i}": {
+                "stage": "autolabel", "frames_done": int(frames_done), "frames_total": int(frames_total)}})
+
+        labels = autolabel_scene(scene, cfg, on_frame=on_frame)
+        with tempfile.TemporaryDirectory(prefix="himo-autolabel-") as d:
+            path = write_labeled_scene(scene, labels, Path(d) / f"{i}.h5")
+            data = Path(path).read_bytes()
+        info = {"preset": labels.config.name, "label_fn": labels.config.label_fn,
+                "timings_s": _jsonable(labels.timings_s)}
+        _put(env, job, i, info_key, json.dumps(info).encode(), kind="k")  # before the result: found with it
+        _put(env, job, i, key, data, kind="k")
+        nbytes = len(data)
+    fields: dict[str, Any] = {f"item_result:{i}": {"key": key, "content_type": wire.HDF5, "bytes": nbytes}}
+    if info is not None:
+        fields[f"item_autolabel:{i}"] = info
+    env.store.update_job(job["id"], **fields)
+    _finish_item(env.store, env.settings, job, i)
+    return {**ctx, "result": key}
+
+
+def _jsonable(x: Any) -> Any:
+    """Library timings as plain JSON (floats, lists, dicts; numpy scalars converted)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.integer, np.floating)):
+        return x.item()
+    return x
+
+
 def _finish_item(store: Store, settings: Settings, job: dict, i: int, error: Optional[dict] = None) -> None:
     """Record item ``i`` as done (once, however often this runs) and close the job after the last.
 
@@ -372,7 +467,7 @@ def _finish_item(store: Store, settings: Settings, job: dict, i: int, error: Opt
 
 
 _STAGE_FNS = {"ground": _stage_ground, "flow": _stage_flow, "compensate": _stage_compensate,
-              "metrics": _stage_metrics}
+              "metrics": _stage_metrics, "autolabel": _stage_autolabel}
 
 
 class _Lease:
@@ -507,8 +602,11 @@ def _size(env: WorkerEnv, job: dict, i: int) -> tuple[int, int]:
 
 def run_item(env: WorkerEnv, job_id: str, i: int) -> None:
     """All stages of one item in this process (embedded mode; the Celery chain does the same)."""
+    job = env.store.get_job(job_id)
+    if job is None:
+        return
     ctx: Optional[dict] = {"job_id": job_id, "item": i}
-    for stage in STAGES:
+    for stage in TASK_STAGES[task_of(job)]:
         ctx = run_stage(stage, ctx, env)
         if ctx is None:
             return
@@ -545,6 +643,10 @@ class EmbeddedDispatcher:
 
     def queue_depth(self) -> dict[str, int]:
         return {"embedded": self._pending}
+
+    def consumers(self, queue: str) -> int:
+        """Processes that would run a task of ``queue``: this process's job threads."""
+        return max(1, self.settings.embedded_workers)
 
     async def wait_final(self, job_id: str, timeout: float) -> None:
         """Return when the job reaches a final state or after ``timeout`` s, without polling:
@@ -615,9 +717,13 @@ class CeleryDispatcher:
         self.app = configure(settings)
 
     def queue_depth(self) -> dict[str, int]:
-        from .config import QUEUES
+        from .config import WORKER_QUEUES
 
-        return self.store.queue_depths(QUEUES)
+        return self.store.queue_depths(WORKER_QUEUES)
+
+    def consumers(self, queue: str) -> int:
+        """Worker processes with a fresh heartbeat that consume ``queue``."""
+        return sum(1 for w in self.store.workers() if queue in w.get("queues", []))
 
     def ready(self) -> dict:
         from .config import QUEUES
@@ -625,10 +731,15 @@ class CeleryDispatcher:
         ws = self.store.workers()
         per_q = {q: [w for w in ws if q in w.get("queues", [])] for q in QUEUES}
         est = [w for w in per_q[QUEUE_FLOW] if self.settings.estimator in w.get("estimators", [])]
+        n_auto = sum(1 for w in ws if QUEUE_AUTOLABEL in w.get("queues", []))
         return {"workers": {"ok": all(per_q.values()),
                             "detail": {q: len(v) for q, v in per_q.items()}},
                 "estimator": {"ok": bool(est), "detail": f"{len(est)} flow workers have "
-                                                         f"'{self.settings.estimator}' loaded"}}
+                                                         f"'{self.settings.estimator}' loaded"},
+                # not required for readiness: undistortion works without it; autolabel submissions
+                # get 503 while no worker consumes the queue
+                "autolabel": {"ok": n_auto > 0, "required": False,
+                              "detail": f"{n_auto} workers consume {QUEUE_AUTOLABEL}"}}
 
     async def wait_final(self, job_id: str, timeout: float) -> None:
         await self.store.wait_final(job_id, timeout)
@@ -636,8 +747,9 @@ class CeleryDispatcher:
     def submit(self, job: dict) -> None:
         from .worker.celery_app import chain_for
 
+        stage = first_stage(job)
         for i in range(len(job["items"])):
-            chain_for(job["id"], i).apply_async()
+            chain_for(job["id"], i, stage).apply_async()
 
     def shutdown(self) -> None:
         pass
@@ -661,19 +773,26 @@ def job_view(job: dict, base_url: str = "") -> dict:
         frames_done += done
         entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points") or size.get("points"),
                  "done": bool(job.get(f"item_done:{i}")),
-                 "timings_s": {s: job[f"item_timing:{i}:{s}"] for s in STAGES if f"item_timing:{i}:{s}" in job},
-                 "attempts": {s: int(job[f"attempts:{i}:{s}"]) for s in STAGES if f"attempts:{i}:{s}" in job},
+                 "timings_s": {s: job[f"item_timing:{i}:{s}"] for s in ALL_STAGES if f"item_timing:{i}:{s}" in job},
+                 "attempts": {s: int(job[f"attempts:{i}:{s}"]) for s in ALL_STAGES if f"attempts:{i}:{s}" in job},
                  "result_url": (f"{base_url}/v1/jobs/{job['id']}/result?item={i}" if res else None)}
         if job.get(f"item_error:{i}"):
             entry["error"] = job[f"item_error:{i}"]
         rep = job.get(f"item_report:{i}")
         if rep:
             entry["metrics"] = {"before": rep["before"]["reference"], "after": rep["after"]["reference"]}
+        al = job.get(f"item_autolabel:{i}")
+        if al:
+            t = al.get("timings_s") or {}
+            per_frame = [float(x) for x in t.get("per_frame") or []]
+            entry["autolabel"] = {"preset": al.get("preset"), "label_fn": al.get("label_fn"), "timings_s": t,
+                                  "per_frame_mean_s": (sum(per_frame) / len(per_frame)) if per_frame else None}
         items.append(entry)
     started, finished = job.get("started_at"), job.get("finished_at")
     timings = {"queued_s": (started - job["created_at"]) if started else None,
                "running_s": (finished - started) if (started and finished) else None}
-    return {"id": job["id"], "kind": job["kind"], "state": job["state"], "stage": job.get("stage"),
+    return {"id": job["id"], "kind": job["kind"], "task": task_of(job), "state": job["state"],
+            "stage": job.get("stage"),
             "progress": {"items_done": int(job.get("items_done") or 0), "items_total": len(job["items"]),
                          "items_failed": int(job.get("items_failed") or 0),
                          "frames_done": frames_done, "frames_total": frames_total,

@@ -1,4 +1,4 @@
-"""Celery on Redis: the four stage tasks, their settings, and the worker child's start-up.
+"""Celery on Redis: the stage tasks, their settings, and the worker child's start-up.
 
 Settings follow service-notes §3.2: late ack + reject on worker loss (a SIGKILLed worker's task is
 redelivered), prefetch 1, JSON only (no pickle), hard/soft time limits (prefork pool only),
@@ -17,7 +17,10 @@ delivery bookkeeping (``Transport``).
 
 The estimator is built in ``worker_process_init`` — in each child, after the fork, never in the
 parent (CUDA and ONNX Runtime do not survive a fork). Queues: ``himo.cpu`` (ground, compensate,
-metrics) and ``himo.flow`` (scene flow: the GPU queue when the estimator uses one).
+metrics), ``himo.flow`` (scene flow: the GPU queue when the estimator uses one) and
+``himo.autolabel`` (the one-stage autolabel jobs: a whole scene per task, so a backlog of them never
+sits in front of the short CPU stages; kombu's Redis consumer alternates between the queues a
+worker consumes). A worker consumes all three unless told otherwise (``-Q``).
 """
 
 from __future__ import annotations
@@ -40,7 +43,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import OutOfMemoryError, ReadOnlyError, TryAgainError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from ..config import QUEUE_CPU, QUEUES, Settings
+from ..config import QUEUE_CPU, WORKER_QUEUES, Settings, soft_time_limit_s
 from ..jobs import NEXT_STAGE, STAGE_QUEUE, StageBusy, WorkerEnv, fail_unexpected, run_stage
 from ..store import RedisStore
 
@@ -66,7 +69,7 @@ def configure(settings: Settings) -> Celery:
         task_acks_on_failure_or_timeout=True,
         worker_prefetch_multiplier=1,
         task_time_limit=limit,
-        task_soft_time_limit=max(1, limit - 30) if limit > 60 else max(1, int(limit * 0.8)),
+        task_soft_time_limit=soft_time_limit_s(limit),
         task_track_started=True,
         task_default_queue=QUEUE_CPU,
         task_routes={f"himo.{s}": {"queue": q} for s, q in STAGE_QUEUE.items()},
@@ -125,7 +128,7 @@ def _child_start(**_):
         e.estimator(e.settings.estimator)
     except Exception:  # a broken estimator must show as not-ready, not crash-loop silently
         log.exception("could not load estimator %s", e.settings.estimator)
-    queues = [q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(QUEUES)).split(",") if q]
+    queues = [q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(WORKER_QUEUES)).split(",") if q]
     wid = f"{socket.gethostname()}:{os.getpid()}"
     ready_file = Path(e.settings.worker_ready_file)
 
@@ -165,8 +168,13 @@ def _retrying(fn, what: str, give_up_after: Optional[float] = None):
 
 
 def _sig(stage: str, ctx: dict):
+    settings = _ensure_configured()
+    limits = {}
+    hard = settings.time_limit_s(stage)
+    if hard != settings.task_time_limit_s:  # per message (autolabel: HIMO_AUTOLABEL_TIME_LIMIT_S)
+        limits = {"time_limit": hard, "soft_time_limit": soft_time_limit_s(hard)}
     return app.signature(f"himo.{stage}", args=(ctx,), queue=STAGE_QUEUE[stage],
-                         link_error=[on_error.s(ctx["job_id"], ctx["item"]).set(queue=QUEUE_CPU)])
+                         link_error=[on_error.s(ctx["job_id"], ctx["item"]).set(queue=QUEUE_CPU)], **limits)
 
 
 def _send(stage: str, ctx: dict, countdown: Optional[float] = None) -> None:
@@ -196,7 +204,7 @@ def _task(stage: str):
         except SoftTimeLimitExceeded:
             _retrying(lambda: fail_unexpected(e, ctx["job_id"], ctx["item"],
                                               f"stage '{stage}' exceeded its time limit "
-                                              f"({e.settings.task_time_limit_s} s)", code="timeout"),
+                                              f"({e.settings.time_limit_s(stage)} s)", code="timeout"),
                       "fail job", give_up_after=60)
         return None
 
@@ -207,6 +215,7 @@ ground = _task("ground")
 flow = _task("flow")
 compensate = _task("compensate")
 metrics = _task("metrics")
+autolabel = _task("autolabel")
 
 
 @app.task(name="himo.on_error", acks_late=True)
@@ -220,15 +229,17 @@ def on_error(request, exc, traceback, job_id, item):
 
     task = getattr(request, "task", None) or "stage"
     code = "timeout" if isinstance(exc, TimeLimitExceeded) else "internal"
-    what = (f"{task} exceeded its hard time limit ({env().settings.task_time_limit_s} s)" if code == "timeout"
+    what = (f"{task} exceeded its hard time limit ({env().settings.time_limit_s(str(task).rsplit('.', 1)[-1])} s)"
+            if code == "timeout"
             else f"{task} crashed: {type(exc).__name__}: {exc}")
     _retrying(lambda: fail_unexpected(env(), job_id, item, what, code=code), "fail job", give_up_after=30)
 
 
-def chain_for(job_id: str, item: int):
-    """The first stage of item ``item`` (each stage sends the next one itself, see ``_send``)."""
+def chain_for(job_id: str, item: int, stage: str = "ground"):
+    """The first stage of item ``item`` (``ground`` for undistortion, ``autolabel``); each stage
+    sends the next one itself, see ``_send``."""
     _ensure_configured()
-    return _sig("ground", {"job_id": job_id, "item": item})
+    return _sig(stage, {"job_id": job_id, "item": item})
 
 
 # ----------------------------------------------------------------------------- broker OOM
@@ -277,7 +288,7 @@ def _celery_argv(queues: str, concurrency: int, node: str, log_level: str) -> li
             "--without-gossip", "--without-mingle"]
 
 
-def run_worker(redis_url: str, queues: str = ",".join(QUEUES), concurrency: int = 1, node: Optional[str] = None,
+def run_worker(redis_url: str, queues: str = ",".join(WORKER_QUEUES), concurrency: int = 1, node: Optional[str] = None,
                log_level: str = "info", estimator: Optional[str] = None, max_backoff_s: float = 30.0) -> int:
     """Run a Celery worker under supervision (what ``himo worker`` should call).
 
@@ -334,7 +345,7 @@ def main(argv: Optional[list[str]] = None) -> None:
 
     ap = argparse.ArgumentParser(description=run_worker.__doc__)
     ap.add_argument("--redis-url", default=os.environ.get("HIMO_REDIS_URL"), required=not os.environ.get("HIMO_REDIS_URL"))
-    ap.add_argument("-Q", "--queues", default=",".join(QUEUES))
+    ap.add_argument("-Q", "--queues", default=",".join(WORKER_QUEUES))
     ap.add_argument("-c", "--concurrency", type=int, default=1)
     ap.add_argument("-n", "--name", default=None)
     ap.add_argument("--estimator", default=None)
