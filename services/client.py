@@ -5,6 +5,8 @@
     data, info = c.undistort(open("scene.h5", "rb").read())      # HDF5 in, HDF5 result out
     job = c.submit_path("/data/logs")                            # a batch job over server-side scenes
     job = c.wait(job["id"]); res = c.result(job["id"], item=0)
+    h5, job = c.autolabel(open("scene.h5", "rb").read(), preset="av2")   # the labelled scene (HDF5)
+    job = c.submit_path("/data/logs", task="autolabel", preset="av2")  # autolabel a batch
 """
 
 from __future__ import annotations
@@ -110,6 +112,25 @@ class HimoClient:
             headers["Idempotency-Key"] = idempotency_key
         params = {k: v for k, v in {"estimator": estimator, "sensor_hz": sensor_hz}.items() if v is not None}
         return self.request("POST", "/v1/jobs", params=params, body=body, headers=headers).json()
+
+    def submit_autolabel(self, scene_or_bytes, *, preset: Optional[str] = None, label_fn: Optional[str] = None,
+                         encoding: Optional[str] = None, sensor_hz: Optional[float] = None,
+                         name: Optional[str] = None, idempotency_key: Optional[str] = None) -> dict:
+        """POST /v1/jobs?task=autolabel with a scene upload; returns the job (202)."""
+        body, enc = self._body(scene_or_bytes, encoding)
+        headers = {"Content-Type": enc}
+        if idempotency_key:
+            headers["Idempotency-Key"] = idempotency_key
+        params = {k: v for k, v in {"task": "autolabel", "preset": preset, "label_fn": label_fn,
+                                    "sensor_hz": sensor_hz, "name": name}.items() if v is not None}
+        return self.request("POST", "/v1/jobs", params=params, body=body, headers=headers).json()
+
+    def autolabel(self, scene_or_bytes, *, timeout: float = 3600.0, poll_s: float = 0.2, **params) -> tuple[bytes, dict]:
+        """Autolabel a scene and wait: (the labelled scene as HDF5 bytes, the finished job). A job
+        that failed raises :class:`HimoAPIError` with its problem (e.g. 422 naming the field)."""
+        job = self.submit_autolabel(scene_or_bytes, **params)
+        job = self.wait(job["id"], timeout=timeout, poll_s=poll_s)
+        return self.result(job["id"]), job
 
     def submit_path(self, source: str, *, idempotency_key: Optional[str] = None, **params) -> dict:
         headers = {"Content-Type": "application/json"}

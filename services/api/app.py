@@ -13,6 +13,10 @@ Routes (OpenAPI at ``/docs``):
   ...}`` naming a file or a directory of scenes under ``HIMO_DATA_ROOTS``; ``Idempotency-Key``
   returns the same job for the same request (409 for a different one). ``GET /v1/jobs/{id}``,
   ``GET /v1/jobs/{id}/result[?item=i]``, ``DELETE /v1/jobs/{id}`` (cancel).
+  ``task=autolabel`` (query, or the JSON field ``task``) with ``preset`` (``av2|scania|highway``;
+  default: the library's choice for the scene) and ``label_fn`` labels the scene instead
+  (:mod:`himo_lib.autolabel`); its result is the labelled scene as HDF5, the file ``himo autolabel
+  SCENE -o OUT.h5`` writes. The job view shows per-frame progress and the labelling's timings.
 * ``GET /healthz`` (process only), ``GET /readyz`` (store, workers, estimator), ``GET /metrics``.
 
 Errors are RFC 9457 ``application/problem+json`` with ``field`` and ``fix``; 413 over the body
@@ -46,12 +50,12 @@ from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import DESCRIPTIONS, REGISTRY
 from himo_lib.metrics import PRESETS
 
-from ..config import Settings
+from ..config import QUEUE_AUTOLABEL, Settings
 from ..decode import DecodeFailure, DecodeSandbox
-from ..jobs import digest, job_view, make_dispatcher, new_job
+from ..jobs import TASK_AUTOLABEL, TASK_UNDISTORT, TASKS, digest, job_view, make_dispatcher, new_job, task_of
 from ..store import TERMINAL, BlobBudgetExceeded, IdempotencyConflict, open_store
 from .metrics import ApiMetrics
-from .schema import RESULT, job_response, problems, scene_body
+from .schema import AUTOLABEL_LABEL_FNS, AUTOLABEL_PRESET_NAMES, RESULT, job_response, problems, scene_body
 
 log = logging.getLogger("himo.api")
 
@@ -144,6 +148,9 @@ class LimitsAndMetrics:
 ANONYMOUS = "anonymous"
 EstimatorName = Literal[tuple(REGISTRY)]  # type: ignore[valid-type]  # unknown names: 422 before any work
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
+TaskName = Literal[tuple(TASKS)]  # type: ignore[valid-type]
+AutoLabelPresetName = Literal[tuple(AUTOLABEL_PRESET_NAMES)]  # type: ignore[valid-type]
+LabelFnName = Literal[tuple(AUTOLABEL_LABEL_FNS)]  # type: ignore[valid-type]
 _JOB_ID = re.compile(r"^[0-9a-f]{32}$")
 
 
@@ -159,6 +166,11 @@ def content_disposition(filename: str) -> str:
 
     safe = "".join(c if (c.isascii() and (c.isalnum() or c in "._-+")) else "_" for c in filename)[:150] or "result"
     return f"attachment; filename=\"{safe}\"; filename*=UTF-8''{quote(filename[:200], safe='')}"
+
+
+def content_disposition_token(value: str) -> str:
+    """A header-safe token (ASCII letters, digits and ``._-+``) of a short library-given name."""
+    return "".join(c if (c.isascii() and (c.isalnum() or c in "._-+")) else "_" for c in value)[:64]
 
 
 def owner_of(key: str) -> str:
@@ -367,7 +379,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 checks.update(disp.ready())
             except Exception as exc:  # the type only: messages carry hosts and ports
                 checks["store"] = {"ok": False, "detail": f"unreachable ({type(exc).__name__})"}
-        ok = all(c["ok"] for c in checks.values())
+        ok = all(c["ok"] for c in checks.values() if c.get("required", True))
         out = (ok, checks)
         ctx["ready_cache"] = (time.monotonic(), out)
         return out
@@ -429,6 +441,39 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                           fix=f"use one of {', '.join(PRESETS)}", code="invalid_parameter")
         return {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
                 "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
+
+    def _autolabel_params(preset: Any, label_fn: Any, sensor_hz: Optional[float], unused: dict) -> dict:
+        """The parameters of an autolabel job; 422 naming the field for an unknown preset or label
+        function, or for an undistortion parameter sent with it (it would be silently ignored)."""
+        for name, v in unused.items():
+            if v is not None:
+                raise Problem(422, "Invalid parameter", f"{name} does not apply to task=autolabel", field=name,
+                              fix=f"leave {name} out: it is a parameter of task=undistort", code="invalid_parameter")
+        for name, v, allowed in (("preset", preset, AUTOLABEL_PRESET_NAMES), ("label_fn", label_fn, AUTOLABEL_LABEL_FNS)):
+            if v is not None and (not isinstance(v, str) or v not in allowed):
+                raise Problem(422, "Invalid parameter", f"unknown {name} {v!r}", field=name,
+                              fix=f"use one of {', '.join(allowed)}, or leave it out for the default",
+                              code="invalid_parameter")
+        return {"task": TASK_AUTOLABEL, "preset": preset, "label_fn": label_fn,
+                "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None, "response_encoding": wire.HDF5}
+
+    def _autolabel_only(**given: Any) -> None:
+        """422 for an autolabel parameter on an undistortion job."""
+        for name, v in given.items():
+            if v is not None:
+                raise Problem(422, "Invalid parameter", f"{name} applies to task=autolabel only", field=name,
+                              fix="add task=autolabel, or leave it out", code="invalid_parameter")
+
+    def _require_consumers(task: str) -> None:
+        """503 + Retry-After for an autolabel job while no worker consumes its queue (it would
+        wait, queued, until one does); the undistort queues are covered by /readyz."""
+        if task != TASK_AUTOLABEL:
+            return
+        if ctx["dispatcher"].consumers(QUEUE_AUTOLABEL) == 0:
+            metrics_ref["m"].shed.labels("no_workers").inc()
+            raise Problem(503, "Service unavailable", f"no worker consumes the queue {QUEUE_AUTOLABEL}",
+                          fix=f"retry later; operators: run a worker with --queues {QUEUE_AUTOLABEL} "
+                              "(alone or with himo.cpu,himo.flow)", code="no_workers", headers={"Retry-After": "30"})
 
     def _encoding(request: Request) -> str:
         try:
@@ -532,8 +577,12 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             log.exception("decoding a %s upload failed unexpectedly", enc)
             raise DecodeFailure("internal", f"the body could not be decoded as {enc} ({type(exc).__name__})",
                                 "check the file; the server logged the details") from exc
-        scene.require_frames(2, "scene-flow-based undistortion")
+        if params.get("task") == TASK_AUTOLABEL:
+            scene.require_frames(2, "autolabelling (DUFOMap and NND compare sweeps)")
+        else:
+            scene.require_frames(2, "scene-flow-based undistortion")
         await run_in_threadpool(_shed_if_full)
+        await run_in_threadpool(_require_consumers, params.get("task") or TASK_UNDISTORT)
         key = hashlib.sha256(body).hexdigest()
         name = str(request.query_params.get("name") or scene.scene_id)[:200]
         item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
@@ -584,6 +633,15 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         data = await run_in_threadpool(ctx["store"].get_blob, res["key"])
         if data is None:
             raise Problem(410, "Gone", "the result expired", fix=f"results are kept {settings.result_ttl_s} s")
+        name = job["items"][item]["name"]
+        if task_of(job) == TASK_AUTOLABEL:  # the labelled scene, as `himo autolabel` writes it
+            al = job.get(f"item_autolabel:{item}") or {}
+            headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Task": TASK_AUTOLABEL,
+                       "Content-Disposition": content_disposition(f"{name}.autolabel.h5")}
+            preset = al.get("preset") or job["params"].get("preset")
+            if isinstance(preset, str):
+                headers["X-Himo-Autolabel-Preset"] = content_disposition_token(preset)
+            return Response(data, media_type=res["content_type"], headers=headers)
         headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Estimator": job["params"]["estimator"]}
         rep = job.get(f"item_report:{item}")
         if rep:
@@ -592,7 +650,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 if tot.get(k) is not None and math.isfinite(tot[k]):
                     headers[f"X-Himo-{k.upper()}-Total"] = f"{tot[k]:.6f}"
         ext = {wire.HDF5: "h5", wire.ARRAYS: "himo", wire.JSON: "json"}[res["content_type"]]
-        headers["Content-Disposition"] = content_disposition(f'{job["items"][item]["name"]}.result.{ext}')
+        headers["Content-Disposition"] = content_disposition(f"{name}.result.{ext}")
         return Response(data, media_type=res["content_type"], headers=headers)
 
     @app.post("/v1/undistort", tags=["undistort"], dependencies=[auth], status_code=200,
@@ -628,7 +686,15 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                          sensor_hz: Optional[float] = Query(None, ge=1, le=100),
                          eval_preset: Optional[PresetName] = Query(None),
                          metrics: bool = Query(True),
-                         name: Optional[str] = Query(None, max_length=200, description="scene name (result file name)")):
+                         name: Optional[str] = Query(None, max_length=200, description="scene name (result file name)"),
+                         task: TaskName = Query(TASK_UNDISTORT, description="undistort (default), or autolabel: "
+                                                "DUFOMap + cluster + NND labels; the result is the labelled scene (HDF5)"),
+                         preset: Optional[AutoLabelPresetName] = Query(
+                             None, description="task=autolabel: the dataset preset "
+                                               f"({', '.join(AUTOLABEL_PRESET_NAMES)}); default: chosen for the scene"),
+                         label_fn: Optional[LabelFnName] = Query(
+                             None, description="task=autolabel: the label function "
+                                               f"({', '.join(AUTOLABEL_LABEL_FNS)}); default: the preset's")):
         enc = _encoding(request)
         body = await request.body()
         if enc == wire.JSON:
@@ -638,12 +704,18 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 raise Problem(422, "Invalid input", f"body is not valid JSON ({exc})", field="body") from exc
             if isinstance(doc, dict) and "source" in doc:
                 return await _submit_path(request, doc)
-        params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc), metrics)
+        if task == TASK_AUTOLABEL:
+            params = _autolabel_params(preset, label_fn, sensor_hz,
+                                       {"estimator": estimator, "eval_preset": eval_preset})
+        else:
+            _autolabel_only(preset=preset, label_fn=label_fn)
+            params = _params(estimator, sensor_hz, eval_preset, _response_encoding(request, enc), metrics)
         job, created = await _accept_upload(request, "batch", params, body, enc)
         return _accepted(request, job, created)
 
     async def _submit_path(request: Request, doc: dict) -> JSONResponse:
-        allowed = {"source", "estimator", "sensor_hz", "eval_preset", "response_encoding"}
+        allowed = {"source", "estimator", "sensor_hz", "eval_preset", "response_encoding", "task", "preset",
+                   "label_fn"}
         extra = set(doc) - allowed
         if extra:
             raise Problem(422, "Invalid parameter", f"unknown field(s) {sorted(extra)}", field=sorted(extra)[0],
@@ -652,13 +724,26 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         if hz is not None and (not isinstance(hz, (int, float)) or isinstance(hz, bool) or not 1 <= hz <= 100):
             raise Problem(422, "Invalid parameter", f"sensor_hz must be a number in [1, 100], got {hz!r}",
                           field="sensor_hz", fix="give the LiDAR rate in Hz, e.g. 10")
+        task = TASK_UNDISTORT if doc.get("task") is None else doc["task"]  # null = absent, as for every field
+        if not isinstance(task, str) or task not in TASKS:
+            raise Problem(422, "Invalid parameter", f"unknown task {task!r}", field="task",
+                          fix=f"use one of {', '.join(TASKS)}")
         renc = doc.get("response_encoding") or wire.HDF5
         if not isinstance(renc, str) or renc not in wire.CONTENT_TYPES:
             raise Problem(422, "Invalid parameter", f"unknown response_encoding {renc!r}", field="response_encoding",
                           fix=f"use one of {', '.join(wire.CONTENT_TYPES)}")
-        params = _params(doc.get("estimator"), hz, doc.get("eval_preset"), renc)
+        if task == TASK_AUTOLABEL:
+            if renc != wire.HDF5:
+                raise Problem(422, "Invalid parameter", "task=autolabel results are HDF5 only",
+                              field="response_encoding", fix=f"leave it out, or send {wire.HDF5}")
+            params = _autolabel_params(doc.get("preset"), doc.get("label_fn"), hz,
+                                       {"estimator": doc.get("estimator"), "eval_preset": doc.get("eval_preset")})
+        else:
+            _autolabel_only(preset=doc.get("preset"), label_fn=doc.get("label_fn"))
+            params = _params(doc.get("estimator"), hz, doc.get("eval_preset"), renc)
         items = await run_in_threadpool(_path_items, doc.get("source"), params["sensor_period_s"])
         await run_in_threadpool(_shed_if_full)
+        await run_in_threadpool(_require_consumers, task)
         fingerprint = digest([it["digest"] for it in items], params)
         job, created = await run_in_threadpool(_create, "batch", items, params, fingerprint,
                                                _idem_key(request), _owner(request))

@@ -9,8 +9,16 @@ against the server to keep the schema and the server in agreement.
 from __future__ import annotations
 
 from himo_lib import wire
+from himo_lib.autolabel import AUTOLABEL_PRESETS, LABEL_FUNCTIONS
 from himo_lib.estimators import REGISTRY
 from himo_lib.metrics import PRESETS
+
+from ..jobs import TASKS
+
+#: ``preset`` and ``label_fn`` of an autolabel job (POST /v1/jobs, ``task=autolabel``)
+AUTOLABEL_PRESET_NAMES = tuple(AUTOLABEL_PRESETS)
+AUTOLABEL_LABEL_FNS = tuple(LABEL_FUNCTIONS)
+TASK_NAMES = TASKS
 
 PROBLEM_MEDIA = "application/problem+json"
 
@@ -109,7 +117,15 @@ SOURCE_JOB = {
         "estimator": {"type": "string", "enum": list(REGISTRY)},
         "sensor_hz": {"type": "number", "minimum": 1, "maximum": 100},
         "eval_preset": {"type": "string", "enum": list(PRESETS)},
-        "response_encoding": {"type": "string", "enum": list(wire.CONTENT_TYPES)},
+        "response_encoding": {"type": "string", "enum": list(wire.CONTENT_TYPES),
+                              "description": "task=autolabel: HDF5 only"},
+        "task": {"type": "string", "enum": list(TASK_NAMES), "default": "undistort",
+                 "description": "undistort, or autolabel (DUFOMap + cluster + NND labels; result: the "
+                                "labelled scene as HDF5). estimator and eval_preset are for undistort"},
+        "preset": {"type": "string", "enum": list(AUTOLABEL_PRESET_NAMES),
+                   "description": "task=autolabel: dataset preset (default: chosen for the scene)"},
+        "label_fn": {"type": "string", "enum": list(AUTOLABEL_LABEL_FNS),
+                     "description": "task=autolabel: label function (default: the preset's)"},
     },
 }
 
@@ -123,11 +139,14 @@ def scene_body(with_source: bool) -> dict:
                                         wire.JSON: {"schema": json_schema}}}}
 
 
-RESULT = {"description": "the result, in the Accept encoding (default: the request's)",
+RESULT = {"description": "the result, in the Accept encoding (default: the request's); for task=autolabel "
+                         "the labelled scene (HDF5: the scene plus per-frame dufo, cluster, dufocluster, nnd "
+                         "and label datasets)",
           "content": {wire.HDF5: _BINARY, wire.ARRAYS: _BINARY, wire.JSON: {"schema": {"type": "object"}}}}
 
 JOB = {"type": "object", "required": ["id", "state"],
-       "properties": {"id": {"type": "string"}, "state": {"type": "string",
+       "properties": {"id": {"type": "string"}, "task": {"type": "string", "enum": list(TASK_NAMES)},
+                      "state": {"type": "string",
                                                            "enum": ["queued", "running", "succeeded", "failed",
                                                                     "cancelled"]}}}
 
