@@ -77,7 +77,9 @@ services:
       context: .
       dockerfile: deploy/Dockerfile.worker
     image: himo-worker:0.1.0
-    command: ["himo", "worker", "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
+    # himo.autolabel: the autolabel jobs (one long task per scene, a queue of its own so that they
+    # never sit in front of the short CPU stages; a dedicated worker: --queues himo.autolabel)
+    command: ["himo", "worker", "--queues", "himo.cpu,himo.flow,himo.autolabel", "--concurrency", "1"]
     env_file: deploy/compose.env
     environment:
       HIMO_REDIS_URL: "redis://:${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}@redis:6379/0"

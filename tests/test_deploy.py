@@ -601,7 +601,7 @@ def test_workers_command_probes_and_grace(name):
     assert int(cm["HIMO_VISIBILITY_TIMEOUT_S"]) >= limit + VISIBILITY_MARGIN_S, \
         "tasks would be redelivered while still running"
     if name == "himo-worker":
-        assert queues == ["himo.cpu", "himo.flow"]
+        assert queues == ["himo.cpu", "himo.flow", "himo.autolabel"]
         assert "replicas" not in w["spec"], "the HPA owns the replica count"
     else:
         assert queues == ["himo.flow"]
@@ -957,7 +957,7 @@ def test_compose_structure():
 
     worker = svcs["worker"]
     assert worker["command"][:2] == ["himo", "worker"]
-    assert _flag(worker["command"], "--queues") == "himo.cpu,himo.flow"
+    assert _flag(worker["command"], "--queues") == "himo.cpu,himo.flow,himo.autolabel"
     assert _flag(worker["command"], "--concurrency") == "1"
     assert worker["deploy"]["replicas"] == 2
     limit = int(_env_file(COMPOSE_ENV)["HIMO_TASK_TIME_LIMIT_S"])
@@ -1053,7 +1053,7 @@ def test_dockerfile(name, extras):
         assert set(expose.split()) == {str(API_PORT), str(GRPC_PORT)}
         assert f"http://127.0.0.1:{API_PORT}/healthz" in hc[2]
     else:
-        assert cmd == ["himo", "worker", "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
+        assert cmd == ["himo", "worker", "--queues", "himo.cpu,himo.flow,himo.autolabel", "--concurrency", "1"]
         assert "HIMO_WORKER_READY_FILE" in hc[2]
         torch_pin = next(d for d in optional["torch"] if d.startswith("torch"))
         pinned = re.search(r"torch==([0-9.]+)", " ".join(_instr(df, "RUN")))

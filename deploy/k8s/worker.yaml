@@ -1,5 +1,6 @@
-# CPU Celery workers: queues himo.cpu (ground removal, compensation, metrics) and himo.flow (scene
-# flow on the CPU). One task at a time per pod (--concurrency 1); scale with pods (worker-hpa.yaml).
+# CPU Celery workers: queues himo.cpu (ground removal, compensation, metrics), himo.flow (scene
+# flow on the CPU) and himo.autolabel (autolabel jobs: one long task per scene, on a queue of their
+# own so that they never sit in front of the short CPU stages). One task at a time per pod (--concurrency 1); scale with pods (worker-hpa.yaml).
 # No `replicas:` here on purpose: the HorizontalPodAutoscaler owns the count, and a replicas field
 # would reset it on every `kubectl apply`.
 apiVersion: apps/v1
@@ -42,7 +43,7 @@ spec:
           image: himo-worker:0.1.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
-          args: ["worker", "--queues", "himo.cpu,himo.flow", "--concurrency", "1"]
+          args: ["worker", "--queues", "himo.cpu,himo.flow,himo.autolabel", "--concurrency", "1"]
           envFrom:
             - configMapRef:
                 name: himo-config
