@@ -42,7 +42,7 @@ services:
     build:
       context: .
       dockerfile: deploy/Dockerfile.api
-    image: himo-api:0.1.0
+    image: himo-api:0.2.0
     # Redis: HIMO_REDIS_URL from the environment, not --redis-url (the URL carries the password)
     command: ["himo", "serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051"]
     env_file: deploy/compose.env
@@ -76,7 +76,7 @@ services:
     build:
       context: .
       dockerfile: deploy/Dockerfile.worker
-    image: himo-worker:0.1.0
+    image: himo-worker:0.2.0
     # himo.autolabel: the autolabel jobs (one long task per scene, a queue of its own so that they
     # never sit in front of the short CPU stages; a dedicated worker: --queues himo.autolabel)
     command: ["himo", "worker", "--queues", "himo.cpu,himo.flow,himo.autolabel", "--concurrency", "1"]
@@ -118,7 +118,7 @@ services:
       dockerfile: deploy/Dockerfile.worker
       args:
         TORCH_INDEX_URL: ""
-    image: himo-worker-gpu:0.1.0
+    image: himo-worker-gpu:0.2.0
     command: ["himo", "worker", "--queues", "himo.flow", "--concurrency", "1"]
     env_file: deploy/compose.env
     environment:

@@ -9,4 +9,4 @@ from .types import Frame, FrameGT, FrameResult, Scene, SceneResult
 
 __all__ = ["ConfigError", "FormatError", "HimoError", "InputError",
            "Frame", "FrameGT", "FrameResult", "Scene", "SceneResult", "__version__"]
-__version__ = "0.1.0"
+__version__ = "0.2.0"

@@ -74,16 +74,19 @@ def main(verbose: int) -> None:
               help="Number of consecutive sweeps.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed of the traffic and noise.")
 @click.option("--sensor-hz", type=float, default=10.0, show_default=True, help="LiDAR rotation rate in Hz.")
+@click.option("--scenario", type=click.Choice(["highway", "urban"]), default="highway", show_default=True,
+              help="highway: multi-lane traffic at 15-40 m/s; urban: city blocks, an intersection, turning "
+                   "cars and buses, parked cars, cyclists, pedestrians, the ego on a curve.")
 @_friendly
-def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float) -> None:
-    """Simulate a highway sequence with a rolling-shutter multi-LiDAR rig."""
+def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float, scenario: str) -> None:
+    """Simulate a highway or city sequence with a rolling-shutter multi-LiDAR rig."""
     from .io.h5 import write_scene
     from .sim import simulate as run_sim
 
-    scene = run_sim(rig=rig, frames=frames, seed=seed, sensor_hz=sensor_hz, progress=True)
+    scene = run_sim(rig=rig, frames=frames, seed=seed, sensor_hz=sensor_hz, progress=True, scenario=scenario)
     write_scene(scene, output)
     n = sum(f.num_points for f in scene.frames) // len(scene)
-    click.echo(f"wrote {output}: {len(scene)} frames, ~{n} points per frame, rig {rig}, seed {seed}")
+    click.echo(f"wrote {output}: {len(scene)} frames, ~{n} points per frame, {scenario}, rig {rig}, seed {seed}")
 
 
 @main.command()
@@ -93,8 +96,13 @@ def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float) -
 @click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
               help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items()))
 @_SENSOR_HZ
+@click.option("--compensation", type=click.Choice(["rotation-aware", "linear"]), default="rotation-aware",
+              show_default=True,
+              help="rotation-aware: each object's rigid motion interpolated to the point's time (where the "
+                   "estimator reports motions); linear: the paper's D = F/T·ΔT everywhere.")
 @_friendly
-def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float]) -> None:
+def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float],
+              compensation: str) -> None:
     """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording)."""
     from .estimators import build_estimator
     from .io import load_scene, scene_kind
@@ -103,7 +111,7 @@ def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optiona
 
     est = build_estimator(estimator)  # fail on a bad name before reading anything
     scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
-    result = undistort_scene(scene, est, progress=True)
+    result = undistort_scene(scene, est, progress=True, rotation_aware=compensation == "rotation-aware")
     src = scene_path if scene_kind(scene_path) == "h5" else None
     write_result(result, output, scene=scene, source=src)
     t = result.timings_s["per_frame"]

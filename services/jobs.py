@@ -5,7 +5,8 @@ arrays (claim-check):
 
     ground      ground masks for frames without one (:func:`himo_lib.ground.ensure_ground_mask`)
     flow        residual flow per frame with the job's estimator (t−1, t, t+1 windows)
-    compensate  D = V·ΔT per point (:func:`himo_lib.compensation.compensate_points`)
+    compensate  D = V·ΔT per point, rotation-aware where the estimator reports object motions
+                (:func:`himo_lib.compensation.compensate_points`)
     metrics     CDE/MPE when the scene has ground truth, then the result in the requested encoding
 
 Every stage output is stored under a content-addressed key (sha256 of its inputs, the parameters
@@ -58,6 +59,7 @@ from himo_lib.compensation import compensate_points
 from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import build_estimator, window
 from himo_lib.ground import ensure_ground_mask
+from himo_lib.pipeline import ROTATION_AWARE
 from himo_lib.types import FrameResult, Scene, SceneResult
 
 from .config import QUEUE_AUTOLABEL, QUEUE_CPU, QUEUE_FLOW, Settings
@@ -306,8 +308,12 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
             t0 = time.perf_counter()
             fe = est.estimate(window(scene, t))
             per_frame.append(time.perf_counter() - t0)
-            out.append({"flow_est": np.asarray(fe.residual_flow, np.float32),
-                        "dynamic_est": np.asarray(fe.dynamic, bool)})
+            arrays = {"flow_est": np.asarray(fe.residual_flow, np.float32),
+                      "dynamic_est": np.asarray(fe.dynamic, bool)}
+            if fe.motion is not None:  # the objects' rigid motions, for rotation-aware compensation
+                arrays["motion_cluster"] = np.asarray(fe.motion.cluster, np.int32)
+                arrays["motion_transforms"] = np.asarray(fe.motion.transforms, np.float64).reshape(-1, 4, 4)
+            out.append(arrays)
             env.store.update_job(job["id"], **{f"item_progress:{i}": {
                 "stage": "flow", "frames_done": t + 1, "frames_total": len(scene)}})
         _arrays_blob(env, job, i, key, scene, out)
@@ -322,7 +328,10 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         flows = _load_arrays(env, ctx["flow"])
         out = []
         for f, fl in zip(scene.frames, flows):
-            pts, d = compensate_points(f.points, fl["flow_est"], f.lidar_dt_s, scene.sensor_period_s)
+            motion = ((fl["motion_cluster"], fl["motion_transforms"])
+                      if ROTATION_AWARE and "motion_cluster" in fl else None)
+            pts, d = compensate_points(f.points, fl["flow_est"], f.lidar_dt_s, scene.sensor_period_s,
+                                       motion=motion)
             out.append({"lidar_undistorted": pts, "comp_dis": d})
         _arrays_blob(env, job, i, key, scene, out)
     return {**ctx, "compensate": key}

@@ -58,7 +58,7 @@ spec:
                     app.kubernetes.io/component: api
       containers:
         - name: api
-          image: himo-api:0.1.0
+          image: himo-api:0.2.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
           # Redis: HIMO_REDIS_URL from env (below), not --redis-url

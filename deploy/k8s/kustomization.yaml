@@ -24,8 +24,8 @@ resources:
 # Point the images at your registry: kustomize edit set image himo-api=REGISTRY/himo-api:TAG
 images:
   - name: himo-api
-    newTag: "0.1.0"
+    newTag: "0.2.0"
   - name: himo-worker
-    newTag: "0.1.0"
+    newTag: "0.2.0"
   - name: himo-worker-gpu
-    newTag: "0.1.0"
+    newTag: "0.2.0"

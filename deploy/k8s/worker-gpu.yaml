@@ -46,7 +46,7 @@ spec:
           effect: NoSchedule
       containers:
         - name: worker
-          image: himo-worker-gpu:0.1.0
+          image: himo-worker-gpu:0.2.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
           args: ["worker", "--queues", "himo.flow", "--concurrency", "1"]

@@ -40,7 +40,7 @@ spec:
           type: RuntimeDefault
       containers:
         - name: worker
-          image: himo-worker:0.1.0
+          image: himo-worker:0.2.0
           imagePullPolicy: IfNotPresent
           command: ["himo"]
           args: ["worker", "--queues", "himo.cpu,himo.flow,himo.autolabel", "--concurrency", "1"]
