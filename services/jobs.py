@@ -405,6 +405,7 @@ def _stage_autolabel(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     """
     from himo_lib.autolabel import autolabel_scene, write_labeled_scene
 
+    t_stage = time.perf_counter()
     key = autolabel_key(job, i)
     info_key = key + ".info"
     nbytes = None
@@ -429,7 +430,10 @@ def _stage_autolabel(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         _put(env, job, i, info_key, json.dumps(info).encode(), kind="k")  # before the result: found with it
         _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
-    fields: dict[str, Any] = {f"item_result:{i}": {"key": key, "content_type": wire.HDF5, "bytes": nbytes}}
+    fields: dict[str, Any] = {f"item_result:{i}": {"key": key, "content_type": wire.HDF5, "bytes": nbytes},
+                              # with the result, before the job is final (a client that sees it
+                              # succeeded sees the cost); run_stage refines it right after
+                              f"item_timing:{i}:autolabel": time.perf_counter() - t_stage}
     if info is not None:
         fields[f"item_autolabel:{i}"] = info
     env.store.update_job(job["id"], **fields)
