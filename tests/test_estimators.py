@@ -169,3 +169,57 @@ def test_twist_transform_is_the_exponential_of_the_velocity_field():
         # the centre moves with velocity v at first order
         step = twist_transform(m, 1e-4)
         np.testing.assert_allclose((step[:3, :3] @ c + step[:3, 3] - c) / 1e-4, m.v, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def urban_scene():
+    from himo_lib.sim import simulate
+
+    return simulate(rig="av2", frames=3, seed=1, scenario="urban", column_scale=0.5)
+
+
+def _turning_mpe(scene, result, min_rps=0.2):
+    """Mean MPE against the exact target over objects turning at >= min_rps (GT Kabsch yaw rate)."""
+    from himo_lib.compensation import next_T_cur, residual_from_full_flow
+    from himo_lib.estimators.simple import fit_rigid
+    from himo_lib.metrics import get_preset, instance_scores
+
+    cfg = get_preset(None, scene).with_(target="exact")
+    scores = instance_scores(scene, {f.key: f.comp_dis for f in result.frames}, cfg)
+    out = []
+    for s in scores:
+        i = next(k for k, f in enumerate(scene.frames) if f.key == s.frame)
+        f = scene.frames[i]
+        rows = np.nonzero(f.gt.instance_id == s.instance_id)[0]
+        r = residual_from_full_flow(f, f.gt.flow, next_T_cur(scene, i))
+        m = fit_rigid(f.points[rows], f.points[rows].astype(np.float64) + r[rows])
+        if abs(np.arctan2(m[1, 0], m[0, 0])) / scene.sensor_period_s >= min_rps:
+            out.append(s.mpe)
+    return out
+
+
+def test_rotation_aware_gt_beats_the_linear_oracle_on_turning_objects(urban_scene):
+    """On the exact target (each point where the body is at the sweep's end), moving points of a
+    turning object along its screw beats the paper's linear D = F/T·ΔT, with the same GT flow."""
+    rot = undistort_scene(urban_scene, "gt", rotation_aware=True)
+    lin = undistort_scene(urban_scene, "gt", rotation_aware=False)
+    mr, ml = _turning_mpe(urban_scene, rot), _turning_mpe(urban_scene, lin)
+    assert len(mr) >= 3, "the urban preset must contain turning objects"
+    assert np.mean(mr) < 0.5 * np.mean(ml), (np.mean(mr), np.mean(ml))
+    assert np.mean(mr) < 0.005
+
+
+def test_rigid_in_the_city_finds_turning_movers_with_their_yaw_rate(urban_scene):
+    from himo_lib.metrics import evaluate_scene
+
+    est = build_estimator("rigid")
+    rates = []
+    for i in range(len(urban_scene)):
+        out = est.estimate(window(urban_scene, i))
+        for m in out.motion.transforms:
+            rates.append(abs(np.arctan2(m[1, 0], m[0, 0])) / urban_scene.sensor_period_s)
+    assert max(rates) > 0.15, "no yaw rate found on a scene with cars turning at 0.25-0.6 rad/s"
+    res = undistort_scene(urban_scene, build_estimator("rigid"))
+    base = evaluate_scene(urban_scene).reference["Total"]
+    got = evaluate_scene(urban_scene, {f.key: f.comp_dis for f in res.frames}).reference["Total"]
+    assert got["cde"] < 0.4 * base["cde"] and got["mpe"] < 0.3 * base["mpe"], (got, base)

@@ -31,7 +31,9 @@ DESCRIPTIONS: dict[str, str] = {
     "none": "ego-motion compensation only (no object motion correction; the baseline)",
     "gt": "oracle: the scene's ground-truth flow (needs GT in the input; for testing)",
     "rigid": ("fast training-free default: voxel clusters, time-aware velocity voting, "
-              "outlier-count scoring and time-aware ICP against the neighbouring sweeps"),
+              "outlier-count scoring and time-aware ICP with a yaw rate (SE(2) twist) against the "
+              "neighbouring sweeps, static parts split off merged clusters, the previous frame's "
+              "motions as a prior; reports each object's rigid motion"),
     "rigid-da": "'rigid' plus the distortion-aware intra-frame term (copies seen at different "
                 "times within one sweep must coincide)",
     "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no weights). On CPU it "

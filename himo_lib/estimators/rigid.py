@@ -30,6 +30,31 @@ ICP-Flow baseline it improves on):
 
 A cluster is moving when the best velocity explains ``accept_margin`` more of its points than
 "static" does; its points then get residual flow v·T (frame t's axes), all others zero.
+
+For cities (issue 10: slow, long and turning movers among parked cars, poles and buildings):
+
+8. **Twist, not translation** (``yaw_rate=True``): each cluster's motion is an SE(2) twist — the
+   velocity of its centre plus a yaw rate ω, velocity field ``u(x) = v + ω·J·(x − c)``. The ICP's
+   residual stays linear in (vx, vy, ω), so each update is a 3×3 solve; a small ridge keeps ω at 0
+   where the pairs cannot tell it, and ω is kept only when it explains the points better. The
+   object's one-period motion is reported (:class:`~himo_lib.estimators.base.ObjectMotions`) for
+   rotation-aware compensation; its residual flow is ``M·p − p``.
+9. **Background out of the vote**: neighbour-frame points that lie on *another* frame-t cluster
+   (a parked car, a wall) are left out of the velocity histogram; centre-to-centre offsets to
+   similar-sized neighbour clusters are added as candidates (a car passing beside the sensor is
+   sampled differently in each sweep, so point pairs rarely vote for its motion).
+10. **Reverse static screen**: a cluster also counts as possibly moving when a neighbour-frame
+    cluster touching it has points without a frame-t partner — the new front of an object that
+    slides along its own visible side, whose frame-t points all have partners.
+11. **Merged clusters**: a moving car touching a parked car or a pole is one voxel cluster; the
+    half-voxel sub-clusters that "static" explains better than the motion are split off and the
+    rest is fitted again; a cluster no motion explains is re-clustered at half the voxel size.
+    A motion that leaves more than ``max_moving_cost`` of the cluster unexplained is refused.
+12. **Motion prior from the sequence**: the objects found on frame t−1 (when frames are estimated
+    in order, as every path of this project does) are carried into frame t by their own motion;
+    the cluster each lands on gets that motion as a candidate, and a motion that agrees with it is
+    kept unless "static" explains the cluster clearly better — so an object is not lost in the
+    frames where two sweeps alone are ambiguous. Frames estimated alone simply have no prior.
 """
 
 from __future__ import annotations
@@ -66,6 +91,9 @@ class RigidConfig:
     min_speed_mps: float = 1.0  #: slower clusters are static
     static_screen_m: float = 0.3
     static_screen_frac: float = 0.01
+    #: the reverse screen's fraction (0.2 halves the static clusters tried in cities but loses
+    #: slow movers: urban truck rig MPE −84.7 % instead of −88.7 %)
+    reverse_screen_frac: float = 0.01
     vote_samples: int = 48
     vote_region_points: int = 1000
     vote_bin_mps: float = 0.5
@@ -91,6 +119,8 @@ class RigidConfig:
     prior_slack: float = 0.02  #: an agreeing motion may explain this much less than static
     match_candidates: int = 4  #: slowest centre-matching candidates per neighbour frame
     max_moving_cost: float = 0.5  #: a motion that leaves more of the cluster unexplained is no motion
+    max_moving_cost_small: float = 0.3  #: the same for clusters of fewer than small_cluster_points
+    small_cluster_points: int = 100  #: (a fragment of a car matches many wrong places)
     separate_margin_m: float = 0.05  #: distance gain that makes a point "static" or "moving"
     resplit_depth: int = 1  #: halve the voxel this often for clusters no motion explains
     resplit_min_far_frac: float = 0.05  #: motion evidence a sub-cluster needs to be tried
@@ -253,11 +283,12 @@ class RigidFlowEstimator:
         # partner in frame t. An object sliding along its own visible side (a car passing
         # broadside) leaves every one of its frame-t points a partner; only its new front, in
         # the neighbour frame, has none
-        far_frac = np.maximum(far_frac, self._reverse_screen(d0, nbs, k))
+        reverse = self._reverse_screen(d0, nbs, k)
         order = np.argsort(labels, kind="stable")
         bounds = np.searchsorted(labels[order], np.arange(k + 2))
         todo = [lab for lab in np.nonzero(counts >= cfg.min_cluster_points)[0]
-                if not (nbs and far_frac[lab] <= cfg.static_screen_frac)]
+                if not (nbs and far_frac[lab] <= cfg.static_screen_frac
+                        and reverse[lab] <= cfg.reverse_screen_frac)]
         self.stats["clusters"] += int((counts >= cfg.min_cluster_points).sum())
         self.stats["estimated"] += len(todo)
         cluster = np.full(cur.num_points, -1, np.int32)
@@ -481,7 +512,8 @@ class RigidFlowEstimator:
         if agrees(m):
             if cost > costs[0] + cfg.prior_slack:
                 return None, regions
-        elif costs[0] - cost < cfg.accept_margin or cost > cfg.max_moving_cost:
+        elif costs[0] - cost < cfg.accept_margin or cost > (
+                cfg.max_moving_cost if n_all >= cfg.small_cluster_points else cfg.max_moving_cost_small):
             return None, regions
         return m, regions
 

@@ -7,6 +7,7 @@ import logging
 import numpy as np
 
 from ..compensation import residual_from_full_flow
+from ..geometry import inv_se3
 from .base import FlowEstimate, FrameWindow, ObjectMotions
 
 log = logging.getLogger(__name__)
@@ -43,8 +44,9 @@ def fit_rigid(p: np.ndarray, q: np.ndarray) -> np.ndarray:
 class GroundTruthEstimator:
     """Oracle: the scene's own ground-truth flow, ego motion removed. For testing and upper bounds.
 
-    With GT instance ids it also reports each moving instance's rigid motion over one period
-    (a Kabsch fit of p ↦ p + r_gt), so rotation-aware compensation can be run on the oracle too.
+    With GT instance ids it also reports each moving instance's rigid motion over one period in
+    frame t's axes (a Kabsch fit of p ↦ its GT position at t+1 brought back by the ego motion), so
+    rotation-aware compensation can be run on the oracle too.
     Frames without GT flow (the last frame of a recorded log) get zero residual and a warning.
     """
 
@@ -63,13 +65,17 @@ class GroundTruthEstimator:
         cluster = np.full(n, -1, np.int32)
         transforms = []
         inst = f.gt.instance_id
+        # the body's motion in frame t's own axes: where the point is at t+1, brought back from
+        # ego(t+1) by the ego motion (r itself is in ego(t+1)'s axes, as the reference defines it)
+        cur_T_next = inv_se3(window.next_T_cur)
         for k in np.unique(inst[dynamic & (inst > 0)]):
             rows = np.nonzero((inst == k) & f.gt.flow_is_valid)[0]
             if rows.size < 3:
                 continue
             p = f.points[rows].astype(np.float64)
+            q = (p + f.gt.flow[rows]) @ cur_T_next[:3, :3].T + cur_T_next[:3, 3]
             cluster[rows] = len(transforms)
-            transforms.append(fit_rigid(p, p + r[rows]))
+            transforms.append(fit_rigid(p, q))
         return FlowEstimate(r, dynamic, ObjectMotions(cluster, np.asarray(transforms).reshape(-1, 4, 4)))
 
 
