@@ -8,7 +8,8 @@ OTHERS, Total; the reference aggregation over all frames of all seeds), their re
 ego-motion only, the three-way EPE, the median seconds per frame and the points per frame.
 
 Compensation: an estimator that reports object motions (``rigid``, ``gt``) is run twice, with the
-default rotation-aware compensation (``name``) and with the paper's linear form (``name/linear``).
+paper's linear form (``name``, the default) and with rotation-aware compensation
+(``name/rotation-aware``).
 Targets: the reference's (``linear``: GT flow through the linear form) for the main columns, and,
 on simulated scenes, the exact one (``gt_undistorted``: the surface point at the sweep's end under
 the true rigid motion) in the "exact" columns; "turning" = the same, only objects whose GT yaw rate
@@ -144,7 +145,8 @@ def main() -> int:
                 npts += [f.num_points for f in scene.frames]
                 cfg = get_preset(None, scene)
                 exact_ok = all(f.gt is None or f.gt.undistorted is not None for f in scene.frames)
-                for variant, res in ((name, rot), (f"{name}/linear", lin)):
+                variants = ((f"{name}/rotation-aware", rot), (name, lin)) if lin else ((name, rot),)
+                for variant, res in variants:
                     if not res:
                         continue
                     a = acc.setdefault(variant, {"scores": [], "exact": [], "epe": [], "exact_ok": exact_ok})

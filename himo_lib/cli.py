@@ -96,7 +96,7 @@ def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float, s
 @click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
               help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items()))
 @_SENSOR_HZ
-@click.option("--compensation", type=click.Choice(["rotation-aware", "linear"]), default="rotation-aware",
+@click.option("--compensation", type=click.Choice(["rotation-aware", "linear"]), default="linear",
               show_default=True,
               help="rotation-aware: each object's rigid motion interpolated to the point's time (where the "
                    "estimator reports motions); linear: the paper's D = F/T·ΔT everywhere.")

@@ -13,9 +13,12 @@ __all__ = ["undistort_scene", "undistort_frame", "ROTATION_AWARE"]
 
 
 #: Rotation-aware compensation (screw interpolation of each object's rigid motion, see
-#: :mod:`himo_lib.compensation`) where the estimator reports object motions; chosen by
-#: benchmarks/estimators.py (docs/RESULTS.md). False = the paper's linear D = F/T·ΔT everywhere.
-ROTATION_AWARE = True
+#: :mod:`himo_lib.compensation`) where the estimator reports object motions. Off by default, as
+#: measured by benchmarks/estimators.py (docs/RESULTS.md): with the exact motions (``gt``) it
+#: removes the linear form's error on turning objects (MPE 3 mm → 0 on the urban scenes), but
+#: with ``rigid``'s estimated yaw rates it gains nothing (turning objects: 0.040 vs 0.039 m MPE).
+#: False = the paper's linear D = F/T·ΔT everywhere.
+ROTATION_AWARE = False
 
 
 def undistort_frame(scene: Scene, index: int, estimator: Estimator, *,
