@@ -16,6 +16,8 @@ from himo_lib.cli import demo as _library_demo
 from himo_lib.cli import demo_report
 from himo_lib.estimators import DEFAULT_ESTIMATOR
 
+from services.config import WORKER_QUEUES
+
 __all__ = ["main"]
 
 
@@ -89,8 +91,9 @@ def _redact(url: Optional[str]) -> str:
 
 @main.command()
 @click.option("--redis-url", required=True, envvar="HIMO_REDIS_URL", help="Redis broker [env HIMO_REDIS_URL].")
-@click.option("--queues", default="himo.cpu,himo.flow", show_default=True,
-              help="Queues to consume: himo.cpu (ground, compensation, metrics), himo.flow (scene flow).")
+@click.option("--queues", default=",".join(WORKER_QUEUES), show_default=True,
+              help="Queues to consume: himo.cpu (ground, compensation, metrics), himo.flow (scene flow), "
+                   "himo.autolabel (auto-labelling, minutes per scene).")
 @click.option("--concurrency", "-c", default=1, show_default=True, type=int, help="Pool processes.")
 @click.option("--estimator", default=None, envvar="HIMO_ESTIMATOR", help="Estimator loaded at start.")
 @click.option("--name", default=None, help="Worker node name (default himo-<queues>@<host>-<pid>).")
