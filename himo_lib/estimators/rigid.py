@@ -386,10 +386,16 @@ class RigidFlowEstimator:
         d_moving = np.full(a.shape[0], np.inf)
         am = m.at0(a, ta)
         for r in regions:
-            d, _ = cKDTree(r.points).query(a, k=1, distance_upper_bound=2 * g)
-            d_static = np.minimum(d_static, d)
-            d, _ = cKDTree(m.at0(r.points, r.times)).query(am, k=1, distance_upper_bound=2 * g)
-            d_moving = np.minimum(d_moving, d)
+            # only region points that can be within 2·g of the cluster under either hypothesis
+            near = r.points[_box_mask(r.points, a, 2 * g)]
+            if near.shape[0]:
+                d, _ = cKDTree(near).query(a, k=1, distance_upper_bound=2 * g)
+                d_static = np.minimum(d_static, d)
+            bm = m.at0(r.points, r.times)
+            near = bm[_box_mask(bm, am, 2 * g)]
+            if near.shape[0]:
+                d, _ = cKDTree(near).query(am, k=1, distance_upper_bound=2 * g)
+                d_moving = np.minimum(d_moving, d)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
         moving_better = d_moving + cfg.separate_margin_m < d_static
