@@ -33,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from ..types import Scene
 
 __all__ = ["AutoLabelConfig", "AUTOLABEL_PRESETS", "LABEL_FUNCTIONS", "get_autolabel_preset",
-           "REFERENCE_PERIOD_S", "DEFAULT_WINDOW_FRAMES"]
+           "REFERENCE_PERIOD_S", "DEFAULT_WINDOW_FRAMES", "REFERENCE_VALUES"]
 
 #: The reference labels 10 Hz logs; NND distances are "per 0.1 s" there.
 REFERENCE_PERIOD_S = 0.1
@@ -61,8 +61,22 @@ class AutoLabelConfig:
         dufo_propagate, dufo_cluster: ``oncePropagateCluster(if_cluster=True, if_propagate=True)``.
         dufo_min_range_m, dufo_max_range_m: only points whose range from their LiDAR is in this
             open interval, (2, 50) m, are integrated; every point is segmented.
-        dufo_num_threads: DUFOMap's thread count (0 = all cores). Integration and segmentation
-            are order-independent set operations, so the labels do not depend on it (tested).
+        dufo_num_threads: DUFOMap's thread count (0 = all cores). Default 1: multi-threaded
+            DUFOMap (dufomap 1.1.1) is *not* deterministic, measured 5-26 of ~100k ``dufo``
+            labels of a 5-frame simulated scene differing from run to run and from process to
+            process with 0; with 1 the bytes repeat (tested). The reference ran 12 threads.
+        dufo_origin_slices: rolling-shutter ray origins. 0 (the reference): every ray of a
+            LiDAR starts at its mount at the sweep's reference pose, although the ego drives up
+            to 2.5 m (highway, 25 m/s) during the sweep. S ≥ 1: the sweep is cut into S time
+            slices by ``lidar_dt_s`` and each slice's rays start at the mount's position at the
+            slice's mean firing time (the ego pose interpolated towards the next frame's; see
+            :func:`himo_lib.autolabel.dufo.sweep_ego_motion`). Default 0: measured no gain
+            (highway truck, 15 frames: ``dufo`` recall 0.715 → 0.710 with 10 slices, ``label``
+            recall 0.913 → 0.913 / 0.920 with 10 / 4 slices; urban truck 0.624 → 0.624): the
+            endpoints are already right (points are ego-compensated) and DUFOMap's hit
+            inflation protects them, so a shifted origin only tilts the free-space cone a little.
+            The origin error is not what limits DUFOMap's recall; its unknown inflation
+            (``dufo_d_p``) is, see the blind rule below.
         fallback_sensor_height_m: when the scene does not record ``lidar_origins_m``, every
             LiDAR's ray origin is taken as the ego origin lifted by this height (see
             :func:`himo_lib.autolabel.dufo.sensor_origins`).
@@ -92,6 +106,58 @@ class AutoLabelConfig:
         label_fn: ``"seflowpp_auto"`` or ``"seflow_auto"``.
         tau1, tau2: seflowpp_auto thresholds (paper Eq. 5).
 
+    Deviations from the reference (:mod:`himo_lib.autolabel.temporal`; ``seflowpp_auto`` only,
+    except noise inheritance). Each is an option; :meth:`reference_equivalent` switches them all
+    off (:data:`REFERENCE_VALUES`) and then the labels are the reference's. The defaults were
+    chosen on the simulator (``benchmarks/autolabel.py``, ``docs/autolabel-results.md``: 15-frame
+    scenes, seed 0, label precision / recall within 35 m over all frames, reference first):
+    highway av2 1.000/0.987 → 0.998/0.990, highway truck 1.000/0.913 → 1.000/0.952, urban av2
+    0.959/0.963 → 0.931/0.984, urban truck 0.901/0.624 → 0.908/0.924.
+
+        blind_nnd_ratio: the **blind rule**, 0 = off. DUFOMap can only call a voxel dynamic
+            where one sweep's rays pass within about a voxel of each other (``dufo_d_p = 1``
+            erodes every free region next to space that sweep did not observe); a LiDAR with
+            1.45° between beams (the truck rig's Ouster-like units) carves nothing beyond ~6 m
+            at 0.15 m voxels, so the reference rule (which needs ``r_dufo > τ1``) never fires
+            there: urban truck ``dufo`` recall 0.44, ``label`` 0.62. A cluster is *blind* when
+            at most ``blind_max_seen`` (0.1) of its points have free space carved
+            ``blind_probe_m`` (0.6 m) in front of them towards their LiDAR (the DUFOMap map is
+            queried there); a blind cluster within ``blind_max_range_m`` (35 m, centroid, xy)
+            whose points move by NND for more than ``blind_nnd_ratio`` (0.2) of them, and that
+            is a blind candidate again near the same place in the previous or next frame
+            (``blind_persist_m`` 1.0 m, more than ``blind_persist_fraction`` 0.3 of its points),
+            is dynamic. NND here is ``d ≥ max(blind_nnd_tau_m, blind_spacing_factor · gap)``
+            with τ = 0.32 m per 0.1 s (the Scania τ_d, whatever the preset) and gap = the other
+            sweep's distance to its ``blind_spacing_k``-th (3rd) neighbour at the match (a
+            sparse sweep samples a static surface elsewhere each time). Measured (seed 0,
+            15 frames, the other deviations on): urban truck recall 0.795 without the rule →
+            0.924; the guards keep static structures out (without the spacing term highway truck
+            gained 833 static points within 35 m, without the range limit highway av2's
+            all-range precision fell from 0.999 to 0.961 (far guard rails), without persistence
+            a sparse 0.3-column test scene had 2.6 % of its static structures labelled instead
+            of 0.6 %). Default 0.2.
+        blind_nnd_tau_m, blind_max_seen, blind_probe_m, blind_max_range_m,
+        blind_spacing_factor, blind_spacing_k, blind_persist_m, blind_persist_fraction: the blind
+            rule's settings above (``blind_spacing_factor`` 0 = the fixed τ alone,
+            ``blind_persist_m`` 0 = no persistence test).
+        temporal_radius_m: the **temporal cluster vote**, 0 = off: a cluster the reference rule
+            left static becomes dynamic when more than ``temporal_min_vote`` (0.5) of its
+            ``temporal_min_matched`` (≥ 10) points that find a clustered point of frame i ± 1
+            within this radius (after the ego motion) find a dynamic one, and its own
+            ``max(r_dufo, r_nnd) > temporal_min_ratio``. It recovers the sequence ends (where
+            DUFOMap never saw a position empty: a lorry alongside a truck is ``dufo``-blind in
+            the first frames) and objects NND misses (sliding along their own side). Only the
+            reference rule's (and the vote's own) decisions vote, never the blind rule's.
+            Measured: highway truck recall 0.913 → 0.950 (vote alone, r = 0.3; 0.5 and 1.0 m
+            give the same); ``temporal_min_ratio`` 0.05 let static structures merged into a
+            moving car's cluster in some frames carry the label into the others (urban av2
+            precision 0.894), 0.1 keeps 0.931. Default 0.3 m.
+        temporal_min_matched, temporal_min_vote, temporal_min_ratio: the vote's settings.
+        noise_inherit_m: HDBSCAN noise points (non-ground, ``cluster == 0``) take the label of
+            the nearest clustered point within this distance; 0 = off. Recovers ~0.1-0.3 % of
+            the dynamic points (what HDBSCAN leaves as noise on a moving object), cost one
+            KD-tree per frame. Default 0.3 m.
+
     Attributes:
         name: preset name, recorded with the labels.
     """
@@ -110,8 +176,9 @@ class AutoLabelConfig:
     dufo_cluster: bool = True
     dufo_min_range_m: float = 2.0
     dufo_max_range_m: float = 50.0
-    dufo_num_threads: int = 0
+    dufo_num_threads: int = 1
     fallback_sensor_height_m: float = 1.7
+    dufo_origin_slices: int = 0
     window_frames: int = DEFAULT_WINDOW_FRAMES
     # HDBSCAN
     cluster_min_size: int = 20
@@ -130,15 +197,33 @@ class AutoLabelConfig:
     label_fn: str = "seflowpp_auto"
     tau1: float = 0.05
     tau2: float = 0.30
+    # deviations from the reference (himo_lib.autolabel.temporal); 0 = off, the reference
+    temporal_radius_m: float = 0.3
+    temporal_min_matched: int = 10
+    temporal_min_vote: float = 0.5
+    temporal_min_ratio: float = 0.1
+    noise_inherit_m: float = 0.3
+    blind_nnd_ratio: float = 0.2
+    blind_nnd_tau_m: float = 0.32
+    blind_max_seen: float = 0.1
+    blind_probe_m: float = 0.6
+    blind_max_range_m: float = 35.0
+    blind_spacing_factor: float = 1.0
+    blind_spacing_k: int = 3
+    blind_persist_m: float = 1.0
+    blind_persist_fraction: float = 0.3
 
     def __post_init__(self) -> None:
         if self.label_fn not in LABEL_FUNCTIONS:
             raise ConfigError(f"label_fn: unknown label function {self.label_fn!r}; choose one of "
                               f"{', '.join(LABEL_FUNCTIONS)}")
         pos = ("dufo_resolution_m", "dufo_max_range_m", "cluster_epsilon_m", "cluster_alpha",
-               "dufocluster_epsilon_m", "nnd_max_m")
+               "dufocluster_epsilon_m", "nnd_max_m", "blind_probe_m", "blind_max_range_m")
         nonneg = ("dufo_d_s_m", "dufo_min_range_m", "dufo_cluster_max_dist_m", "nnd_tau_m",
-                  "tau1", "tau2", "fallback_sensor_height_m")
+                  "tau1", "tau2", "fallback_sensor_height_m", "temporal_radius_m",
+                  "temporal_min_vote", "temporal_min_ratio", "noise_inherit_m",
+                  "blind_nnd_ratio", "blind_nnd_tau_m", "blind_max_seen",
+                  "blind_spacing_factor", "blind_persist_m", "blind_persist_fraction")
         for name in pos + nonneg:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
@@ -146,8 +231,9 @@ class AutoLabelConfig:
                 raise ConfigError(f"{name}: {v!r} must be a finite number "
                                   f"{'> 0' if name in pos else '>= 0'}")
         ints = {"dufo_d_p": 0, "dufo_cluster_depth": 0, "dufo_cluster_min_points": 1,
-                "dufo_num_threads": 0, "window_frames": 1, "cluster_min_size": 2,
-                "dufocluster_min_size": 2, "dufocluster_min_points": 2, "hdbscan_jobs": 1}
+                "dufo_num_threads": 0, "dufo_origin_slices": 0, "window_frames": 1, "cluster_min_size": 2,
+                "dufocluster_min_size": 2, "dufocluster_min_points": 2, "hdbscan_jobs": 1,
+                "temporal_min_matched": 1, "blind_spacing_k": 1}
         for name, lo in ints.items():
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -157,8 +243,24 @@ class AutoLabelConfig:
                               f"dufo_max_range_m {self.dufo_max_range_m}")
         if self.nnd_tau_m >= self.nnd_max_m:
             raise ConfigError(f"nnd_tau_m: {self.nnd_tau_m} must be below nnd_max_m {self.nnd_max_m}")
+        if self.blind_nnd_tau_m >= self.nnd_max_m:
+            raise ConfigError(f"blind_nnd_tau_m: {self.blind_nnd_tau_m} must be below nnd_max_m "
+                              f"{self.nnd_max_m}")
+        for name in ("temporal_min_vote", "temporal_min_ratio", "blind_nnd_ratio", "blind_max_seen",
+                     "blind_persist_fraction"):
+            if getattr(self, name) > 1:
+                raise ConfigError(f"{name}: {getattr(self, name)} is a fraction, in [0, 1]")
         if self.tau1 > 1 or self.tau2 > 1:
             raise ConfigError(f"tau1/tau2: {self.tau1}/{self.tau2} are fractions of a cluster, in [0, 1]")
+
+    def reference_equivalent(self) -> "AutoLabelConfig":
+        """This config with every deviation from the reference at its reference value
+        (:data:`REFERENCE_VALUES`): the labels the OpenSceneFlow auto-labeller would give."""
+        return replace(self, **REFERENCE_VALUES)
+
+    def deviations(self) -> dict:
+        """The fields that differ from the reference's values, name → value."""
+        return {k: getattr(self, k) for k, v in REFERENCE_VALUES.items() if getattr(self, k) != v}
 
     def with_(self, **changes) -> "AutoLabelConfig":
         """A copy with the given fields replaced; ``None`` values are ignored (CLI defaults)."""
@@ -175,6 +277,11 @@ class AutoLabelConfig:
         top = self.nnd_max_m * (scale if self.nnd_scale_max else 1.0)
         return tau, top
 
+    def blind_nnd_threshold(self, sensor_period_s: float) -> float:
+        """The blind rule's NND distance in metres (scaled like τ_d, see ``nnd_scale_tau``)."""
+        scale = float(sensor_period_s) / REFERENCE_PERIOD_S
+        return self.blind_nnd_tau_m * (scale if self.nnd_scale_tau else 1.0)
+
     def to_json(self) -> str:
         """The config as a compact JSON object (stored in labelled files)."""
         return json.dumps(asdict(self), sort_keys=True, separators=(",", ":"))
@@ -189,6 +296,11 @@ class AutoLabelConfig:
             raise ConfigError("autolabel_config: expected a JSON object")
         return cls().with_(**vals)
 
+
+#: The reference's value of every field whose default deviates from it (or that switches a
+#: deviation on): :meth:`AutoLabelConfig.reference_equivalent` sets these.
+REFERENCE_VALUES: dict = {"dufo_origin_slices": 0, "blind_nnd_ratio": 0.0, "temporal_radius_m": 0.0,
+                          "noise_inherit_m": 0.0}
 
 AUTOLABEL_PRESETS: dict[str, AutoLabelConfig] = {
     "av2": AutoLabelConfig(),

@@ -32,11 +32,12 @@ import json
 import logging
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Optional, Union
+from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from ..ground import ground_mask_grid
@@ -44,8 +45,9 @@ from ..types import Scene
 from .cluster import cluster_labels, dufocluster_labels
 from .config import AutoLabelConfig, get_autolabel_preset
 from .dufo import DufoRunner, plan_windows
-from .labels import seflow_auto, seflowpp_auto
-from .nnd import nnd_labels, other_T_frame
+from .labels import blind_clusters, seflow_auto, seflowpp_auto, shift_cluster_id
+from .nnd import local_spacing, nnd_distances, other_T_frame
+from .temporal import inherit_noise, persistent_clusters, temporal_vote
 
 __all__ = ["FrameLabels", "AutoLabels", "autolabel_scene", "write_labeled_scene", "LABEL_DATASETS",
            "apply_label_fn"]
@@ -98,8 +100,9 @@ class AutoLabels:
     ``timings_s``: ``per_frame`` (list of seconds per frame: its DUFOMap share, clustering, NND and
     label function), ``dufomap``, ``cluster`` (both HDBSCAN passes), ``nnd`` and ``total`` (wall
     time of :func:`autolabel_scene`), plus ``per_frame_stages`` (one dict of the stage seconds per
-    frame), ``windows`` (number of DUFOMap maps) and ``origins`` (where the sensor origins came
-    from).
+    frame; ``label`` includes the frame's share of the scene-level refinements),
+    ``per_frame_hdbscan`` (the ``cluster`` and ``dufocluster`` HDBSCAN seconds of each frame),
+    ``windows`` (number of DUFOMap maps) and ``origins`` (where the sensor origins came from).
     """
 
     scene_id: str
@@ -109,11 +112,40 @@ class AutoLabels:
 
 
 def apply_label_fn(config: AutoLabelConfig, dufo: np.ndarray, cluster: np.ndarray,
-                   dufocluster: np.ndarray, nnd: np.ndarray) -> np.ndarray:
-    """``label`` of one frame with the configured label function."""
+                   dufocluster: np.ndarray, nnd: np.ndarray, *, seen: Optional[np.ndarray] = None,
+                   nnd_blind: Optional[np.ndarray] = None,
+                   points: Optional[np.ndarray] = None) -> np.ndarray:
+    """``label`` of one frame with the configured label function.
+
+    With ``seflowpp_auto``, ``config.blind_nnd_ratio > 0`` and both ``seen`` (the DUFOMap probe
+    labels) and ``nnd_blind`` (NND at ``blind_nnd_tau_m``) given, clusters that are blind to
+    DUFOMap and move by NND (:func:`~himo_lib.autolabel.labels.blind_clusters`) are dynamic too
+    (the range limit ``blind_max_range_m`` applies when the frame's ``points`` are given).
+    """
+    label = _reference_label(config, dufo, cluster, dufocluster, nnd)
+    return _add_blind(config, label, cluster, seen, nnd_blind, points)
+
+
+def _reference_label(config: AutoLabelConfig, dufo, cluster, dufocluster, nnd) -> np.ndarray:
     if config.label_fn == "seflow_auto":
         return seflow_auto(dufo, dufocluster)
     return seflowpp_auto(dufo, cluster, nnd, tau1=config.tau1, tau2=config.tau2)
+
+
+def _add_blind(config: AutoLabelConfig, label: np.ndarray, cluster, seen, nnd_blind,
+               points: Optional[np.ndarray] = None) -> np.ndarray:
+    """``label`` plus the blind rule's clusters (a copy; unchanged when the rule is off)."""
+    label = np.array(label, dtype=np.int16)
+    if config.label_fn != "seflowpp_auto" or config.blind_nnd_ratio <= 0 or seen is None \
+            or nnd_blind is None:
+        return label
+    blind = blind_clusters(cluster, seen, nnd_blind, max_seen=config.blind_max_seen,
+                           ratio=config.blind_nnd_ratio, points=points,
+                           max_range_m=config.blind_max_range_m)
+    c = np.asarray(cluster).astype(np.int64)
+    add = blind[c] & (label == 0)
+    label[add] = shift_cluster_id(c[add])
+    return label
 
 
 def _ground(scene: Scene) -> list[np.ndarray]:
@@ -134,7 +166,8 @@ def _check_scene(scene: Scene) -> None:
 
 def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = None, *,
                     progress: bool = False,
-                    on_frame: Optional[Callable[[int, int], None]] = None) -> AutoLabels:
+                    on_frame: Optional[Callable[[int, int], None]] = None,
+                    clusters: Optional[Sequence[np.ndarray]] = None) -> AutoLabels:
     """Auto-label every frame of ``scene`` as SeFlow++'s ``process.py`` does (see the module doc).
 
     Args:
@@ -142,14 +175,20 @@ def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = No
         config: an :class:`AutoLabelConfig`, a preset name, or None for
             :func:`get_autolabel_preset` ``(None, scene)``.
         progress: show a tqdm bar over frames.
-        on_frame: called as ``on_frame(frames_done, frames_total)`` each time a frame's labels
-            are complete (frames complete window by window, in order).
+        on_frame: called as ``on_frame(frames_done, frames_total)`` each time a frame's
+            per-frame stages are complete (frames complete window by window, in order; the
+            scene-level refinements of :mod:`.temporal`, when on, run after the last frame).
+        clusters: the ``cluster`` arrays of this scene from an earlier run with the same HDBSCAN
+            settings (``cluster_*``, ``hdbscan_jobs``; they depend on nothing else), one (N,)
+            int16 array per frame: the dominant stage is skipped. Benchmarks use it to compare
+            settings that differ only downstream of the clustering.
 
     Memory: DUFOMap holds the evidence of at most ``config.window_frames`` frames at a time (see
     :mod:`himo_lib.autolabel.dufo`); clustering and NND work on one frame (and its neighbour).
 
     Raises:
-        InputError: fewer than two frames, or bad ``lidar_origins_m``.
+        InputError: fewer than two frames, bad ``lidar_origins_m``, or ``clusters`` that do
+            not fit the scene.
         ConfigError: an unknown preset or label function.
     """
     t_start = time.perf_counter()
@@ -158,9 +197,20 @@ def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = No
     _check_scene(scene)
     n = len(scene)
     ground = _ground(scene)
+    if clusters is not None:
+        clusters = list(clusters)
+        if len(clusters) != n or any(np.asarray(c).shape != (f.num_points,) or np.asarray(c).dtype != np.int16
+                                     for c, f in zip(clusters, scene.frames)):
+            raise InputError("clusters", "must be one (N,) int16 array per frame of the scene",
+                             "pass the cluster arrays of an earlier run on the same scene")
     runner = DufoRunner(scene, config, ground)
     tau, upper = config.nnd_thresholds(scene.sensor_period_s)
+    tau_blind = config.blind_nnd_threshold(scene.sensor_period_s)
+    blind_on = config.blind_nnd_ratio > 0 and config.label_fn == "seflowpp_auto"
+    refine = blind_on or config.temporal_radius_m > 0 or config.noise_inherit_m > 0
+    pending: dict[int, tuple] = {}
     stages = [dict(dufomap=0.0, cluster=0.0, nnd=0.0, label=0.0) for _ in range(n)]
+    hdbscan_s = [dict(cluster=0.0, dufocluster=0.0) for _ in range(n)]
     results: list[Optional[FrameLabels]] = [None] * n
     bar = None
     if progress:
@@ -173,13 +223,21 @@ def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = No
         nonlocal done
         f = scene.frames[i]
         t0 = time.perf_counter()
-        cl = cluster_labels(f.points, ground[i], config)
+        cl = cluster_labels(f.points, ground[i], config) if clusters is None else clusters[i]
+        tc = time.perf_counter()
         dcl = dufocluster_labels(f.points, dufo, config)
         t1 = time.perf_counter()
+        hdbscan_s[i].update(cluster=tc - t0, dufocluster=t1 - tc)
         j, t = other_T_frame(scene.frames, i)
-        nn = nnd_labels(f.points, scene.frames[j].points, t, tau=tau, upper=upper, ground=ground[i])
+        other = np.asarray(scene.frames[j].points, dtype=np.float64)
+        tree = cKDTree(other)
+        d, k = nnd_distances(f.points, other, t, upper=upper, tree=tree, return_index=True)
+        nn = ((d >= tau) & (d < upper) & ~ground[i]).astype(np.uint8)
+        nnb = _nnd_blind(config, d, k, tree, tau_blind, upper, ground[i]) if blind_on else None
         t2 = time.perf_counter()
-        label = apply_label_fn(config, dufo, cl, dcl, nn)
+        label = _reference_label(config, dufo, cl, dcl, nn)
+        if refine:  # the scene pass needs the reference rule's labels and the blind rule's inputs
+            pending[i] = (label, runner.seen.pop(i, None), nnb)
         t3 = time.perf_counter()
         stages[i].update(cluster=t1 - t0, nnd=t2 - t1, label=t3 - t2)
         results[i] = FrameLabels(key=f.key, dufo=dufo, cluster=cl, dufocluster=dcl, nnd=nn, label=label)
@@ -196,8 +254,13 @@ def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = No
     finally:
         if bar is not None:
             bar.close()
+    t0 = time.perf_counter()
+    if refine:
+        results = _refine(scene, config, ground, results, pending)
+    share = (time.perf_counter() - t0) / n
     for i in range(n):
         stages[i]["dufomap"] = float(runner.frame_seconds[i])
+        stages[i]["label"] += share
     per_frame = [float(sum(s.values())) for s in stages]
     timings = {
         "per_frame": per_frame,
@@ -207,11 +270,56 @@ def autolabel_scene(scene: Scene, config: Union[AutoLabelConfig, str, None] = No
         "label": float(sum(s["label"] for s in stages)),
         "total": time.perf_counter() - t_start,
         "per_frame_stages": stages,
+        "per_frame_hdbscan": hdbscan_s,
         "windows": len(windows),
         "origins": runner.origin_source,
     }
     return AutoLabels(scene_id=scene.scene_id, config=config,
                       frames=tuple(r for r in results if r is not None), timings_s=timings)
+
+
+def _nnd_blind(config: AutoLabelConfig, d: np.ndarray, k: np.ndarray, tree, tau_blind: float,
+               upper: float, ground: np.ndarray) -> np.ndarray:
+    """The blind rule's NND (bool): ``d ≥ max(τ_b, κ · s)`` below the upper cut, ground False,
+    where s is the other sweep's sampling gap at the matched point (distance to its
+    ``blind_spacing_k``-th neighbour) and κ = ``blind_spacing_factor`` (0 = the fixed τ_b)."""
+    out = (d >= tau_blind) & (d < upper) & ~ground
+    if config.blind_spacing_factor > 0:
+        idx = np.flatnonzero(out)
+        gap = local_spacing(tree, k[idx], config.blind_spacing_k)
+        out[idx[d[idx] < config.blind_spacing_factor * gap]] = False
+    return out
+
+
+def _refine(scene: Scene, config: AutoLabelConfig, ground: list[np.ndarray], results: list,
+            pending: dict[int, tuple]) -> list:
+    """The scene-level deviations from the reference (:mod:`.temporal`), in this order:
+
+    1. the temporal cluster vote on the reference rule's labels (the votes come only from
+       DUFOMap-backed decisions, so a blind-rule mistake is never spread through time);
+    2. the blind rule's clusters added (:func:`_add_blind`);
+    3. HDBSCAN noise points inherit their nearest clustered neighbour's label.
+    """
+    labels = [pending[i][0] for i in range(len(results))]
+    if config.temporal_radius_m > 0:
+        labels = temporal_vote(scene, ground, [r.cluster for r in results], labels,
+                               [r.dufo for r in results], [r.nnd for r in results], config)
+    if config.label_fn == "seflowpp_auto" and config.blind_nnd_ratio > 0:
+        cand = [blind_clusters(r.cluster, pending[i][1], pending[i][2], max_seen=config.blind_max_seen,
+                               ratio=config.blind_nnd_ratio, points=scene.frames[i].points,
+                               max_range_m=config.blind_max_range_m)
+                for i, r in enumerate(results)]
+        cand = persistent_clusters(scene, ground, [r.cluster for r in results], cand,
+                                   config.blind_persist_m, config.blind_persist_fraction)
+        for i, (r, m) in enumerate(zip(results, cand)):
+            c = np.asarray(r.cluster).astype(np.int64)
+            add = m[c] & (labels[i] == 0)
+            labels[i] = labels[i].copy()
+            labels[i][add] = shift_cluster_id(c[add])
+    if config.noise_inherit_m > 0:
+        labels = [inherit_noise(f.points, g, r.cluster, lab, config.noise_inherit_m)
+                  for f, g, r, lab in zip(scene.frames, ground, results, labels)]
+    return [replace(r, label=lab) for r, lab in zip(results, labels)]
 
 
 def write_labeled_scene(scene: Scene, labels: AutoLabels, path: Union[str, os.PathLike]) -> Path:

@@ -25,9 +25,19 @@ Conventions and where we deviate:
   endpoint, which the voxels of radius d_s protect). LiDAR ids missing from the attribute also
   get the fallback.
 * **Range** is measured from the point's own LiDAR origin (the ray length).
-* **Rolling shutter.** Like the reference, each frame's rays start at the LiDAR's position at the
-  sweep's reference time; the points are ego-compensated to that time, so the rays are those of a
-  static sensor at the reference pose.
+* **Rolling shutter.** By default, like the reference, each frame's rays start at the LiDAR's
+  position at the sweep's reference time; the points are ego-compensated to that time, so the
+  rays are those of a static sensor at the reference pose. ``dufo_origin_slices = S ≥ 1`` cuts
+  each LiDAR's sweep into S time slices and starts each slice's rays at the mount's position at
+  its mean firing time (the ego motion to the next frame, interpolated: :func:`sweep_ego_motion`,
+  :func:`pose_fraction`). Measured no gain, so it is off (see
+  :class:`~himo_lib.autolabel.config.AutoLabelConfig`).
+* **Probes** (the blind rule, ``blind_nnd_ratio > 0``): after a window's frames are segmented,
+  each frame's points moved ``blind_probe_m`` towards their LiDAR are segmented too
+  (:meth:`DufoRunner._probe`): ``seen = 1`` where DUFOMap carved free space in front of the
+  surface. The frames' own labels are taken first, so ``dufo`` is unchanged by the probes.
+* **Threads.** ``dufo_num_threads = 1`` by default: dufomap 1.1.1 with several threads gives
+  slightly different labels from run to run (measured), one thread repeats them byte for byte.
 * **Sliding window** (the reference maps a whole log at once, ≈157 AV2 frames). With window W
   (``window_frames``), H = W // 4 context frames and C = W − 2H core frames: the scene is cut into
   consecutive blocks of C core frames; each block is segmented with a fresh map that integrated
@@ -52,6 +62,7 @@ from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import ConfigError, InputError
 from ..geometry import inv_se3
@@ -125,6 +136,42 @@ def sensor_origins(scene: Scene, config: AutoLabelConfig) -> tuple[dict[int, np.
     return out, source
 
 
+def sweep_ego_motion(scene: Scene, i: int) -> tuple[np.ndarray, float]:
+    """``(ego_i_T_ego_next, seconds)``: frame i's ego motion to the next frame and its duration.
+
+    From ``ego_next_T_ego`` when the frame has it, else from the poses of frame i+1; the last
+    frame without ``ego_next_T_ego`` repeats the previous frame's motion (constant velocity).
+    The duration is the timestamp difference to the next frame, else the sensor period.
+    """
+    frames, period = scene.frames, scene.sensor_period_s
+    f = frames[i]
+    span = period
+    if i + 1 < len(frames):
+        gap = (frames[i + 1].timestamp_ns - f.timestamp_ns) * 1e-9
+        span = gap if gap > 0 else period
+    if f.ego_next_T_ego is not None:
+        rel = inv_se3(np.asarray(f.ego_next_T_ego, dtype=np.float64))
+    elif i + 1 < len(frames):
+        rel = inv_se3(f.world_T_ego) @ frames[i + 1].world_T_ego
+    elif i > 0:
+        rel = inv_se3(frames[i - 1].world_T_ego) @ f.world_T_ego
+        gap = (f.timestamp_ns - frames[i - 1].timestamp_ns) * 1e-9
+        span = gap if gap > 0 else period
+    else:
+        rel = np.eye(4)
+    return rel, float(span)
+
+
+def pose_fraction(rel: np.ndarray, a: float) -> np.ndarray:
+    """The fraction ``a`` of the rigid motion ``rel`` (4, 4): rotation vector and translation
+    scaled by ``a`` (the decoupled interpolation of :func:`himo_lib.geometry.interpolate_poses`
+    between the identity and ``rel``); ``a`` outside [0, 1] extrapolates."""
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(a * Rotation.from_matrix(rel[:3, :3]).as_rotvec()).as_matrix()
+    out[:3, 3] = a * rel[:3, 3]
+    return out
+
+
 @dataclass(frozen=True)
 class Window:
     """One DUFOMap map: integrate frames ``[start, stop)``, segment core frames ``[core_start, core_stop)``."""
@@ -171,6 +218,9 @@ class DufoRunner:
         #: per-frame DUFOMap seconds: integration (every window the frame is in), its share of
         #: the window's propagate/cluster step, and its segmentation
         self.frame_seconds = np.zeros(len(scene), dtype=np.float64)
+        self._motions: list = [None] * len(scene)
+        #: frame index → ``seen`` probe labels (:meth:`_probe`), only when the blind rule is on
+        self.seen: dict[int, np.ndarray] = {}
 
     def _new_map(self):
         c = self.config
@@ -191,17 +241,49 @@ class DufoRunner:
         t = self._world(win, i)
         pts = f.points.astype(np.float64)
         for lid in np.unique(f.lidar_id):
-            sel = f.lidar_id == lid
-            o = self.origins[int(lid)]
-            p = pts[sel]
-            r = np.linalg.norm(p - o, axis=1)
-            keep = (r > c.dufo_min_range_m) & (r < c.dufo_max_range_m)
-            if not keep.any():
+            sel = np.flatnonzero(f.lidar_id == lid)
+            mount = self.origins[int(lid)]
+            for idx, o in self._ray_groups(i, sel, mount):
+                p = pts[idx]
+                r = np.linalg.norm(p - o, axis=1)
+                keep = (r > c.dufo_min_range_m) & (r < c.dufo_max_range_m)
+                if not keep.any():
+                    continue
+                pw = (p[keep] @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+                ow = t[:3, :3] @ o + t[:3, 3]
+                m.run(pw, [float(ow[0]), float(ow[1]), float(ow[2]), 1.0, 0.0, 0.0, 0.0],
+                      cloud_transform=False)
+
+    def _ray_groups(self, i: int, sel: np.ndarray, mount: np.ndarray):
+        """(point indices, ray origin in ego frame i) groups of one LiDAR's points ``sel``.
+
+        ``dufo_origin_slices == 0`` (the reference): one group, the mount at the sweep's reference
+        pose. ``S >= 1``: the sweep period is cut into S equal time slices by ``lidar_dt_s``; the
+        points of slice k start their rays at the mount's position at the mean firing time of
+        that slice (:func:`sweep_ego_motion`), so a rig moving at 25 m/s has its ray origins
+        within 25 · T / (2S) m of the truth instead of up to 2.5 m behind it.
+        """
+        s = self.config.dufo_origin_slices
+        if s == 0:
+            return [(sel, mount)]
+        f = self.scene.frames[i]
+        rel, span = self._motion(i)
+        dt = f.lidar_dt_s[sel].astype(np.float64)
+        k = np.clip(np.floor(dt / self.scene.sensor_period_s * s), 0, s - 1).astype(np.int64)
+        out = []
+        for j in range(s):
+            idx = sel[k == j]
+            if idx.size == 0:
                 continue
-            pw = (p[keep] @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
-            ow = t[:3, :3] @ o + t[:3, 3]
-            m.run(pw, [float(ow[0]), float(ow[1]), float(ow[2]), 1.0, 0.0, 0.0, 0.0],
-                  cloud_transform=False)
+            a = float(np.mean(dt[k == j])) / span
+            pose = pose_fraction(rel, a)
+            out.append((idx, pose[:3, :3] @ mount + pose[:3, 3]))
+        return out
+
+    def _motion(self, i: int) -> tuple[np.ndarray, float]:
+        if self._motions[i] is None:
+            self._motions[i] = sweep_ego_motion(self.scene, i)
+        return self._motions[i]
 
     def segment_window(self, win: Window, on_frame: Optional[Callable[[int, np.ndarray], None]] = None
                        ) -> dict[int, np.ndarray]:
@@ -234,8 +316,41 @@ class DufoRunner:
             lab[self.ground[i]] = 0
             self.frame_seconds[i] += time.perf_counter() - t0 + share
             out[i] = lab
-            if on_frame is not None:
-                on_frame(i, lab)
+        # the probes are segmented after every core frame: dufomap's segment() is not free of
+        # side effects on the map when it runs multi-threaded (measured: probes interleaved with
+        # the frames changed a few dufo labels from run to run), so the frames' labels are taken
+        # first, exactly as without probes, and the probes run single-threaded (below)
+        if c.blind_nnd_ratio > 0 and c.label_fn == "seflowpp_auto":
+            for i in range(win.core_start, win.core_stop):
+                t0 = time.perf_counter()
+                self.seen[i] = self._probe(m, win, i)
+                self.frame_seconds[i] += time.perf_counter() - t0
+        if on_frame is not None:
+            for i in range(win.core_start, win.core_stop):
+                on_frame(i, out[i])
         del m
         return out
+
+    def _probe(self, m, win: Window, i: int) -> np.ndarray:
+        """``seen`` (N,) uint8 of frame i: 1 where the point moved ``blind_probe_m`` towards its
+        LiDAR falls in a void (seen-empty) voxel of the map, i.e. where DUFOMap has carved free
+        space in front of the surface; 0 for ground points and points closer than twice the
+        probe distance. A cluster without such evidence is *blind* to DUFOMap (its rays were
+        too sparse there to carve anything, see :mod:`himo_lib.autolabel.temporal`)."""
+        c = self.config
+        f = self.scene.frames[i]
+        p = f.points.astype(np.float64)
+        origin = np.zeros_like(p)
+        for lid in np.unique(f.lidar_id):
+            origin[f.lidar_id == lid] = self.origins[int(lid)]
+        u = origin - p
+        dist = np.linalg.norm(u, axis=1)
+        ok = (dist > 2.0 * c.blind_probe_m) & ~self.ground[i]
+        q = p + c.blind_probe_m * u / np.maximum(dist, 1e-9)[:, None]
+        t = self._world(win, i)
+        qw = (q @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
+        o = t[:3, 3]
+        seen = np.asarray(m.segment(qw, [float(o[0]), float(o[1]), float(o[2]), 1.0, 0.0, 0.0, 0.0],
+                                    cloud_transform=False)).reshape(-1) > 0
+        return (seen & ok).astype(np.uint8)
 

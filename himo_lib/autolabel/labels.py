@@ -12,11 +12,14 @@ Both functions take one frame's per-point arrays and return ``(N,)`` int16.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["shift_cluster_id", "seflow_auto", "seflowpp_auto", "cluster_ratios", "INT16_MAX"]
+__all__ = ["shift_cluster_id", "seflow_auto", "seflowpp_auto", "cluster_ratios", "blind_clusters",
+           "INT16_MAX"]
 
 INT16_MAX = int(np.iinfo(np.int16).max)
 
@@ -82,3 +85,33 @@ def seflowpp_auto(dufo: np.ndarray, cluster: np.ndarray, nnd: np.ndarray, *, tau
     dynamic[0] = False  # noise is never a cluster
     shifted = shift_cluster_id(c)
     return np.where(dynamic[c.astype(np.int64)], shifted, 0).astype(np.int16)
+
+
+def blind_clusters(cluster: np.ndarray, seen: np.ndarray, nnd_blind: np.ndarray, *, max_seen: float,
+                   ratio: float, points: Optional[np.ndarray] = None,
+                   max_range_m: float = float("inf")) -> np.ndarray:
+    """Per cluster id (index 0 = noise, always False): True where the cluster is *blind* to
+    DUFOMap and moving by NND alone.
+
+    Blind: at most ``max_seen`` of its points have ``seen > 0`` (free space carved in front of
+    them, see :meth:`himo_lib.autolabel.dufo.DufoRunner._probe`); moving: more than ``ratio`` of
+    its points have ``nnd_blind > 0`` (NND at the blind rule's stricter distance); near: with
+    ``points`` given, the cluster's centroid lies within ``max_range_m`` (xy) of the ego origin
+    (farther away a sparse LiDAR samples a static surface so differently from sweep to sweep that
+    NND alone is not trusted). Where DUFOMap could not carve, the missing ``dufo`` evidence says
+    nothing, and the reference rule (which needs ``r_dufo > τ1``) can never fire.
+    """
+    c = np.asarray(cluster).astype(np.int64)
+    size = int(c.max()) + 1 if c.size else 1
+    count = np.maximum(np.bincount(c, minlength=size), 1)
+    r_seen = np.bincount(c, weights=(np.asarray(seen) > 0).astype(np.float64), minlength=size) / count
+    r_move = np.bincount(c, weights=(np.asarray(nnd_blind) > 0).astype(np.float64), minlength=size) / count
+    out = (r_seen <= max_seen) & (r_move > ratio)
+    if points is not None and np.isfinite(max_range_m):
+        p = np.asarray(points, dtype=np.float64)
+        cx = np.bincount(c, weights=p[:, 0], minlength=size) / count
+        cy = np.bincount(c, weights=p[:, 1], minlength=size) / count
+        out &= np.hypot(cx, cy) <= max_range_m
+    out[0] = False
+    return out
+

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ..geometry import inv_se3
 from ..types import Frame
 
-__all__ = ["nnd_distances", "nnd_labels", "other_T_frame"]
+__all__ = ["nnd_distances", "nnd_labels", "other_T_frame", "local_spacing"]
 
 
 def other_T_frame(frames: tuple[Frame, ...], i: int) -> tuple[int, np.ndarray]:
@@ -44,16 +44,27 @@ def other_T_frame(frames: tuple[Frame, ...], i: int) -> tuple[int, np.ndarray]:
 
 
 def nnd_distances(points: np.ndarray, other: np.ndarray, other_T_points: np.ndarray, *,
-                  upper: float, tree: Optional[cKDTree] = None) -> np.ndarray:
+                  upper: float, tree: Optional[cKDTree] = None, return_index: bool = False):
     """(N,) float64 NN distance of ``points`` moved by ``other_T_points`` to ``other``; ``inf``
-    where it is ≥ ``upper`` (the query stops there)."""
+    where it is ≥ ``upper`` (the query stops there). With ``return_index`` also the (N,) index
+    of the neighbour in ``other`` (``len(other)`` where there is none)."""
     p = np.asarray(points, dtype=np.float64)
     t = np.asarray(other_T_points, dtype=np.float64)
     moved = p @ t[:3, :3].T + t[:3, 3]
     if tree is None:
         tree = cKDTree(np.asarray(other, dtype=np.float64))
-    d, _ = tree.query(moved, k=1, distance_upper_bound=upper, workers=1)
-    return d
+    d, k = tree.query(moved, k=1, distance_upper_bound=upper, workers=1)
+    return (d, k) if return_index else d
+
+
+def local_spacing(tree: cKDTree, index: np.ndarray, k: int) -> np.ndarray:
+    """Distance from each point ``index`` of the tree's cloud to its ``k``-th nearest other point
+    (the cloud's local sampling gap there; ``inf`` when the cloud has ≤ k points)."""
+    idx = np.asarray(index, dtype=np.int64)
+    if idx.size == 0:
+        return np.zeros(0)
+    d, _ = tree.query(tree.data[idx], k=k + 1, workers=1)
+    return np.asarray(d, dtype=np.float64).reshape(idx.size, -1)[:, -1]
 
 
 def nnd_labels(points: np.ndarray, other: np.ndarray, other_T_points: np.ndarray, *, tau: float,
