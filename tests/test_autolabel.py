@@ -326,9 +326,15 @@ def test_written_file_dtypes_order_and_read_back(tmp_path, sim_scene, sim_labels
 
 
 def test_deterministic_bytes(tmp_path):
+    """Two runs, default settings (single-threaded DUFOMap, every deviation on), same bytes.
+
+    (Multi-threaded DUFOMap, ``dufo_num_threads=0``, is not deterministic: measured 5-26 of the
+    ~100k dufo labels of a 5-frame scene differ from run to run and between processes.)
+    """
     scene = _small_sim(frames=3)
     a = autolabel_scene(scene, "highway")
-    b = autolabel_scene(scene, AUTOLABEL_PRESETS["highway"].with_(dufo_num_threads=1))
+    b = autolabel_scene(scene, AUTOLABEL_PRESETS["highway"])
+    assert AUTOLABEL_PRESETS["highway"].dufo_num_threads == 1
     for fa, fb in zip(a.frames, b.frames):
         for name, arr in fa.arrays().items():
             assert arr.tobytes() == getattr(fb, name).tobytes(), name
@@ -459,3 +465,251 @@ def test_cli_on_real_av2_log(tmp_path):
             assert not g["dufo"][()][g["ground_mask"][()]].any()
     back = read_scene(out)
     assert [f.num_points for f in back.frames] == [99_229, 99_466]
+
+
+# --------------------------------------------------------------------------------------------
+# deviations from the reference (issue 10): each option pinned on constructed cases
+
+
+def _frame(points, *, x: float = 0.0, dt=None, lidar_id=None, ground=None, ts: int = 0,
+           ego_next=None, yaw: float = 0.0) -> Frame:
+    p = np.asarray(points, np.float64)
+    n = len(p)
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return Frame.build(timestamp_ns=ts, points=p, lidar_dt_s=np.zeros(n) if dt is None else dt,
+                       lidar_id=np.ones(n) if lidar_id is None else lidar_id,
+                       world_T_ego=se3(rot, (x, 0.0, 0.0)),
+                       ground_mask=np.zeros(n, bool) if ground is None else ground,
+                       ego_next_T_ego=ego_next)
+
+
+def test_reference_equivalent_and_deviations():
+    from himo_lib.autolabel.config import REFERENCE_VALUES
+
+    cfg = AUTOLABEL_PRESETS["highway"]
+    ref = cfg.reference_equivalent()
+    assert ref.deviations() == {}
+    for k, v in REFERENCE_VALUES.items():
+        assert getattr(ref, k) == v
+    # the defaults switch on the measured deviations; the reference constants stay
+    assert set(cfg.deviations()) == {"blind_nnd_ratio", "temporal_radius_m", "noise_inherit_m"}
+    assert (ref.nnd_tau_m, ref.tau1, ref.tau2, ref.dufo_resolution_m) == (0.32, 0.01, 0.05, 0.15)
+    assert ref.name == "highway" and AutoLabelConfig.from_json(ref.to_json()) == ref
+    for bad in ({"temporal_min_vote": 1.5}, {"blind_nnd_tau_m": 5.0}, {"blind_probe_m": 0.0},
+                {"dufo_origin_slices": -1}, {"blind_spacing_k": 0}, {"noise_inherit_m": -1.0}):
+        with pytest.raises(ConfigError):
+            cfg.with_(**bad)
+
+
+def test_sweep_ego_motion_and_per_firing_origins():
+    """``dufo_origin_slices``: the rays of each time slice start where the LiDAR was at the
+    slice's mean firing time (ego at 25 m/s: 2.5 m per 0.1 s sweep); 0 keeps the reference's one
+    origin at the sweep's reference pose."""
+    from himo_lib.autolabel.dufo import pose_fraction, sweep_ego_motion
+
+    dt = np.arange(40) * 0.0025  # 0 .. 97.5 ms
+    pts = np.c_[np.full(40, 20.0), np.linspace(-5, 5, 40), np.zeros(40)]
+    f0 = _frame(pts, x=0.0, dt=dt, ts=0, ego_next=se3(translation=(-2.5, 0, 0)))
+    f1 = _frame(pts, x=2.5, dt=dt, ts=100_000_000)  # no ego_next_T_ego: the poses are used
+    scene = Scene(frames=(f0, f1), sensor_period_s=0.1)
+    rel, span = sweep_ego_motion(scene, 0)
+    np.testing.assert_allclose(rel[:3, 3], [2.5, 0, 0])
+    assert span == pytest.approx(0.1)
+    rel1, span1 = sweep_ego_motion(scene, 1)  # the last frame repeats the previous motion
+    np.testing.assert_allclose(rel1[:3, 3], [2.5, 0, 0])
+    assert span1 == pytest.approx(0.1)
+    mount = np.array([1.35, 0.0, 2.0])
+    sel = np.arange(40)
+    cfg = AUTOLABEL_PRESETS["av2"]
+    runner = DufoRunner(scene, cfg, [f.ground_mask for f in scene.frames])
+    (idx, o), = runner._ray_groups(0, sel, mount)  # the reference: one group at the mount
+    np.testing.assert_array_equal(idx, sel)
+    np.testing.assert_allclose(o, mount)
+    runner = DufoRunner(scene, cfg.with_(dufo_origin_slices=4), [f.ground_mask for f in scene.frames])
+    groups = runner._ray_groups(0, sel, mount)
+    assert len(groups) == 4
+    np.testing.assert_array_equal(np.sort(np.concatenate([g[0] for g in groups])), sel)
+    for k, (idx, o) in enumerate(groups):
+        np.testing.assert_array_equal(idx, np.arange(10 * k, 10 * k + 10))  # 25 ms slices
+        mean_dt = dt[idx].astype(np.float32).astype(np.float64).mean()
+        np.testing.assert_allclose(o, mount + [25.0 * mean_dt, 0, 0], atol=1e-6)
+    # a turning ego: half the motion is half the yaw and half the translation
+    turn = se3(np.array([[np.cos(0.2), -np.sin(0.2), 0], [np.sin(0.2), np.cos(0.2), 0], [0, 0, 1]]),
+               (2.0, 0.4, 0.0))
+    half = pose_fraction(turn, 0.5)
+    np.testing.assert_allclose(half[:3, :3], se3(np.array([[np.cos(0.1), -np.sin(0.1), 0],
+                                                            [np.sin(0.1), np.cos(0.1), 0],
+                                                            [0, 0, 1]]))[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(half[:3, 3], [1.0, 0.2, 0.0])
+
+
+def test_blind_clusters_rule():
+    """Blind = at most ``max_seen`` of the cluster's probes seen empty; moving = more than
+    ``ratio`` with blind NND; near = centroid within ``max_range_m``."""
+    from himo_lib.autolabel.labels import blind_clusters
+
+    cluster = np.repeat(np.arange(1, 5), 10).astype(np.int16)  # 4 clusters of 10 points
+    seen = np.zeros(40, np.uint8)
+    nnb = np.zeros(40, bool)
+    nnb[0:3] = True               # c1: 0.3 > 0.2, nothing seen: blind and moving
+    seen[10:12] = 1               # c2: 0.2 seen > 0.1 -> DUFOMap saw it (not blind)
+    nnb[10:15] = True
+    seen[20] = 1                  # c3: 0.1 seen (= max_seen, still blind) but nnd 0.2 is not > 0.2
+    nnb[20:22] = True
+    nnb[30:40] = True             # c4: blind, moving, but far away (checked below)
+    pts = np.zeros((40, 3))
+    pts[30:40, 0] = 40.0
+    out = blind_clusters(cluster, seen, nnb, max_seen=0.1, ratio=0.2)
+    assert out.tolist() == [False, True, False, False, True]
+    out = blind_clusters(cluster, seen, nnb, max_seen=0.1, ratio=0.2, points=pts, max_range_m=35.0)
+    assert out.tolist() == [False, True, False, False, False]
+    # apply_label_fn: the blind cluster is labelled (shifted id), the reference rule alone is not
+    from himo_lib.autolabel import apply_label_fn
+
+    cfg = AUTOLABEL_PRESETS["highway"]
+    z8 = np.zeros(40, np.uint8)
+    lab = apply_label_fn(cfg, z8, cluster, cluster, z8, seen=seen, nnd_blind=nnb, points=pts)
+    assert lab.tolist() == [2] * 10 + [0] * 30
+    assert not apply_label_fn(cfg, z8, cluster, cluster, z8).any()  # no probes: reference rule
+    assert not apply_label_fn(cfg.with_(blind_nnd_ratio=0.0), z8, cluster, cluster, z8, seen=seen,
+                              nnd_blind=nnb).any()
+    assert not apply_label_fn(cfg.with_(label_fn="seflow_auto"), z8, cluster, cluster, z8, seen=seen,
+                              nnd_blind=nnb).any()
+
+
+def test_dufo_probe_seen():
+    """The probe 0.6 m in front of a surface is void (seen empty) where DUFOMap integrated rays
+    (a dense wall at 10 m), not where it could not (a wall at 60 m, beyond the 50 m ray range)."""
+    g = np.arange(-2.0, 2.0, 0.05)
+    yy, zz = np.meshgrid(g, g)
+    near = np.c_[np.full(yy.size, 10.0), yy.ravel(), zz.ravel() + 1.0]
+    far = np.c_[np.full(yy.size, 60.0), 6 * yy.ravel(), 6 * zz.ravel() + 1.0]
+    pts = np.r_[near, far]
+    frames = tuple(_frame(pts, x=0.001 * i, ts=i * 100_000_000) for i in range(2))
+    scene = Scene(frames=frames, sensor_period_s=0.1, attrs={"lidar_origins_m": json.dumps({"1": [0, 0, 1.0]})})
+    for cfg, expect in ((AUTOLABEL_PRESETS["av2"], True), (AUTOLABEL_PRESETS["av2"].with_(blind_nnd_ratio=0.0), False)):
+        runner = DufoRunner(scene, cfg, [f.ground_mask for f in scene.frames])
+        runner.segment_window(plan_windows(2, 160)[0])
+        assert (0 in runner.seen) == expect
+        if expect:
+            s = runner.seen[0]
+            assert s.dtype == np.uint8 and s.shape == (len(pts),)
+            assert s[:len(near)].mean() > 0.8, s[:len(near)].mean()
+            assert s[len(near):].sum() == 0
+
+
+def test_blind_nnd_spacing_factor():
+    """The blind rule's NND: ``d ≥ max(τ_b, κ · gap)`` with gap = the other sweep's distance to
+    its k-th neighbour at the match: a 0.5 m miss is motion against a 5 cm grid, sampling against
+    a 1 m grid."""
+    from scipy.spatial import cKDTree
+
+    from himo_lib.autolabel.core import _nnd_blind
+
+    cfg = AUTOLABEL_PRESETS["highway"]
+    for spacing, expect in ((0.05, True), (1.0, False)):
+        g = np.arange(0.0, 10.0, spacing)
+        other = np.c_[g, np.zeros_like(g), np.zeros_like(g)]
+        tree = cKDTree(other)
+        d, k = tree.query(np.array([[5.0, 0.5, 0.0]]), k=1)
+        d, k = np.atleast_1d(d), np.atleast_1d(k)
+        out = _nnd_blind(cfg, d, k, tree, 0.32, 4.4, np.zeros(1, bool))
+        assert out.tolist() == [expect]
+        assert _nnd_blind(cfg.with_(blind_spacing_factor=0.0), d, k, tree, 0.32, 4.4,
+                          np.zeros(1, bool)).tolist() == [True]  # the fixed threshold alone
+    assert _nnd_blind(cfg, np.array([0.5]), np.array([0]), cKDTree(np.zeros((5, 3)) + np.arange(5)[:, None]),
+                      0.32, 4.4, np.ones(1, bool)).tolist() == [False]  # ground never
+
+
+def _blob(center, n: int = 30, seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-0.5, 0.5, (n, 3)) + np.asarray(center, float)
+
+
+def test_persistent_clusters():
+    """A blind candidate persists when a candidate of the previous or next frame lies within the
+    radius of most of its points (after the ego motion: the ego drives 1 m per frame here)."""
+    from himo_lib.autolabel.temporal import persistent_clusters
+
+    a, b = _blob((10, 5, 1)), _blob((20, -5, 1), seed=1)
+    pts = np.r_[a, b]
+    frames = tuple(_frame(pts - [i, 0, 0], x=float(i), ts=i * 100_000_000) for i in range(3))
+    scene = Scene(frames=frames, sensor_period_s=0.1)
+    cl = np.r_[np.ones(30), 2 * np.ones(30)].astype(np.int16)
+    ground = [f.ground_mask for f in frames]
+    cand = [np.array([False, False, True]), np.array([False, True, True]), np.array([False, False, False])]
+    out = persistent_clusters(scene, ground, [cl] * 3, cand, 1.0, 0.3)
+    # cluster 1 is a candidate in frame 1 only: a one-off; cluster 2 in frames 0 and 1: persists
+    assert [m.tolist() for m in out] == [[False, False, True], [False, False, True], [False, False, False]]
+    assert [m.tolist() for m in persistent_clusters(scene, ground, [cl] * 3, cand, 0.0, 0.3)] == \
+        [m.tolist() for m in cand]
+
+
+def test_temporal_vote():
+    """A cluster the reference rule left static becomes dynamic when its points find a dynamic
+    cluster of the neighbouring frame within the radius and it has evidence of its own; the vote
+    is carried frame by frame (backward, then forward)."""
+    from himo_lib.autolabel.temporal import temporal_vote
+
+    obj, wall, lone = _blob((10, 0, 1)), _blob((10, 4, 1), seed=1), _blob((-10, 0, 1), seed=2)
+    pts = np.r_[obj, wall, lone]
+    n = 4
+    frames = tuple(_frame(pts - [0.5 * i, 0, 0], x=0.5 * i, ts=i * 100_000_000) for i in range(n))
+    scene = Scene(frames=frames, sensor_period_s=0.1)
+    cl = np.r_[np.ones(30), 2 * np.ones(30), 3 * np.ones(30)].astype(np.int16)
+    ground = [f.ground_mask for f in frames]
+    dufo = np.zeros(90, np.uint8)
+    dufo[:6] = 1      # the object: 0.2 of its points DUFO-dynamic (> temporal_min_ratio 0.1)
+    dufo[60:66] = 1   # the lone cluster has evidence too, but no dynamic neighbour
+    nnd = np.zeros(90, np.uint8)
+    labels = [np.zeros(90, np.int16) for _ in range(n)]
+    labels[n - 1][:30] = 2  # only the last frame's reference rule found the object
+    cfg = AUTOLABEL_PRESETS["highway"]
+    out = temporal_vote(scene, ground, [cl] * n, labels, [dufo] * n, [nnd] * n, cfg)
+    for lab in out:
+        assert lab.dtype == np.int16
+        assert lab[:30].tolist() == [2] * 30   # carried from frame 3 back to frame 0
+        assert not lab[30:].any()              # the wall (no evidence) and the lone cluster stay
+    weak = dufo.copy()
+    weak[3:6] = 0  # 0.1 of the object: not > temporal_min_ratio
+    out = temporal_vote(scene, ground, [cl] * n, labels, [weak] * n, [nnd] * n, cfg)
+    assert [int(l.any()) for l in out] == [0, 0, 0, 1]
+    out = temporal_vote(scene, ground, [cl] * n, labels, [dufo] * n, [nnd] * n,
+                        cfg.with_(temporal_radius_m=0.0))
+    assert [int(l.any()) for l in out] == [0, 0, 0, 1]  # off: the reference's labels
+    out = temporal_vote(scene, ground, [cl] * n, labels, [dufo] * n, [nnd] * n,
+                        cfg.with_(temporal_min_matched=31))
+    assert [int(l.any()) for l in out] == [0, 0, 0, 1]  # too few matches
+
+
+def test_inherit_noise():
+    from himo_lib.autolabel.temporal import inherit_noise
+
+    pts = np.array([[0, 0, 0], [0.2, 0, 0], [0.5, 0, 0], [5, 0, 0], [5.2, 0, 0], [0.1, 0.1, 0.0]], float)
+    cluster = np.array([1, 0, 0, 2, 0, 0], np.int16)
+    label = np.array([2, 0, 0, 0, 0, 0], np.int16)
+    ground = np.array([False, False, False, False, False, True])
+    out = inherit_noise(pts, ground, cluster, label, 0.3)
+    # 0.2 m from the dynamic point: inherits 2; 0.5 m: too far; near the static cluster: 0; ground: 0
+    assert out.tolist() == [2, 2, 0, 0, 0, 0]
+    assert inherit_noise(pts, ground, cluster, label, 0.0).tolist() == label.tolist()
+
+
+def test_reference_equivalent_labels_and_cluster_reuse(sim_scene, sim_labels):
+    """With every deviation off the label is the reference rule on the frame's own arrays;
+    ``clusters=`` reuses a run's HDBSCAN output and gives the same bytes."""
+    cfg = sim_labels.config.reference_equivalent()
+    ref = autolabel_scene(sim_scene, cfg, clusters=[fl.cluster for fl in sim_labels.frames])
+    for fl in ref.frames:
+        np.testing.assert_array_equal(fl.label, seflowpp_auto(fl.dufo, fl.cluster, fl.nnd,
+                                                              tau1=cfg.tau1, tau2=cfg.tau2))
+    again = autolabel_scene(sim_scene, sim_labels.config, clusters=[fl.cluster for fl in sim_labels.frames])
+    for a, b in zip(again.frames, sim_labels.frames):
+        for name, arr in a.arrays().items():
+            assert arr.tobytes() == getattr(b, name).tobytes(), name
+    # the deviations only add dynamic clusters on this scene: the default labels more
+    n_ref = sum(int((fl.label > 0).sum()) for fl in ref.frames)
+    n_def = sum(int((fl.label > 0).sum()) for fl in sim_labels.frames)
+    assert n_def >= n_ref
+    with pytest.raises(InputError, match="clusters"):
+        autolabel_scene(sim_scene, cfg, clusters=[fl.cluster for fl in sim_labels.frames][:2])
