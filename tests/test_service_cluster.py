@@ -209,8 +209,10 @@ def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
         j = _wait_job(c.url, r.json()["id"], timeout=120)
         assert j["state"] == "failed" and j["error"]["code"] == "timeout", j
         assert "time limit" in j["error"]["problem"]
+        # the worker goes on: a job far inside the limit on any machine load (`none` flow)
         small = simulate("av2", frames=2, seed=61, column_scale=0.05)
-        r = httpx.post(c.url + "/v1/undistort", params={"wait": 60}, content=wire.encode_scene(small, wire.ARRAYS),
+        r = httpx.post(c.url + "/v1/undistort", params={"wait": 60, "estimator": "none"},
+                       content=wire.encode_scene(small, wire.ARRAYS),
                        headers={"content-type": wire.ARRAYS}, timeout=90)
         assert r.status_code == 200, r.text
     finally:
