@@ -70,13 +70,13 @@ class AutoLabelConfig:
             to 2.5 m (highway, 25 m/s) during the sweep. S ≥ 1: the sweep is cut into S time
             slices by ``lidar_dt_s`` and each slice's rays start at the mount's position at the
             slice's mean firing time (the ego pose interpolated towards the next frame's; see
-            :func:`himo_lib.autolabel.dufo.sweep_ego_motion`). Default 0: measured no gain
-            (highway truck, 15 frames: ``dufo`` recall 0.715 → 0.710 with 10 slices, ``label``
-            recall 0.913 → 0.913 / 0.920 with 10 / 4 slices; urban truck 0.624 → 0.624): the
-            endpoints are already right (points are ego-compensated) and DUFOMap's hit
-            inflation protects them, so a shifted origin only tilts the free-space cone a little.
-            The origin error is not what limits DUFOMap's recall; its unknown inflation
-            (``dufo_d_p``) is, see the blind rule below.
+            :func:`himo_lib.autolabel.dufo.sweep_ego_motion`). Default 8 (origins within
+            25 m/s · 0.1 s / 16 ≈ 0.16 m, about a voxel): measured (15-frame scenes, other
+            deviations on) urban truck seed 1 ``label`` precision 0.946 → 0.997 (``dufo``
+            0.880 → 0.905: the turning truck's trailer LiDARs, 17 m behind the cab, carved free
+            space through parked cars from the wrong place), everything else within ±0.001
+            (highway truck seed 0 recall 0.913 → 0.913 reference rule). Cost: S ``run`` calls
+            per LiDAR instead of one, the same points.
         fallback_sensor_height_m: when the scene does not record ``lidar_origins_m``, every
             LiDAR's ray origin is taken as the ego origin lifted by this height (see
             :func:`himo_lib.autolabel.dufo.sensor_origins`).
@@ -109,37 +109,42 @@ class AutoLabelConfig:
     Deviations from the reference (:mod:`himo_lib.autolabel.temporal`; ``seflowpp_auto`` only,
     except noise inheritance). Each is an option; :meth:`reference_equivalent` switches them all
     off (:data:`REFERENCE_VALUES`) and then the labels are the reference's. The defaults were
-    chosen on the simulator (``benchmarks/autolabel.py``, ``docs/autolabel-results.md``: 15-frame
-    scenes, seed 0, label precision / recall within 35 m over all frames, reference first):
-    highway av2 1.000/0.987 → 0.998/0.990, highway truck 1.000/0.913 → 1.000/0.952, urban av2
-    0.959/0.963 → 0.931/0.984, urban truck 0.901/0.624 → 0.908/0.924.
+    chosen on the simulator (exploration on 15-frame scenes, seeds 0 and 1, label precision /
+    recall within 35 m over all frames; the final figures, reference vs default, are the
+    benchmark's: ``benchmarks/autolabel.py``, ``docs/autolabel-results.md``).
 
         blind_nnd_ratio: the **blind rule**, 0 = off. DUFOMap can only call a voxel dynamic
             where one sweep's rays pass within about a voxel of each other (``dufo_d_p = 1``
-            erodes every free region next to space that sweep did not observe); a LiDAR with
-            1.45° between beams (the truck rig's Ouster-like units) carves nothing beyond ~6 m
-            at 0.15 m voxels, so the reference rule (which needs ``r_dufo > τ1``) never fires
-            there: urban truck ``dufo`` recall 0.44, ``label`` 0.62. A cluster is *blind* when
-            at most ``blind_max_seen`` (0.1) of its points have free space carved
+            erodes every free region next to space that sweep did not observe; checked on
+            constructed clouds: rays 1.5 voxels apart carve nothing, however many sweeps); a
+            LiDAR with 1.45° between beams (the truck rig's Ouster-like units) carves nothing
+            beyond ~6 m at 0.15 m voxels, so the reference rule (which needs ``r_dufo > τ1``)
+            never fires there: urban truck ``dufo`` recall 0.44, ``label`` 0.62. A cluster is
+            *blind* when at most ``blind_max_seen`` (0.1) of its points have free space carved
             ``blind_probe_m`` (0.6 m) in front of them towards their LiDAR (the DUFOMap map is
             queried there); a blind cluster within ``blind_max_range_m`` (35 m, centroid, xy)
-            whose points move by NND for more than ``blind_nnd_ratio`` (0.2) of them, and that
-            is a blind candidate again near the same place in the previous or next frame
+            whose points move by NND for more than ``blind_nnd_ratio`` of them, and that is a
+            blind candidate again near the same place in the previous or next frame
             (``blind_persist_m`` 1.0 m, more than ``blind_persist_fraction`` 0.3 of its points),
             is dynamic. NND here is ``d ≥ max(blind_nnd_tau_m, blind_spacing_factor · gap)``
             with τ = 0.32 m per 0.1 s (the Scania τ_d, whatever the preset) and gap = the other
             sweep's distance to its ``blind_spacing_k``-th (3rd) neighbour at the match (a
-            sparse sweep samples a static surface elsewhere each time). Measured (seed 0,
-            15 frames, the other deviations on): urban truck recall 0.795 without the rule →
-            0.924; the guards keep static structures out (without the spacing term highway truck
-            gained 833 static points within 35 m, without the range limit highway av2's
-            all-range precision fell from 0.999 to 0.961 (far guard rails), without persistence
-            a sparse 0.3-column test scene had 2.6 % of its static structures labelled instead
-            of 0.6 %). Default 0.2.
+            sparse sweep samples a static surface elsewhere each time). Measured (15 frames,
+            all frames, the other deviations on): urban truck seed 0 recall 0.847 without the
+            rule → 0.924 with ratio 0.2; seed 1 0.860 (ratio 0.2) → 0.952 (ratio 0.1) at the
+            same precision 0.946, highway truck seed 1 0.945 → 0.983 (precision 0.993 →
+            0.977), av2 rig unchanged (it sees its movers). The guards keep static structures
+            out: without the range limit highway av2's all-range precision fell 0.999 → 0.961
+            (far guard rails); without the spacing term highway truck gained ~500 more static
+            points within 35 m; without persistence a sparse 0.3-column test scene had 2.6 % of
+            its static structures labelled (0.6 % with it). Default 0.1.
         blind_nnd_tau_m, blind_max_seen, blind_probe_m, blind_max_range_m,
         blind_spacing_factor, blind_spacing_k, blind_persist_m, blind_persist_fraction: the blind
             rule's settings above (``blind_spacing_factor`` 0 = the fixed τ alone,
             ``blind_persist_m`` 0 = no persistence test).
+        temporal_votes_blind: let the blind rule's clusters vote in the temporal vote too.
+            Default False: measured +0.003 recall (urban truck seed 1), and it would carry a
+            blind-rule mistake through the sequence.
         temporal_radius_m: the **temporal cluster vote**, 0 = off: a cluster the reference rule
             left static becomes dynamic when more than ``temporal_min_vote`` (0.5) of its
             ``temporal_min_matched`` (≥ 10) points that find a clustered point of frame i ± 1
@@ -148,10 +153,13 @@ class AutoLabelConfig:
             DUFOMap never saw a position empty: a lorry alongside a truck is ``dufo``-blind in
             the first frames) and objects NND misses (sliding along their own side). Only the
             reference rule's (and the vote's own) decisions vote, never the blind rule's.
-            Measured: highway truck recall 0.913 → 0.950 (vote alone, r = 0.3; 0.5 and 1.0 m
-            give the same); ``temporal_min_ratio`` 0.05 let static structures merged into a
-            moving car's cluster in some frames carry the label into the others (urban av2
-            precision 0.894), 0.1 keeps 0.931. Default 0.3 m.
+            Measured (seed 0, 15 frames, all frames): highway truck recall 0.913 → 0.950 (vote
+            alone, r = 0.3; 0.5 and 1.0 m give the same), urban truck 0.726 → 0.924 and urban av2
+            0.966 → 0.984 (with the blind rule, ratio 0.2); ``temporal_min_ratio`` 0.05 let
+            static structures merged into a moving car's cluster in some frames carry the label
+            into the others (urban av2 precision 0.895, recall 0.994), 0.1 keeps 0.931 (0.958
+            without the vote: the vote costs urban av2 2.7 points of precision, mostly slow
+            movers and merged clusters). Default 0.3 m.
         temporal_min_matched, temporal_min_vote, temporal_min_ratio: the vote's settings.
         noise_inherit_m: HDBSCAN noise points (non-ground, ``cluster == 0``) take the label of
             the nearest clustered point within this distance; 0 = off. Recovers ~0.1-0.3 % of
@@ -178,7 +186,7 @@ class AutoLabelConfig:
     dufo_max_range_m: float = 50.0
     dufo_num_threads: int = 1
     fallback_sensor_height_m: float = 1.7
-    dufo_origin_slices: int = 0
+    dufo_origin_slices: int = 8
     window_frames: int = DEFAULT_WINDOW_FRAMES
     # HDBSCAN
     cluster_min_size: int = 20
@@ -202,8 +210,9 @@ class AutoLabelConfig:
     temporal_min_matched: int = 10
     temporal_min_vote: float = 0.5
     temporal_min_ratio: float = 0.1
+    temporal_votes_blind: bool = False
     noise_inherit_m: float = 0.3
-    blind_nnd_ratio: float = 0.2
+    blind_nnd_ratio: float = 0.1
     blind_nnd_tau_m: float = 0.32
     blind_max_seen: float = 0.1
     blind_probe_m: float = 0.6

@@ -12,18 +12,26 @@ dataset            dtype   meaning
 ``label``          int16   the label function's output: 0 static, ≥ 2 dynamic cluster id (:mod:`.labels`)
 =================  ======  =====================================================================
 
+``label`` is the label function's output refined at the scene level where the config asks for it
+(the default does; :meth:`AutoLabelConfig.reference_equivalent` does not): the temporal cluster
+vote, the blind rule and noise inheritance of :mod:`.temporal` (see :func:`_refine`).
+
 Every array has one row per input point, in the input's order. The labels are deterministic: the
-same scene and config give byte-identical arrays (DUFOMap's set operations do not depend on thread
-timing, hdbscan runs with a fixed job count, the KD-tree is exact).
+same scene and config give byte-identical arrays (DUFOMap single-threaded by default: with
+several threads dufomap 1.1.1 is not; hdbscan runs with a fixed job count; the KD-trees are exact
+and every scene-level pass runs in a fixed order).
 
 Ground: ``frame.ground_mask`` when the frame has one, else :func:`himo_lib.ground.ground_mask_grid`
 on the ego-frame points (the reference runs linefit there).
 
-Cost (measured on a shared 2-core VM, CPU seconds per frame, which contention does not inflate;
-wall time was 1.5-2.5x that under load): simulated av2 rig (96k points, 70k non-ground) DUFOMap
-0.66 s, ``cluster`` 8.4 s, ``dufocluster`` 1.8 s (24k DUFO points), NND 0.6 s; the real AV2 sweep
-(99k points, 82k non-ground) DUFOMap 0.8 s, ``cluster`` 8.0 s, NND 0.4 s. HDBSCAN on all
-non-ground points dominates, as in the reference (1.6 s per 85k-point frame on its desktop).
+Cost (``benchmarks/autolabel.py``, median wall seconds per frame on a shared 2-core VM at load
+~3, defaults): simulated av2 rig highway (96k points, 69k non-ground) DUFOMap 0.74, ``cluster``
+5.9, ``dufocluster`` 2.0, NND 0.78, label function + scene-level refinements 0.19, total 9.6;
+truck rig city (154k points, 98k non-ground) 1.21 / 7.7 / 0.6 / 0.48 / 0.17, total 10.4; the real
+AV2 sweep (99k points, 82k non-ground) 0.71 / 6.1 / 0.0 / 0.21 / 0.10, total 7.1. The deviations
+cost ~0.1-0.4 s of DUFOMap (single thread, 8 origin slices, probes) and ~0.2 s of refinements
+per frame. HDBSCAN on all non-ground points dominates, as in the reference (1.6 s per 85k-point
+frame on its desktop).
 """
 
 from __future__ import annotations
@@ -301,21 +309,30 @@ def _refine(scene: Scene, config: AutoLabelConfig, ground: list[np.ndarray], res
     3. HDBSCAN noise points inherit their nearest clustered neighbour's label.
     """
     labels = [pending[i][0] for i in range(len(results))]
-    if config.temporal_radius_m > 0:
-        labels = temporal_vote(scene, ground, [r.cluster for r in results], labels,
-                               [r.dufo for r in results], [r.nnd for r in results], config)
+    clusters = [r.cluster for r in results]
+
+    def vote(labels):
+        if config.temporal_radius_m <= 0:
+            return labels
+        return temporal_vote(scene, ground, clusters, labels, [r.dufo for r in results],
+                             [r.nnd for r in results], config)
+
+    if not config.temporal_votes_blind:
+        labels = vote(labels)
     if config.label_fn == "seflowpp_auto" and config.blind_nnd_ratio > 0:
         cand = [blind_clusters(r.cluster, pending[i][1], pending[i][2], max_seen=config.blind_max_seen,
                                ratio=config.blind_nnd_ratio, points=scene.frames[i].points,
                                max_range_m=config.blind_max_range_m)
                 for i, r in enumerate(results)]
-        cand = persistent_clusters(scene, ground, [r.cluster for r in results], cand,
-                                   config.blind_persist_m, config.blind_persist_fraction)
+        cand = persistent_clusters(scene, ground, clusters, cand, config.blind_persist_m,
+                                   config.blind_persist_fraction)
         for i, (r, m) in enumerate(zip(results, cand)):
             c = np.asarray(r.cluster).astype(np.int64)
             add = m[c] & (labels[i] == 0)
             labels[i] = labels[i].copy()
             labels[i][add] = shift_cluster_id(c[add])
+    if config.temporal_votes_blind:
+        labels = vote(labels)
     if config.noise_inherit_m > 0:
         labels = [inherit_noise(f.points, g, r.cluster, lab, config.noise_inherit_m)
                   for f, g, r, lab in zip(scene.frames, ground, results, labels)]
