@@ -270,9 +270,11 @@ def _precision_recall(scene: Scene, labels: AutoLabels, name: str) -> tuple[floa
 def test_sim_scene_labels(sim_scene, sim_labels):
     """Moving vehicles are mostly dynamic, static structures mostly not.
 
-    Measured (av2 rig, column_scale 0.3, 5 frames, highway preset): dufo precision 1.00 / recall
-    0.39, label precision 1.00 / recall 0.77 (full resolution: 1.00 / 0.53 and 1.00 / 0.96); DUFOMap cannot see a vehicle driving away from the
-    sensor as dynamic in the last frames (its new position was never seen free), which the label
+    Measured (av2 rig, column_scale 0.3, 5 frames, highway preset, defaults): dufo precision
+    1.00 / recall 0.41, label precision 0.994 / recall 0.80, 0.8 % of the static structures
+    labelled (reference-equivalent: label 1.00 / 0.77, 0 %; full resolution, 12 frames: see
+    docs/autolabel-results.md). DUFOMap cannot see a vehicle driving away from the sensor as
+    dynamic in the last frames (its new position was never seen empty), which the label
     function's cluster vote partly recovers through NND.
     """
     assert sim_labels.config.name == "highway"  # the simulator's eval_preset
@@ -493,7 +495,8 @@ def test_reference_equivalent_and_deviations():
     for k, v in REFERENCE_VALUES.items():
         assert getattr(ref, k) == v
     # the defaults switch on the measured deviations; the reference constants stay
-    assert set(cfg.deviations()) == {"blind_nnd_ratio", "temporal_radius_m", "noise_inherit_m"}
+    assert set(cfg.deviations()) == {"blind_nnd_ratio", "temporal_radius_m", "noise_inherit_m",
+                                     "dufo_origin_slices"}
     assert (ref.nnd_tau_m, ref.tau1, ref.tau2, ref.dufo_resolution_m) == (0.32, 0.01, 0.05, 0.15)
     assert ref.name == "highway" and AutoLabelConfig.from_json(ref.to_json()) == ref
     for bad in ({"temporal_min_vote": 1.5}, {"blind_nnd_tau_m": 5.0}, {"blind_probe_m": 0.0},
@@ -521,7 +524,7 @@ def test_sweep_ego_motion_and_per_firing_origins():
     assert span1 == pytest.approx(0.1)
     mount = np.array([1.35, 0.0, 2.0])
     sel = np.arange(40)
-    cfg = AUTOLABEL_PRESETS["av2"]
+    cfg = AUTOLABEL_PRESETS["av2"].reference_equivalent()
     runner = DufoRunner(scene, cfg, [f.ground_mask for f in scene.frames])
     (idx, o), = runner._ray_groups(0, sel, mount)  # the reference: one group at the mount
     np.testing.assert_array_equal(idx, sel)
@@ -567,7 +570,7 @@ def test_blind_clusters_rule():
     # apply_label_fn: the blind cluster is labelled (shifted id), the reference rule alone is not
     from himo_lib.autolabel import apply_label_fn
 
-    cfg = AUTOLABEL_PRESETS["highway"]
+    cfg = AUTOLABEL_PRESETS["highway"].with_(blind_nnd_ratio=0.2)  # the ratio used above
     z8 = np.zeros(40, np.uint8)
     lab = apply_label_fn(cfg, z8, cluster, cluster, z8, seen=seen, nnd_blind=nnb, points=pts)
     assert lab.tolist() == [2] * 10 + [0] * 30
@@ -713,3 +716,31 @@ def test_reference_equivalent_labels_and_cluster_reuse(sim_scene, sim_labels):
     assert n_def >= n_ref
     with pytest.raises(InputError, match="clusters"):
         autolabel_scene(sim_scene, cfg, clusters=[fl.cluster for fl in sim_labels.frames][:2])
+
+
+def test_refine_order_and_temporal_votes_blind():
+    """``_refine``: the blind rule's (persistent) clusters are added, and they vote in the
+    temporal vote only with ``temporal_votes_blind``."""
+    from himo_lib.autolabel.core import FrameLabels, _refine
+
+    obj = _blob((10, 0, 1))
+    frames = tuple(_frame(obj - [0.5 * i, 0, 0], x=0.5 * i, ts=i * 100_000_000) for i in range(3))
+    scene = Scene(frames=frames, sensor_period_s=0.1)
+    ground = [f.ground_mask for f in frames]
+    cl = np.ones(30, np.int16)
+    zero8 = np.zeros(30, np.uint8)
+    dufo2 = zero8.copy()
+    dufo2[:6] = 1  # frame 2: own evidence (0.2 > temporal_min_ratio) but not blind
+    seen = [np.zeros(30, np.uint8), np.zeros(30, np.uint8), np.ones(30, np.uint8)]
+    nnb = [np.ones(30, bool), np.ones(30, bool), np.zeros(30, bool)]  # frames 0, 1: blind movers
+    results = [FrameLabels(key=f.key, dufo=d, cluster=cl, dufocluster=cl, nnd=zero8,
+                           label=np.zeros(30, np.int16))
+               for f, d in zip(frames, (zero8, zero8, dufo2))]
+    pending = {i: (np.zeros(30, np.int16), seen[i], nnb[i]) for i in range(3)}
+    cfg = AUTOLABEL_PRESETS["highway"]
+    out = _refine(scene, cfg, ground, results, pending)
+    assert [int((r.label == 2).sum()) for r in out] == [30, 30, 0]
+    out = _refine(scene, cfg.with_(temporal_votes_blind=True), ground, results, pending)
+    assert [int((r.label == 2).sum()) for r in out] == [30, 30, 30]
+    out = _refine(scene, cfg.with_(blind_persist_fraction=1.0), ground, results, pending)
+    assert [int(r.label.any()) for r in out] == [0, 0, 0]  # nothing persists: no blind labels
