@@ -147,6 +147,24 @@ class _FrameData:
 
 
 @dataclass
+class _Neighbour:
+    """One neighbour frame of a window, with the work every cluster of frame t shares."""
+
+    data: _FrameData
+    nb_T_cur: np.ndarray
+    cur_T_nb: np.ndarray
+    offset: float  # seconds from frame t's start to the neighbour's start
+    #: (N, 3) float64 the neighbour's points in frame t's ego frame
+    pts_cur: np.ndarray
+    #: (N,) label of the nearest frame-t point within ``static_screen_m``, −1 where none: both the
+    #: reverse static screen and every cluster's "votable" mask (module doc, steps 9–10) read it
+    near_label: np.ndarray
+
+    def __iter__(self):  # unpacks as (data, nb_T_cur, cur_T_nb, offset)
+        return iter((self.data, self.nb_T_cur, self.cur_T_nb, self.offset))
+
+
+@dataclass
 class _Region:
     """Neighbour-frame points near one cluster, in frame t's ego frame."""
 
@@ -265,8 +283,8 @@ class RigidFlowEstimator:
         for nb, nb_T_cur in ((window.next, window.next_T_cur),
                              (window.prev, None if window.cur_T_prev is None else inv_se3(window.cur_T_prev))):
             if nb is not None and nb_T_cur is not None:
-                nbs.append((self._data(nb), nb_T_cur, inv_se3(nb_T_cur),
-                            (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
+                nbs.append(self._neighbour(d0, self._data(nb), nb_T_cur,
+                                           (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
 
         k = int(labels.max()) if labels.size else 0
         priors = self._priors(window, d0, k)
@@ -324,6 +342,17 @@ class RigidFlowEstimator:
         motions = ObjectMotions(cluster, np.asarray(transforms, np.float64).reshape(-1, 4, 4))
         return FlowEstimate(residual, dynamic, motions)
 
+    def _neighbour(self, d0: _FrameData, dn: _FrameData, nb_T_cur: np.ndarray,
+                   offset: float) -> _Neighbour:
+        cur_T_nb = inv_se3(nb_T_cur)
+        pts_cur = transform_points(cur_T_nb, dn.points).astype(np.float64)
+        near_label = np.full(pts_cur.shape[0], -1, np.int64)
+        if pts_cur.shape[0] and d0.points.shape[0]:
+            d, j = d0.tree.query(pts_cur, k=1, distance_upper_bound=self.cfg.static_screen_m)
+            hit = np.isfinite(d)
+            near_label[hit] = d0.labels[j[hit]]
+        return _Neighbour(dn, nb_T_cur, cur_T_nb, offset, pts_cur, near_label)
+
     def _priors(self, window: FrameWindow, d0: _FrameData, k: int) -> dict[int, Twist]:
         """Motion priors per frame-t cluster from the objects estimated on frame t−1 (when this
         estimator did so, i.e. when frames are processed in order, as every path of this project
@@ -352,19 +381,17 @@ class RigidFlowEstimator:
     def _reverse_screen(self, d0: _FrameData, nbs, k: int) -> np.ndarray:
         """(k + 1,) per frame-t cluster: the largest fraction, over the neighbour-frame clusters
         touching it, of points without a frame-t partner within ``static_screen_m``."""
-        cfg = self.cfg
         out = np.zeros(k + 1)
-        for dn, _, cur_T_nb, _ in nbs:
+        for nb in nbs:
+            dn = nb.data
             if not dn.points.shape[0] or not d0.points.shape[0]:
                 continue
-            d, j = d0.tree.query(transform_points(cur_T_nb, dn.points), k=1,
-                                 distance_upper_bound=cfg.static_screen_m)
-            near = np.isfinite(d)
+            near = nb.near_label >= 0
             kn = int(dn.labels.max())
             cnt = np.bincount(dn.labels, minlength=kn + 1)
             far = np.bincount(dn.labels, weights=(~near).astype(float), minlength=kn + 1)
             frac = far / np.maximum(cnt, 1)
-            cur_lab = d0.labels[j[near]]
+            cur_lab = nb.near_label[near]
             keep = cur_lab <= k
             np.maximum.at(out, cur_lab[keep], frac[dn.labels[near][keep]])
         return out
@@ -389,12 +416,12 @@ class RigidFlowEstimator:
             # only region points that can be within 2·g of the cluster under either hypothesis
             near = r.points[_box_mask(r.points, a, 2 * g)]
             if near.shape[0]:
-                d, _ = cKDTree(near).query(a, k=1, distance_upper_bound=2 * g)
+                d, _ = _tree(near).query(a, k=1, distance_upper_bound=2 * g)
                 d_static = np.minimum(d_static, d)
             bm = m.at0(r.points, r.times)
             near = bm[_box_mask(bm, am, 2 * g)]
             if near.shape[0]:
-                d, _ = cKDTree(near).query(am, k=1, distance_upper_bound=2 * g)
+                d, _ = _tree(near).query(am, k=1, distance_upper_bound=2 * g)
                 d_moving = np.minimum(d_moving, d)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
@@ -437,7 +464,8 @@ class RigidFlowEstimator:
         centre = 0.5 * (a.min(axis=0) + a.max(axis=0))
         radius = 0.5 * float(np.linalg.norm(a.max(axis=0) - a.min(axis=0)))
         regions = []
-        for dn, nb_T_cur, cur_T_nb, offset in nbs:
+        for nb in nbs:
+            dn, nb_T_cur, offset = nb.data, nb.nb_T_cur, nb.offset
             # the object's points in the neighbour sweep fire at about the same phase, so half a
             # period of phase drift on top of the frame offset bounds how far it can have moved
             reach = radius + cfg.max_speed_mps * (abs(offset) + 0.5 * T) + cfg.inlier_m
@@ -445,14 +473,11 @@ class RigidFlowEstimator:
             if len(idx) < cfg.min_cluster_points:
                 continue
             idx = np.asarray(idx)
-            pts = transform_points(cur_T_nb, dn.points[idx]).astype(np.float64)
+            pts = nb.pts_cur[idx]
             votable = None
-            if own is not None:
-                tree, labels, lab = own
-                d, j = tree.query(pts, k=1, distance_upper_bound=cfg.static_screen_m)
-                hit = np.isfinite(d)
-                votable = ~hit
-                votable[hit] = labels[j[hit]] == lab
+            if own is not None:  # no frame-t point near, or only points of this very cluster
+                near = nb.near_label[idx]
+                votable = (near < 0) | (near == own[2])
             regions.append(_Region(pts, dn.times[idx] + offset, dn.labels[idx], votable))
         return regions
 
@@ -489,7 +514,7 @@ class RigidFlowEstimator:
         score_split = split if not regions or cfg.intra_in_score else None
         if len(cands) > cfg.exact_candidates + 1 and views:
             # cheap pre-selection: one-directional score on the neighbours' own KD-trees
-            quick = [self._quick_cost(v, views, sub) for v in cands[1:]]
+            quick = self._quick_costs(cands[1:], views, sub)
             keep = np.argsort(quick)[: cfg.exact_candidates] + 1
             cands = [cands[0]] + [cands[i] for i in keep]
         centre = a.mean(axis=0)
@@ -612,8 +637,9 @@ class RigidFlowEstimator:
     def _score(self, d_list) -> float:
         """Outlier fraction plus the tie-breaking mean truncated distance, of distance arrays."""
         g = self.cfg.inlier_m
-        out = np.mean([np.mean(~np.isfinite(d)) for d in d_list])
-        dist = np.mean([np.mean(np.minimum(d, g)) for d in d_list]) / g
+        n = len(d_list)
+        out = sum((d.size - np.count_nonzero(np.isfinite(d))) / d.size for d in d_list) / n
+        dist = sum(float(np.minimum(d, g).mean()) for d in d_list) / n / g
         return float(out + self.cfg.tie_weight * dist)
 
     @staticmethod
@@ -628,22 +654,40 @@ class RigidFlowEstimator:
 
     def _quick_cost(self, v, views, sub) -> float:
         """One-directional outlier score of v against the neighbours' own KD-trees (no rebuild)."""
-        g = self.cfg.inlier_m
-        terms = []
-        for view in views:
-            d, _ = view[0].query(self._predict(view, v, sub), k=1, distance_upper_bound=g)
-            terms.append(self._score([d]))
-        return float(np.mean(terms))
+        return self._quick_costs([v], views, sub)[0]
+
+    def _quick_costs(self, vs, views, sub) -> list[float]:
+        """:meth:`_quick_cost` of every velocity in ``vs``, one KD-tree query per neighbour frame."""
+        g, tie = self.cfg.inlier_m, self.cfg.tie_weight
+        terms = np.zeros((len(vs), len(views)))
+        for i, view in enumerate(views):
+            pred = np.stack([self._predict(view, v, sub) for v in vs])  # (C, S, 3)
+            d, _ = view[0].query(pred.reshape(-1, 3), k=1, distance_upper_bound=g)
+            d = d.reshape(len(vs), -1)
+            out = (d.shape[1] - np.count_nonzero(np.isfinite(d), axis=1)) / d.shape[1]
+            terms[:, i] = out + tie * (np.minimum(d, g).mean(axis=1) / g)
+        return [float(np.mean(t)) for t in terms]
 
     def _local(self, bp: np.ndarray, labels: np.ndarray, ap: np.ndarray) -> np.ndarray:
         """Rows of the neighbour-frame points that can belong to the object at ``ap``: the whole
         neighbour-frame clusters touching its box, cropped to the box grown by ``local_margin_m``.
         Whole clusters keep the object's *ends*, which fix its motion along a long side."""
-        touch = _box_mask(bp, ap, self.cfg.inlier_m)
+        g, margin = self.cfg.inlier_m, self.cfg.local_margin_m
+        lo, hi = ap.min(axis=0), ap.max(axis=0)
+        # crop once to the larger box, then test the smaller one on the crop only
+        big = max(g, margin)
+        rows = np.nonzero(((bp >= lo - big) & (bp <= hi + big)).all(axis=1))[0]
+        crop = bp[rows]
+        touch = ((crop >= lo - g) & (crop <= hi + g)).all(axis=1)
         if not touch.any():
             return np.zeros(0, np.int64)
-        near = _box_mask(bp, ap, self.cfg.local_margin_m)
-        return np.nonzero(near & np.isin(labels, np.unique(labels[touch])))[0]
+        lab = labels[rows]
+        hit = np.zeros(int(lab.max()) + 1, bool)  # the labels touching the box, as a lookup table
+        hit[lab[touch]] = True
+        keep = hit[lab]
+        if margin < g:
+            keep &= ((crop >= lo - margin) & (crop <= hi + margin)).all(axis=1)
+        return rows[keep]
 
     def _cost(self, m: Twist, a, ta, regions, split, sub) -> float:
         """Exact score of motion m (module doc, step 5): both directions between the cluster and
@@ -659,10 +703,10 @@ class RigidFlowEstimator:
                 terms.append(1.0 + self.cfg.tie_weight)
                 continue
             bl = bp[loc]
-            d_ab, _ = cKDTree(bl).query(ap[sub], k=1, distance_upper_bound=g)
+            d_ab, _ = _tree(bl).query(ap[sub], k=1, distance_upper_bound=g)
             if bl.shape[0] > sub.size:
                 bl = bl[np.linspace(0, bl.shape[0] - 1, sub.size).astype(np.int64)]
-            d_ba, _ = cKDTree(ap).query(bl, k=1, distance_upper_bound=g)
+            d_ba, _ = _tree(ap).query(bl, k=1, distance_upper_bound=g)
             terms.append(self._score([d_ab, d_ba]))
         if split is not None:
             _, _, d = self._intra_pairs(ap, split, g)
@@ -674,8 +718,8 @@ class RigidFlowEstimator:
         """Nearest neighbours between the early and the late points of the cluster: for every
         point i its nearest point j of the other half and the distance (inf beyond ``gate``)."""
         early, late = split
-        d1, j1 = cKDTree(ap[late]).query(ap[early], k=1, distance_upper_bound=gate)
-        d2, j2 = cKDTree(ap[early]).query(ap[late], k=1, distance_upper_bound=gate)
+        d1, j1 = _tree(ap[late]).query(ap[early], k=1, distance_upper_bound=gate)
+        d2, j2 = _tree(ap[early]).query(ap[late], k=1, distance_upper_bound=gate)
         i = np.concatenate([early, late])
         j = np.concatenate([late[np.minimum(j1, late.size - 1)], early[np.minimum(j2, early.size - 1)]])
         return i, j, np.concatenate([d1, d2])
@@ -703,11 +747,11 @@ class RigidFlowEstimator:
         n_par = 3 if cfg.yaw_rate else 2
         for gate in np.linspace(1.0, cfg.inlier_m, cfg.icp_iters):
             ap = m.at0(a, ta)
-            a_tree = cKDTree(ap)
+            a_tree = _tree(ap)
             pair_sets = []
             for pb, tb in locals_:
                 bp = m.at0(pb, tb)
-                d, j = cKDTree(bp).query(ap, k=1, distance_upper_bound=gate)
+                d, j = _tree(bp).query(ap, k=1, distance_upper_bound=gate)
                 ok = np.isfinite(d)
                 pair_sets.append((a[ok], ta[ok], pb[j[ok]], tb[j[ok]], 1.0))
                 d, j = a_tree.query(bp, k=1, distance_upper_bound=gate)
@@ -792,6 +836,12 @@ def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
     graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(occupied.size, occupied.size))
     _, labels = connected_components(graph.tocsr(), directed=False)
     return labels[inverse.reshape(-1)].astype(np.int64) + 1
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    """A KD-tree for a few queries of a small point set (a cluster, its local region): the
+    unbalanced, uncompacted build costs about half and finds the same nearest distances."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def _box_mask(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:
