@@ -11,6 +11,7 @@ $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PY) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet --upgrade pip
 	$(VENV)/bin/python -m pip install --quiet -e '.[all]'
+	$(VENV)/bin/python -m himo_lib.estimators._kernels  # compile the numba kernels once (disk cache)
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -73,6 +73,7 @@ from ..errors import ConfigError
 from ..geometry import inv_se3, transform_points
 from ..ground import ground_mask_grid
 from ..types import Frame
+from . import _kernels as _k
 from .base import FlowEstimate, FrameWindow, ObjectMotions
 
 __all__ = ["RigidConfig", "RigidFlowEstimator", "Twist", "twist_transform", "build", "build_da"]
@@ -105,6 +106,10 @@ class RigidConfig:
     icp_iters: int = 5
     local_margin_m: float = 2.0
     exact_candidates: int = 2  #: candidates kept after the quick score for the exact one
+    #: a cluster with no motion prior is static, without exact scores, when no candidate's quick
+    #: (one-directional) score beats static's. Measured on seed-0 scenes: a fifth of the clusters
+    #: tried in cities (−20 % time there), none of the movers the full search would find
+    quick_static_reject: bool = True
     max_cluster_points: int = 600
     distortion_aware: bool = False  #: add the intra-frame term (``rigid-da``)
     intra_weight: float = 0.3
@@ -144,6 +149,15 @@ class _FrameData:
     #: the moving objects estimated on this frame, (centroid (3,), Twist), once it was estimated:
     #: the motion prior of the next frame (module doc, step 8)
     objects: list | None = None
+    #: gated nearest-neighbour indexes of ``points`` by gate (static screens, quick scores)
+    grids: dict = None
+
+    def grid(self, gate: float) -> _k.FrameGrid:
+        if self.grids is None:
+            self.grids = {}
+        if gate not in self.grids:
+            self.grids[gate] = _k.FrameGrid(self.points, gate, self.tree)
+        return self.grids[gate]
 
 
 @dataclass
@@ -292,9 +306,7 @@ class RigidFlowEstimator:
         far_frac = np.zeros(k + 1)
         far_masks = []  # per neighbour: points with no partner there (ego motion removed)
         for dn, nb_T_cur, _, _ in nbs:
-            d, _ = dn.tree.query(transform_points(nb_T_cur, pts), k=1,
-                                 distance_upper_bound=cfg.static_screen_m)
-            far_masks.append(~np.isfinite(d))
+            far_masks.append(~dn.grid(cfg.static_screen_m).has_near(transform_points(nb_T_cur, pts)))
             far = np.bincount(labels, weights=far_masks[-1].astype(float), minlength=k + 1)
             far_frac = np.maximum(far_frac, far / np.maximum(counts, 1))
         # the other direction: a neighbour-frame cluster touching ours with points that have no
@@ -348,7 +360,7 @@ class RigidFlowEstimator:
         pts_cur = transform_points(cur_T_nb, dn.points).astype(np.float64)
         near_label = np.full(pts_cur.shape[0], -1, np.int64)
         if pts_cur.shape[0] and d0.points.shape[0]:
-            d, j = d0.tree.query(pts_cur, k=1, distance_upper_bound=self.cfg.static_screen_m)
+            d, j = d0.grid(self.cfg.static_screen_m).query(pts_cur)
             hit = np.isfinite(d)
             near_label[hit] = d0.labels[j[hit]]
         return _Neighbour(dn, nb_T_cur, cur_T_nb, offset, pts_cur, near_label)
@@ -416,12 +428,12 @@ class RigidFlowEstimator:
             # only region points that can be within 2·g of the cluster under either hypothesis
             near = r.points[_box_mask(r.points, a, 2 * g)]
             if near.shape[0]:
-                d, _ = _tree(near).query(a, k=1, distance_upper_bound=2 * g)
+                d, _ = _k.gated_nn(a, near, 2 * g)
                 d_static = np.minimum(d_static, d)
             bm = m.at0(r.points, r.times)
             near = bm[_box_mask(bm, am, 2 * g)]
             if near.shape[0]:
-                d, _ = _tree(near).query(am, k=1, distance_upper_bound=2 * g)
+                d, _ = _k.gated_nn(am, near, 2 * g)
                 d_moving = np.minimum(d_moving, d)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
@@ -505,7 +517,7 @@ class RigidFlowEstimator:
             return None, regions
         # the cluster in each neighbour's own frame, to query its KD-tree without rebuilding one:
         # (tree, a in the neighbour frame, rotation cur→nb, cur_T_nb, times of its points, offset)
-        views = [(dn.tree, transform_points(nb_T_cur, a).astype(np.float64), nb_T_cur[:3, :3],
+        views = [(dn.grid(cfg.inlier_m), transform_points(nb_T_cur, a).astype(np.float64), nb_T_cur[:3, :3],
                   cur_T_nb, dn, off) for dn, nb_T_cur, cur_T_nb, off in nbs]
         sub = rng.choice(a.shape[0], min(a.shape[0], cfg.cost_samples), replace=False)
         cands = self._vote(a, ta, regions, split, rng) + self._match_candidates(a, ta, n_all, regions)
@@ -514,8 +526,10 @@ class RigidFlowEstimator:
         score_split = split if not regions or cfg.intra_in_score else None
         if len(cands) > cfg.exact_candidates + 1 and views:
             # cheap pre-selection: one-directional score on the neighbours' own KD-trees
-            quick = self._quick_costs(cands[1:], views, sub)
-            keep = np.argsort(quick)[: cfg.exact_candidates] + 1
+            quick = self._quick_costs(cands, views, sub)
+            if cfg.quick_static_reject and prior is None and min(quick[1:]) >= quick[0]:
+                return None, regions  # no candidate explains the cluster's points better than static
+            keep = np.argsort(quick[1:])[: cfg.exact_candidates] + 1
             cands = [cands[0]] + [cands[i] for i in keep]
         centre = a.mean(axis=0)
         twists = [Twist(v, 0.0, centre) for v in cands]
@@ -616,17 +630,7 @@ class RigidFlowEstimator:
             if pts.shape[0] > cfg.vote_region_points:
                 keep = rng.choice(pts.shape[0], cfg.vote_region_points, replace=False)
                 pts, t = pts[keep], t[keep]
-            dt = t[None, :] - ta[s][:, None]
-            ok = np.abs(dt) > 0.01
-            dt = np.where(ok, dt, 1.0)
-            # x and y separately and one mask: no (S, M, 2) temporaries (3× faster, same bins)
-            ux = (pts[None, :, 0] - a[s][:, None, 0]) / dt
-            uy = (pts[None, :, 1] - a[s][:, None, 1]) / dt
-            ok &= (np.abs(ux) < vmax) & (np.abs(uy) < vmax)
-            if ok.any():
-                ix = np.floor((ux[ok] + vmax) / b).astype(np.int64).clip(0, nb - 1)
-                iy = np.floor((uy[ok] + vmax) / b).astype(np.int64).clip(0, nb - 1)
-                hist += np.bincount(ix * nb + iy, minlength=nb * nb)
+            _k.vote_hist(a[s], ta[s], pts, t, vmax, b, nb, hist)
         hist = ndimage.uniform_filter(hist.reshape(nb, nb), size=3, mode="constant")
         peaks = (hist == ndimage.maximum_filter(hist, size=5, mode="constant")) & (hist > 0)
         pi, pj = np.nonzero(peaks)
@@ -636,11 +640,7 @@ class RigidFlowEstimator:
 
     def _score(self, d_list) -> float:
         """Outlier fraction plus the tie-breaking mean truncated distance, of distance arrays."""
-        g = self.cfg.inlier_m
-        n = len(d_list)
-        out = sum((d.size - np.count_nonzero(np.isfinite(d))) / d.size for d in d_list) / n
-        dist = sum(float(np.minimum(d, g).mean()) for d in d_list) / n / g
-        return float(out + self.cfg.tie_weight * dist)
+        return _k._score(d_list, self.cfg.inlier_m, self.cfg.tie_weight)
 
     @staticmethod
     def _predict(view, v: np.ndarray, rows) -> np.ndarray:
@@ -662,7 +662,7 @@ class RigidFlowEstimator:
         terms = np.zeros((len(vs), len(views)))
         for i, view in enumerate(views):
             pred = np.stack([self._predict(view, v, sub) for v in vs])  # (C, S, 3)
-            d, _ = view[0].query(pred.reshape(-1, 3), k=1, distance_upper_bound=g)
+            d, _ = view[0].query(pred.reshape(-1, 3))
             d = d.reshape(len(vs), -1)
             out = (d.shape[1] - np.count_nonzero(np.isfinite(d), axis=1)) / d.shape[1]
             terms[:, i] = out + tie * (np.minimum(d, g).mean(axis=1) / g)
@@ -672,42 +672,20 @@ class RigidFlowEstimator:
         """Rows of the neighbour-frame points that can belong to the object at ``ap``: the whole
         neighbour-frame clusters touching its box, cropped to the box grown by ``local_margin_m``.
         Whole clusters keep the object's *ends*, which fix its motion along a long side."""
-        g, margin = self.cfg.inlier_m, self.cfg.local_margin_m
-        lo, hi = ap.min(axis=0), ap.max(axis=0)
-        # crop once to the larger box, then test the smaller one on the crop only
-        big = max(g, margin)
-        rows = np.nonzero(((bp >= lo - big) & (bp <= hi + big)).all(axis=1))[0]
-        crop = bp[rows]
-        touch = ((crop >= lo - g) & (crop <= hi + g)).all(axis=1)
-        if not touch.any():
-            return np.zeros(0, np.int64)
-        lab = labels[rows]
-        hit = np.zeros(int(lab.max()) + 1, bool)  # the labels touching the box, as a lookup table
-        hit[lab[touch]] = True
-        keep = hit[lab]
-        if margin < g:
-            keep &= ((crop >= lo - margin) & (crop <= hi + margin)).all(axis=1)
-        return rows[keep]
+        return _k.local_rows(bp, labels, ap, self.cfg.inlier_m, self.cfg.local_margin_m)
 
     def _cost(self, m: Twist, a, ta, regions, split, sub) -> float:
         """Exact score of motion m (module doc, step 5): both directions between the cluster and
         the neighbour-frame points that can belong to it, each compensated with its own firing
         time; lower is better, 0 = everything explained."""
-        g = self.cfg.inlier_m
+        cfg = self.cfg
+        g = cfg.inlier_m
         ap = m.at0(a, ta)
         terms = []
         for r in regions:
-            bp = m.at0(r.points, r.times)
-            loc = self._local(bp, r.labels, ap)
-            if loc.size == 0:
-                terms.append(1.0 + self.cfg.tie_weight)
-                continue
-            bl = bp[loc]
-            d_ab, _ = _tree(bl).query(ap[sub], k=1, distance_upper_bound=g)
-            if bl.shape[0] > sub.size:
-                bl = bl[np.linspace(0, bl.shape[0] - 1, sub.size).astype(np.int64)]
-            d_ba, _ = _tree(ap).query(bl, k=1, distance_upper_bound=g)
-            terms.append(self._score([d_ab, d_ba]))
+            term = _k.cost_term(ap, sub, r.points, r.times, r.labels, m.v, m.w, m.c, g,
+                                cfg.local_margin_m, cfg.tie_weight)
+            terms.append(1.0 + cfg.tie_weight if term is None else term)
         if split is not None:
             _, _, d = self._intra_pairs(ap, split, g)
             terms.append(self.cfg.intra_weight * self._score([d]))
@@ -718,8 +696,8 @@ class RigidFlowEstimator:
         """Nearest neighbours between the early and the late points of the cluster: for every
         point i its nearest point j of the other half and the distance (inf beyond ``gate``)."""
         early, late = split
-        d1, j1 = _tree(ap[late]).query(ap[early], k=1, distance_upper_bound=gate)
-        d2, j2 = _tree(ap[early]).query(ap[late], k=1, distance_upper_bound=gate)
+        d1, j1 = _k.gated_nn(ap[early], ap[late], gate)
+        d2, j2 = _k.gated_nn(ap[late], ap[early], gate)
         i = np.concatenate([early, late])
         j = np.concatenate([late[np.minimum(j1, late.size - 1)], early[np.minimum(j2, early.size - 1)]])
         return i, j, np.concatenate([d1, d2])
@@ -746,23 +724,17 @@ class RigidFlowEstimator:
                 locals_.append((r.points[loc], r.times[loc]))
         n_par = 3 if cfg.yaw_rate else 2
         for gate in np.linspace(1.0, cfg.inlier_m, cfg.icp_iters):
-            ap = m.at0(a, ta)
-            a_tree = _tree(ap)
+            ata, atb = np.zeros((3, 3)), np.zeros(3)
+            for pb, tb in locals_:  # both directions' nearest pairs with each neighbour frame
+                ata_r, atb_r = _k.icp_normal(a, ta, pb, tb, m.v, m.w, c, gate)
+                ata += ata_r
+                atb += atb_r
             pair_sets = []
-            for pb, tb in locals_:
-                bp = m.at0(pb, tb)
-                d, j = _tree(bp).query(ap, k=1, distance_upper_bound=gate)
-                ok = np.isfinite(d)
-                pair_sets.append((a[ok], ta[ok], pb[j[ok]], tb[j[ok]], 1.0))
-                d, j = a_tree.query(bp, k=1, distance_upper_bound=gate)
-                ok = np.isfinite(d)
-                pair_sets.append((pb[ok], tb[ok], a[j[ok]], ta[j[ok]], 1.0))
             if split is not None:
-                i, j, d = self._intra_pairs(ap, split, gate)
+                i, j, d = self._intra_pairs(m.at0(a, ta), split, gate)
                 ok = np.isfinite(d)
                 pair_sets.append((a[i[ok]], ta[i[ok]], a[j[ok]], ta[j[ok]], cfg.intra_weight))
-            ata, atb = np.zeros((3, 3)), np.zeros(3)
-            for p, tp, q, tq, wt in pair_sets:
+            for p, tp, q, tq, wt in pair_sets:  # the intra-frame pairs (``rigid-da``)
                 if not p.shape[0]:
                     continue
                 s = tp - tq
@@ -825,6 +797,10 @@ def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
     dims = ijk.max(axis=0) + 3  # one voxel of padding on each side: neighbour keys never wrap
     key = ((ijk[:, 0] + 1) * dims[1] + (ijk[:, 1] + 1)) * dims[2] + (ijk[:, 2] + 1)
     occupied, inverse = np.unique(key, return_inverse=True)
+    labels = _k.components(occupied, (_HALF_OFFSETS[:, 0] * dims[1] + _HALF_OFFSETS[:, 1]) * dims[2]
+                           + _HALF_OFFSETS[:, 2])
+    if labels is not None:  # compiled union-find, the same numbering
+        return labels[inverse.reshape(-1)] + 1
     rows, cols = [], []
     for di, dj, dk in _HALF_OFFSETS:
         nkey = occupied + (di * dims[1] + dj) * dims[2] + dk
@@ -836,12 +812,6 @@ def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
     graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(occupied.size, occupied.size))
     _, labels = connected_components(graph.tocsr(), directed=False)
     return labels[inverse.reshape(-1)].astype(np.int64) + 1
-
-
-def _tree(points: np.ndarray) -> cKDTree:
-    """A KD-tree for a few queries of a small point set (a cluster, its local region): the
-    unbalanced, uncompacted build costs about half and finds the same nearest distances."""
-    return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
 def _box_mask(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:

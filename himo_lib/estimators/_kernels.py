@@ -1,0 +1,713 @@
+"""Compiled inner loops of the ``rigid`` estimator, each beside its NumPy/SciPy twin.
+
+The estimator spends its time in three small computations repeated a few thousand times per
+frame: the exact two-directional outlier score of one motion against one neighbour-frame region
+(:func:`cost_term`), the time-aware ICP's normal equations (:func:`icp_normal`) and gated
+nearest-neighbour distances between small point sets (:func:`gated_nn`). In NumPy each is a
+dozen array calls on a few hundred points plus a KD-tree build, so Python overhead dominates; the
+numba versions fuse them into one call (a sorted-cell hash with the gate as the cell edge instead
+of a KD-tree).
+
+Why numba: it is already installed with ``fast-hdbscan`` (the auto-labeller's option), compiles
+plain loops without a build step, and ``cache=True`` keeps the machine code on disk, so only a
+process that finds no cache pays the compile (about 10 s, once per installation).
+
+Backends: ``HIMO_KERNELS=numba`` (the default when numba imports) or ``numpy`` (the twin: the
+exact code these kernels replaced, KD-trees from SciPy). Both give the same nearest distances and
+the same scores up to floating-point summation order (last-digit differences; the tests compare
+them). :func:`use_backend` switches for tests and benchmarks.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+log = logging.getLogger(__name__)
+
+__all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "local_rows",
+           "use_backend", "vote_hist"]
+
+try:  # numba is optional: the NumPy twin serves everything without it
+    import numba
+except ImportError:  # pragma: no cover - numba comes with fast-hdbscan, a dependency
+    numba = None
+
+
+def _default_backend() -> str:
+    want = os.environ.get("HIMO_KERNELS", "").strip().lower()
+    if want in ("numpy", "numba"):
+        if want == "numba" and numba is None:
+            log.warning("HIMO_KERNELS=numba but numba does not import; using the NumPy twin")
+            return "numpy"
+        return want
+    if want:
+        log.warning("HIMO_KERNELS=%r is not 'numba' or 'numpy'; using the default", want)
+    return "numba" if numba is not None else "numpy"
+
+
+#: "numba" or "numpy": which implementation the functions below run.
+BACKEND = _default_backend()
+
+
+@contextlib.contextmanager
+def use_backend(name: str):
+    """Run the block with the ``name`` backend ("numba" or "numpy")."""
+    global BACKEND
+    if name not in ("numba", "numpy"):
+        raise ValueError(f"backend must be 'numba' or 'numpy', not {name!r}")
+    if name == "numba" and numba is None:
+        raise RuntimeError("numba is not installed")
+    old, BACKEND = BACKEND, name
+    try:
+        yield
+    finally:
+        BACKEND = old
+
+
+def _jit(fn):
+    if numba is None:
+        return fn
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no writable cache location (read-only install and home): no disk cache
+        return numba.njit(nogil=True)(fn)
+
+
+# --------------------------------------------------------------------------------- NumPy twins
+def _tree(points: np.ndarray) -> cKDTree:
+    """A KD-tree for a few queries of a small point set (a cluster, its local region): the
+    unbalanced, uncompacted build costs about half and finds the same nearest distances."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def _at0(p: np.ndarray, t: np.ndarray, v: np.ndarray, w: float, c: np.ndarray) -> np.ndarray:
+    """``Twist.at0``: points seen at times t moved back to time 0 under the twist (v, w, c)."""
+    u = np.broadcast_to(v, p.shape).copy()
+    if w:
+        u[:, 0] -= w * (p[:, 1] - c[1])
+        u[:, 1] += w * (p[:, 0] - c[0])
+    return p - t[:, None] * u
+
+
+def local_rows(bp: np.ndarray, labels: np.ndarray, ap: np.ndarray, g: float,
+               margin: float) -> np.ndarray:
+    """Rows of the (compensated) neighbour-frame points ``bp`` that can belong to the object at
+    ``ap``: the whole neighbour-frame clusters touching its box (grown by ``g``), cropped to the
+    box grown by ``margin``. Whole clusters keep the object's *ends*, which fix its motion along a
+    long side."""
+    lo, hi = ap.min(axis=0), ap.max(axis=0)
+    # crop once to the larger box, then test the smaller one on the crop only
+    big = max(g, margin)
+    rows = np.nonzero(((bp >= lo - big) & (bp <= hi + big)).all(axis=1))[0]
+    crop = bp[rows]
+    touch = ((crop >= lo - g) & (crop <= hi + g)).all(axis=1)
+    if not touch.any():
+        return np.zeros(0, np.int64)
+    lab = labels[rows]
+    hit = np.zeros(int(lab.max()) + 1, bool)  # the labels touching the box, as a lookup table
+    hit[lab[touch]] = True
+    keep = hit[lab]
+    if margin < g:
+        keep &= ((crop >= lo - margin) & (crop <= hi + margin)).all(axis=1)
+    return rows[keep]
+
+
+def _score(d_list, g: float, tie: float) -> float:
+    n = len(d_list)
+    out = sum((d.size - np.count_nonzero(np.isfinite(d))) / d.size for d in d_list) / n
+    dist = sum(float(np.minimum(d, g).mean()) for d in d_list) / n / g
+    return float(out + tie * dist)
+
+
+def _cost_term_numpy(ap, sub, rp, rt, rl, v, w, c, g, margin, tie):
+    bp = _at0(rp, rt, v, w, c)
+    loc = local_rows(bp, rl, ap, g, margin)
+    if loc.size == 0:
+        return None
+    bl = bp[loc]
+    d_ab, _ = _tree(bl).query(ap[sub], k=1, distance_upper_bound=g)
+    if bl.shape[0] > sub.size:
+        bl = bl[np.linspace(0, bl.shape[0] - 1, sub.size).astype(np.int64)]
+    d_ba, _ = _tree(ap).query(bl, k=1, distance_upper_bound=g)
+    return _score([d_ab, d_ba], g, tie)
+
+
+def _icp_normal_numpy(a, ta, pb, tb, v, w, c, gate):
+    ap = _at0(a, ta, v, w, c)
+    bp = _at0(pb, tb, v, w, c)
+    ata, atb = np.zeros((3, 3)), np.zeros(3)
+    d, j = _tree(bp).query(ap, k=1, distance_upper_bound=gate)
+    ok = np.isfinite(d)
+    pairs = [(a[ok], ta[ok], pb[j[ok]], tb[j[ok]])]
+    d, j = _tree(ap).query(bp, k=1, distance_upper_bound=gate)
+    ok = np.isfinite(d)
+    pairs.append((pb[ok], tb[ok], a[j[ok]], ta[j[ok]]))
+    for p, tp, q, tq in pairs:
+        if not p.shape[0]:
+            continue
+        s = tp - tq
+        wv = tp[:, None] * (p[:, :2] - c[:2]) - tq[:, None] * (q[:, :2] - c[:2])
+        b = p[:, :2] - q[:, :2]
+        # rows: x → [s, 0, −w_y], y → [0, s, w_x]
+        ata[0, 0] += float(s @ s)
+        ata[1, 1] += float(s @ s)
+        ata[0, 2] += float(-(s @ wv[:, 1]))
+        ata[1, 2] += float(s @ wv[:, 0])
+        ata[2, 2] += float((wv * wv).sum())
+        atb[0] += float(s @ b[:, 0])
+        atb[1] += float(s @ b[:, 1])
+        atb[2] += float(-(wv[:, 1] @ b[:, 0]) + wv[:, 0] @ b[:, 1])
+    return ata, atb
+
+
+# ------------------------------------------------------------------------------ numba kernels
+#: Grids with more (x, y) columns than this skip the column index (8 M columns: 64 MB).
+_MAX_COLUMNS = 8_000_000
+_COLUMNS_MIN = 5000
+
+
+@_jit
+def _grid_build(ref, cell):
+    n = ref.shape[0]
+    lo = np.empty(3)
+    for k in range(3):
+        lo[k] = ref[0, k]
+    for i in range(1, n):
+        for k in range(3):
+            if ref[i, k] < lo[k]:
+                lo[k] = ref[i, k]
+    ijk = np.empty((n, 3), np.int64)
+    dims = np.ones(3, np.int64)
+    for i in range(n):
+        for k in range(3):
+            q = np.int64(np.floor((ref[i, k] - lo[k]) / cell))
+            ijk[i, k] = q
+            if q + 1 > dims[k]:
+                dims[k] = q + 1
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        keys[i] = (ijk[i, 0] * dims[1] + ijk[i, 1]) * dims[2] + ijk[i, 2]
+    order = np.argsort(keys, kind="mergesort")
+    skeys = keys[order]
+    # where each (x, y) column of cells starts in the sorted keys: a cell's points are then found
+    # by a short binary search inside its column instead of one over the whole frame
+    n_cols = dims[0] * dims[1]
+    if n >= _COLUMNS_MIN and n_cols <= _MAX_COLUMNS:  # (small sets: one search is as fast)
+        cols = np.zeros(n_cols + 1, np.int64)
+        for i in range(n):
+            cols[skeys[i] // dims[2] + 1] += 1
+        for c in range(n_cols):
+            cols[c + 1] += cols[c]
+    else:
+        cols = np.zeros(0, np.int64)
+    # the points themselves in cell order: a cell's scan reads consecutive memory
+    sref = np.empty((n, 3))
+    for i in range(n):
+        sref[i] = ref[order[i]]
+    return lo, dims, order, skeys, cols, sref
+
+
+@_jit
+def _cell_range(skeys, cols, d2, key):
+    """Rows [s, e) of the sorted keys equal to ``key``."""
+    if cols.shape[0] == 0:
+        return np.searchsorted(skeys, key), np.searchsorted(skeys, key + 1)
+    c = key // d2
+    s, e = cols[c], cols[c + 1]
+    while s < e:  # lower bound of key within its column
+        mid = (s + e) >> 1
+        if skeys[mid] < key:
+            s = mid + 1
+        else:
+            e = mid
+    e = s
+    end = cols[c + 1]
+    while e < end and skeys[e] == key:
+        e += 1
+    return s, e
+
+
+@_jit
+def _scan_cell(qx, qy, qz, sref, order, skeys, cols, dz_cells, key, best, bj):
+    s, e = _cell_range(skeys, cols, dz_cells, key)
+    for p in range(s, e):
+        dx = qx - sref[p, 0]
+        dy = qy - sref[p, 1]
+        dz = qz - sref[p, 2]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 < best:
+            best = d2
+            bj = order[p]
+    return best, bj
+
+
+@_jit
+def _any_in_cell(qx, qy, qz, sref, skeys, cols, dz_cells, key, g2):
+    s, e = _cell_range(skeys, cols, dz_cells, key)
+    for p in range(s, e):
+        dx = qx - sref[p, 0]
+        dy = qy - sref[p, 1]
+        dz = qz - sref[p, 2]
+        if dx * dx + dy * dy + dz * dz < g2:
+            return True
+    return False
+
+
+@_jit
+def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
+    """Nearest ``ref`` point of every ``q`` point closer than ``gate`` (≤ cell): d (inf where
+    none) and j (``len(ref)`` where none), as ``cKDTree.query(k=1, distance_upper_bound=gate)``.
+
+    The query's own cell is scanned first; a neighbour cell only when its box is closer than the
+    best distance so far (in dense clouds the nearest point is almost always in the own cell, so
+    most of the 26 neighbours are skipped)."""
+    g2 = gate * gate
+    n_ref = ref.shape[0]
+    for i in range(q.shape[0]):
+        best = g2
+        bj = -1
+        qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
+        f0 = (qx - lo[0]) / cell
+        f1 = (qy - lo[1]) / cell
+        f2 = (qz - lo[2]) / cell
+        c0, c1, c2 = np.floor(f0), np.floor(f1), np.floor(f2)
+        # far outside the grid (also guards the integer conversion below)
+        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > dims[0] or c1 > dims[1] or c2 > dims[2]:
+            d[i] = np.inf
+            j[i] = n_ref
+            continue
+        i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
+        # squared distances from the query to its cell's lower / upper faces, per axis
+        lo0, hi0 = ((f0 - c0) * cell) ** 2, ((c0 + 1 - f0) * cell) ** 2
+        lo1, hi1 = ((f1 - c1) * cell) ** 2, ((c1 + 1 - f1) * cell) ** 2
+        lo2, hi2 = ((f2 - c2) * cell) ** 2, ((c2 + 1 - f2) * cell) ** 2
+        if 0 <= i0 < dims[0] and 0 <= i1 < dims[1] and 0 <= i2 < dims[2]:
+            best, bj = _scan_cell(qx, qy, qz, sref, order, skeys, cols, dims[2],
+                                  (i0 * dims[1] + i1) * dims[2] + i2, best, bj)
+        for a in range(-1, 2):
+            x = i0 + a
+            if x < 0 or x >= dims[0]:
+                continue
+            b0 = lo0 if a < 0 else (hi0 if a > 0 else 0.0)
+            if b0 >= best:
+                continue
+            for b in range(-1, 2):
+                y = i1 + b
+                if y < 0 or y >= dims[1]:
+                    continue
+                b1 = b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0))
+                if b1 >= best:
+                    continue
+                for c in range(-1, 2):
+                    z = i2 + c
+                    if z < 0 or z >= dims[2] or (a == 0 and b == 0 and c == 0):
+                        continue
+                    if b1 + (lo2 if c < 0 else (hi2 if c > 0 else 0.0)) >= best:
+                        continue
+                    best, bj = _scan_cell(qx, qy, qz, sref, order, skeys, cols, dims[2],
+                                          (x * dims[1] + y) * dims[2] + z, best, bj)
+        if bj >= 0:
+            d[i] = np.sqrt(best)
+            j[i] = bj
+        else:
+            d[i] = np.inf
+            j[i] = n_ref
+
+
+@_jit
+def _grid_any(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, out):
+    """out[i] = whether any ``ref`` point lies closer than ``gate`` (≤ cell) to ``q[i]`` (own
+    cell first; stops at the first one found)."""
+    g2 = gate * gate
+    for i in range(q.shape[0]):
+        out[i] = False
+        qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
+        c0 = np.floor((qx - lo[0]) / cell)
+        c1 = np.floor((qy - lo[1]) / cell)
+        c2 = np.floor((qz - lo[2]) / cell)
+        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > dims[0] or c1 > dims[1] or c2 > dims[2]:
+            continue
+        i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
+        found = False
+        for a in range(3):  # offsets in the order 0, −1, +1: the own cell first
+            x = i0 + (0, -1, 1)[a]
+            if found or x < 0 or x >= dims[0]:
+                continue
+            for b in range(3):
+                y = i1 + (0, -1, 1)[b]
+                if found or y < 0 or y >= dims[1]:
+                    continue
+                for c in range(3):
+                    z = i2 + (0, -1, 1)[c]
+                    if found or z < 0 or z >= dims[2]:
+                        continue
+                    found = _any_in_cell(qx, qy, qz, sref, skeys, cols, dims[2],
+                                         (x * dims[1] + y) * dims[2] + z, g2)
+        out[i] = found
+
+
+@_jit
+def _nn(q, ref, gate):
+    d = np.empty(q.shape[0])
+    j = np.empty(q.shape[0], np.int64)
+    if ref.shape[0] == 0:
+        d[:] = np.inf
+        j[:] = 0
+        return d, j
+    lo, dims, order, skeys, cols, sref = _grid_build(ref, gate)
+    _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, gate, gate, d, j)
+    return d, j
+
+
+@_jit
+def _at0_nb(p, t, vx, vy, vz, w, cx, cy):
+    out = np.empty_like(p)
+    for i in range(p.shape[0]):
+        ux = vx - w * (p[i, 1] - cy)
+        uy = vy + w * (p[i, 0] - cx)
+        out[i, 0] = p[i, 0] - t[i] * ux
+        out[i, 1] = p[i, 1] - t[i] * uy
+        out[i, 2] = p[i, 2] - t[i] * vz
+    return out
+
+
+@_jit
+def _cost_term_nb(ap, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for k in range(3):
+        lo[k] = ap[0, k]
+        hi[k] = ap[0, k]
+    for i in range(1, ap.shape[0]):
+        for k in range(3):
+            lo[k] = min(lo[k], ap[i, k])
+            hi[k] = max(hi[k], ap[i, k])
+    big = max(g, margin)
+    m = rp.shape[0]
+    crop = np.empty((m, 3))
+    lab = np.empty(m, np.int64)
+    touch = np.zeros(m, np.bool_)
+    n = 0
+    max_lab = 0
+    any_touch = False
+    for i in range(m):
+        ux = vx - w * (rp[i, 1] - cy)
+        uy = vy + w * (rp[i, 0] - cx)
+        bx = rp[i, 0] - rt[i] * ux
+        by = rp[i, 1] - rt[i] * uy
+        bz = rp[i, 2] - rt[i] * vz
+        if (bx < lo[0] - big or bx > hi[0] + big or by < lo[1] - big or by > hi[1] + big
+                or bz < lo[2] - big or bz > hi[2] + big):
+            continue
+        crop[n, 0], crop[n, 1], crop[n, 2] = bx, by, bz
+        lab[n] = rl[i]
+        if lab[n] > max_lab:
+            max_lab = lab[n]
+        if not (bx < lo[0] - g or bx > hi[0] + g or by < lo[1] - g or by > hi[1] + g
+                or bz < lo[2] - g or bz > hi[2] + g):
+            touch[n] = True
+            any_touch = True
+        n += 1
+    if not any_touch:
+        return -1.0
+    hit = np.zeros(max_lab + 1, np.bool_)
+    for i in range(n):
+        if touch[i]:
+            hit[lab[i]] = True
+    keep = np.empty(n, np.int64)
+    n_keep = 0
+    for i in range(n):
+        if not hit[lab[i]]:
+            continue
+        if margin < g:
+            bx, by, bz = crop[i, 0], crop[i, 1], crop[i, 2]
+            if (bx < lo[0] - margin or bx > hi[0] + margin or by < lo[1] - margin
+                    or by > hi[1] + margin or bz < lo[2] - margin or bz > hi[2] + margin):
+                continue
+        keep[n_keep] = i
+        n_keep += 1
+    bl = np.empty((n_keep, 3))
+    for i in range(n_keep):
+        bl[i] = crop[keep[i]]
+    qa = np.empty((sub.shape[0], 3))
+    for i in range(sub.shape[0]):
+        qa[i] = ap[sub[i]]
+    d_ab, _ = _nn(qa, bl, g)
+    s = sub.shape[0]
+    if n_keep > s:
+        step = (n_keep - 1) / (s - 1) if s > 1 else 0.0
+        bs = np.empty((s, 3))
+        for k in range(s):
+            idx = n_keep - 1 if k == s - 1 else np.int64(k * step)
+            bs[k] = bl[idx]
+        bl = bs
+    d_ba, _ = _nn(bl, ap, g)
+    out = 0.0
+    dist = 0.0
+    for d in (d_ab, d_ba):
+        n_out = 0
+        tot = 0.0
+        for x in d:
+            if not np.isfinite(x):
+                n_out += 1
+                tot += g
+            else:
+                tot += min(x, g)
+        out += n_out / d.shape[0]
+        dist += tot / d.shape[0]
+    return out / 2 + tie * (dist / 2 / g)
+
+
+@_jit
+def _icp_normal_nb(a, ta, pb, tb, vx, vy, vz, w, cx, cy, gate):
+    ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
+    bp = _at0_nb(pb, tb, vx, vy, vz, w, cx, cy)
+    ata = np.zeros((3, 3))
+    atb = np.zeros(3)
+    if a.shape[0] == 0 or pb.shape[0] == 0:
+        return ata, atb
+    d1, j1 = _nn(ap, bp, gate)
+    d2, j2 = _nn(bp, ap, gate)
+    for direction in range(2):
+        if direction == 0:
+            n, P, tP, Q, tQ, dd, jj = a.shape[0], a, ta, pb, tb, d1, j1
+        else:
+            n, P, tP, Q, tQ, dd, jj = pb.shape[0], pb, tb, a, ta, d2, j2
+        for i in range(n):
+            if not np.isfinite(dd[i]):
+                continue
+            k = jj[i]
+            s = tP[i] - tQ[k]
+            wx = tP[i] * (P[i, 0] - cx) - tQ[k] * (Q[k, 0] - cx)
+            wy = tP[i] * (P[i, 1] - cy) - tQ[k] * (Q[k, 1] - cy)
+            bx = P[i, 0] - Q[k, 0]
+            by = P[i, 1] - Q[k, 1]
+            ata[0, 0] += s * s
+            ata[0, 2] -= s * wy
+            ata[1, 2] += s * wx
+            ata[2, 2] += wx * wx + wy * wy
+            atb[0] += s * bx
+            atb[1] += s * by
+            atb[2] += -wy * bx + wx * by
+    ata[1, 1] = ata[0, 0]
+    return ata, atb
+
+
+@_jit
+def _vote_hist_nb(a, ta, pts, t, vmax, b, nb, hist):
+    for i in range(a.shape[0]):
+        for k in range(pts.shape[0]):
+            dt = t[k] - ta[i]
+            if not abs(dt) > 0.01:
+                continue
+            ux = (pts[k, 0] - a[i, 0]) / dt
+            uy = (pts[k, 1] - a[i, 1]) / dt
+            if abs(ux) < vmax and abs(uy) < vmax:
+                ix = min(max(np.int64(np.floor((ux + vmax) / b)), 0), nb - 1)
+                iy = min(max(np.int64(np.floor((uy + vmax) / b)), 0), nb - 1)
+                hist[ix * nb + iy] += 1.0
+
+
+def _vote_hist_numpy(a, ta, pts, t, vmax, b, nb, hist):
+    dt = t[None, :] - ta[:, None]
+    ok = np.abs(dt) > 0.01
+    dt = np.where(ok, dt, 1.0)
+    # x and y separately and one mask: no (S, M, 2) temporaries (3× faster, same bins)
+    ux = (pts[None, :, 0] - a[:, None, 0]) / dt
+    uy = (pts[None, :, 1] - a[:, None, 1]) / dt
+    ok &= (np.abs(ux) < vmax) & (np.abs(uy) < vmax)
+    if ok.any():
+        ix = np.floor((ux[ok] + vmax) / b).astype(np.int64).clip(0, nb - 1)
+        iy = np.floor((uy[ok] + vmax) / b).astype(np.int64).clip(0, nb - 1)
+        hist += np.bincount(ix * nb + iy, minlength=nb * nb)
+
+
+@_jit
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@_jit
+def _components_nb(occupied, offsets):
+    """Connected components of the sorted voxel keys ``occupied`` joined along ``offsets`` (key
+    differences): labels 0..K−1 numbered in order of each component's first voxel, as
+    ``scipy.sparse.csgraph.connected_components`` numbers them."""
+    n = occupied.shape[0]
+    parent = np.arange(n)
+    for i in range(n):
+        for o in offsets:
+            key = occupied[i] + o
+            p = np.searchsorted(occupied, key)
+            if p < n and occupied[p] == key:
+                ri, rp = _find(parent, i), _find(parent, p)
+                if ri != rp:
+                    if ri < rp:
+                        parent[rp] = ri
+                    else:
+                        parent[ri] = rp
+    labels = np.empty(n, np.int64)
+    count = 0
+    for i in range(n):
+        r = _find(parent, i)
+        if r == i:  # the root is the component's first voxel (unions keep the smaller index)
+            labels[i] = count
+            count += 1
+        else:
+            labels[i] = labels[r]
+    return labels
+
+
+#: Whole-frame queries (≥ this many points) run on this many threads: the kernels release the GIL.
+_PARALLEL_MIN = 20000
+
+_THREADS = 2
+_POOL = None
+
+
+def _pool():
+    global _POOL
+    if _POOL is None:
+        import concurrent.futures
+        _POOL = concurrent.futures.ThreadPoolExecutor(_THREADS, thread_name_prefix="himo-kernels")
+    return _POOL
+
+
+class FrameGrid:
+    """Gated nearest-neighbour queries against one whole frame's points, the index built once
+    (numba backend: a sorted-cell hash with cell = gate; NumPy twin: the frame's KD-tree)."""
+
+    def __init__(self, points: np.ndarray, gate: float, tree: cKDTree | None = None) -> None:
+        self.points = _f64(points)
+        self.gate = float(gate)
+        self._tree = tree
+        self._grid = None
+
+    def _chunks(self, kernel, q, *outs) -> None:
+        """Run a nogil kernel over ``q`` in chunks on two threads when q is a whole frame."""
+        if self._grid is None:
+            self._grid = _grid_build(self.points, self.gate)
+        args = (self.points, *self._grid, self.gate, self.gate)
+        n = q.shape[0]
+        if n < _PARALLEL_MIN:
+            kernel(q, *args, *outs)
+            return
+        cuts = np.linspace(0, n, _THREADS + 1).astype(np.int64)
+        futures = [_pool().submit(kernel, q[a:b], *args, *(o[a:b] for o in outs))
+                   for a, b in zip(cuts[:-1], cuts[1:])]
+        for f in futures:
+            f.result()
+
+    def query(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance (inf where none within the gate) and index of each q's nearest point."""
+        if BACKEND == "numba" and self.points.shape[0]:
+            q = _f64(q)
+            d = np.empty(q.shape[0])
+            j = np.empty(q.shape[0], np.int64)
+            self._chunks(_grid_nn, q, d, j)
+            return d, j
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree.query(q, k=1, distance_upper_bound=self.gate, workers=-1)
+
+    def has_near(self, q: np.ndarray) -> np.ndarray:
+        """Whether each q has a point within the gate (stops at the first one found)."""
+        if BACKEND == "numba" and self.points.shape[0]:
+            q = _f64(q)
+            out = np.empty(q.shape[0], np.bool_)
+            self._chunks(_grid_any, q, out)
+            return out
+        return np.isfinite(self.query(q)[0])
+
+
+# ---------------------------------------------------------------------------------- dispatch
+def _f64(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+def gated_nn(query: np.ndarray, ref: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest ``ref`` point of each ``query`` point closer than ``gate``: distances (inf where
+    none) and indices (``len(ref)`` where none), like ``cKDTree(ref).query(query, k=1,
+    distance_upper_bound=gate)``."""
+    if BACKEND == "numba" and ref.shape[0]:
+        return _nn(_f64(query), _f64(ref), float(gate))
+    return _tree(ref).query(query, k=1, distance_upper_bound=gate)
+
+
+def cost_term(ap, sub, rp, rt, rl, v, w, c, g, margin, tie) -> float | None:
+    """Exact two-directional outlier score of one region (module doc of ``rigid``, step 5):
+    cluster points ``ap`` (already at time 0), the sample ``sub`` of them, neighbour-frame points
+    ``rp`` fired at ``rt`` with cluster labels ``rl``, under the twist (v, w, c). None when no
+    region point can belong to the object."""
+    if BACKEND == "numba":
+        out = _cost_term_nb(_f64(ap), np.ascontiguousarray(sub, np.int64), _f64(rp), _f64(rt),
+                            np.ascontiguousarray(rl, np.int64), float(v[0]), float(v[1]),
+                            float(v[2]), float(w), float(c[0]), float(c[1]), float(g),
+                            float(margin), float(tie))
+        return None if out < 0 else float(out)
+    return _cost_term_numpy(ap, sub, rp, rt, rl, v, w, c, g, margin, tie)
+
+
+def icp_normal(a, ta, pb, tb, v, w, c, gate) -> tuple[np.ndarray, np.ndarray]:
+    """The time-aware ICP's normal equations (3×3, 3) from the nearest pairs within ``gate``,
+    both directions, between the cluster (a, ta) and neighbour-frame points (pb, tb), each
+    compensated under the twist (v, w, c); rows (vx, vy, ω)."""
+    if BACKEND == "numba":
+        ata, atb = _icp_normal_nb(_f64(a), _f64(ta), _f64(pb), _f64(tb), float(v[0]), float(v[1]),
+                                  float(v[2]), float(w), float(c[0]), float(c[1]), float(gate))
+        return ata, atb
+    return _icp_normal_numpy(a, ta, pb, tb, v, w, c, gate)
+
+
+def vote_hist(a, ta, pts, t, vmax: float, b: float, nb: int, hist: np.ndarray) -> None:
+    """Add the time-aware velocity votes of every pair (cluster point, region point) to the
+    (nb·nb,) float histogram ``hist`` of bin ``b`` m/s over ±``vmax`` (module doc, step 4)."""
+    if BACKEND == "numba":
+        _vote_hist_nb(_f64(a), _f64(ta), _f64(pts), _f64(t), float(vmax), float(b), int(nb), hist)
+    else:
+        _vote_hist_numpy(a, ta, pts, t, vmax, b, nb, hist)
+
+
+def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
+    """Labels of :func:`_components_nb` (numba backend), or None: the caller's SciPy path."""
+    if BACKEND == "numba":
+        return _components_nb(np.ascontiguousarray(occupied, np.int64),
+                              np.ascontiguousarray(offsets, np.int64))
+    return None
+
+
+def warmup() -> float:
+    """Compile (or load from the disk cache) every kernel with the argument types the estimator
+    passes; returns the seconds it took. Installs and images run it once so that no request pays
+    the compile (``python -m himo_lib.estimators._kernels``)."""
+    import time
+
+    t0 = time.perf_counter()
+    if BACKEND != "numba":
+        return 0.0
+    rng = np.random.default_rng(0)
+    a, b = rng.random((40, 3)), rng.random((60, 3))
+    ta, tb = rng.random(40) * 0.1, rng.random(60) * 0.1 + 0.1
+    gated_nn(a, b, 0.3)
+    cost_term(a, np.arange(10), b, tb, np.ones(60, np.int64), np.zeros(3), 0.1, a[0], 0.3, 2.0, 0.1)
+    icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
+    vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
+    components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
+    grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)
+    grid.query(a)
+    grid.has_near(a)
+    grid.query(grid.points)  # the two-thread path
+    grid.has_near(grid.points)
+    return time.perf_counter() - t0
+
+
+if __name__ == "__main__":  # pragma: no cover - used by the Makefile and the images
+    logging.basicConfig(level=logging.INFO)
+    print(f"himo kernels ({BACKEND}): ready in {warmup():.1f} s")

@@ -1,0 +1,157 @@
+"""The rigid estimator's compiled kernels against their NumPy/SciPy twins (himo_lib/estimators/_kernels.py).
+
+Each numba kernel must give what the code it replaced gives: the same nearest distances and
+indices as a KD-tree, the same votes, the same component numbering as SciPy, scores equal to the
+last digits, and the whole estimator the same flow with either backend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from himo_lib.estimators import _kernels as K
+from himo_lib.estimators import build_estimator, window
+from himo_lib.estimators.rigid import voxel_components
+from himo_lib.sim import simulate
+
+pytestmark = pytest.mark.skipif(K.numba is None, reason="numba is not installed")
+
+
+def _clouds(rng, nq, nr, ext, flat=0.3):
+    q = rng.random((nq, 3)) * ext
+    r = rng.random((nr, 3)) * ext
+    q[:, 2] *= flat
+    r[:, 2] *= flat
+    return q, r
+
+
+@pytest.mark.parametrize("nq,nr,ext,gate", [(300, 2000, 3.0, 0.3), (200, 50, 5.0, 1.0), (50, 1, 1.0, 0.6),
+                                            (100, 3000, 40.0, 0.3)])
+def test_gated_nn_equals_kdtree(nq, nr, ext, gate):
+    rng = np.random.default_rng(nq + nr)
+    q, r = _clouds(rng, nq, nr, ext)
+    q[:5] += 1000.0  # far outside the grid: none within the gate
+    d_ref, j_ref = cKDTree(r).query(q, k=1, distance_upper_bound=gate)
+    with K.use_backend("numba"):
+        d, j = K.gated_nn(q, r, gate)
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
+    np.testing.assert_allclose(d[np.isfinite(d)], d_ref[np.isfinite(d_ref)], rtol=0, atol=1e-12)
+    assert np.array_equal(j, j_ref)  # len(ref) where none, as SciPy reports it
+    assert np.isinf(d[:5]).all() and (j[:5] == nr).all()
+
+
+def test_frame_grid_queries_equal_kdtree_on_both_paths():
+    rng = np.random.default_rng(3)
+    q, r = _clouds(rng, K._PARALLEL_MIN + 500, 30000, 60.0, flat=0.1)
+    d_ref, j_ref = cKDTree(r).query(q, k=1, distance_upper_bound=0.3)
+    for n in (700, q.shape[0]):  # one thread, and the two-thread chunked path
+        with K.use_backend("numba"):
+            grid = K.FrameGrid(r, 0.3)
+            d, j = grid.query(q[:n])
+            near = grid.has_near(q[:n])
+        assert np.array_equal(j, j_ref[:n])
+        np.testing.assert_allclose(np.where(np.isfinite(d), d, -1), np.where(np.isfinite(d_ref[:n]), d_ref[:n], -1),
+                                   atol=1e-12)
+        assert np.array_equal(near, np.isfinite(d_ref[:n]))
+    with K.use_backend("numpy"):
+        d2, j2 = K.FrameGrid(r, 0.3).query(q[:700])
+    assert np.array_equal(j2, j_ref[:700])
+
+
+def _region(rng):
+    a = rng.normal(size=(300, 3)) * [2.0, 0.8, 0.5] + [10, 5, 0.5]
+    ta = rng.random(300) * 0.1
+    b = np.concatenate([a + [0.8, 0.1, 0.0], rng.normal(size=(400, 3)) * 3 + [12, 5, 0.5]])
+    b += rng.normal(scale=0.03, size=b.shape)
+    tb = rng.random(b.shape[0]) * 0.1 + 0.1
+    lab = np.concatenate([np.full(300, 7), rng.integers(1, 20, 400)])
+    return a, ta, b, tb, lab
+
+
+@pytest.mark.parametrize("w", [0.0, 0.3])
+@pytest.mark.parametrize("margin", [2.0, 0.1])
+def test_cost_term_numba_equals_numpy(w, margin):
+    rng = np.random.default_rng(11)
+    a, ta, b, tb, lab = _region(rng)
+    sub = rng.choice(a.shape[0], 150, replace=False)
+    c = a.mean(axis=0)
+    for v in (np.zeros(3), np.array([8.0, 1.0, 0.0]), np.array([-30.0, 4.0, 0.0])):
+        ap = K._at0(a, ta, v, w, c)
+        with K.use_backend("numpy"):
+            ref = K.cost_term(ap, sub, b, tb, lab, v, w, c, 0.3, margin, 0.1)
+        with K.use_backend("numba"):
+            got = K.cost_term(ap, sub, b, tb, lab, v, w, c, 0.3, margin, 0.1)
+        if ref is None:
+            assert got is None
+        else:
+            assert got == pytest.approx(ref, abs=1e-12)
+    # no region point near: None on both
+    far = b + 500.0
+    with K.use_backend("numba"):
+        assert K.cost_term(ap, sub, far, tb, lab, v, w, c, 0.3, margin, 0.1) is None
+    with K.use_backend("numpy"):
+        assert K.cost_term(ap, sub, far, tb, lab, v, w, c, 0.3, margin, 0.1) is None
+
+
+@pytest.mark.parametrize("w", [0.0, -0.4])
+def test_icp_normal_numba_equals_numpy(w):
+    rng = np.random.default_rng(5)
+    a, ta, b, tb, _ = _region(rng)
+    c = a.mean(axis=0)
+    for gate in (1.0, 0.3):
+        v = np.array([7.5, 0.5, 0.0])
+        with K.use_backend("numpy"):
+            ata_r, atb_r = K.icp_normal(a, ta, b, tb, v, w, c, gate)
+        with K.use_backend("numba"):
+            ata, atb = K.icp_normal(a, ta, b, tb, v, w, c, gate)
+        assert ata_r[0, 0] > 0
+        np.testing.assert_allclose(ata, ata_r, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(atb, atb_r, rtol=1e-10, atol=1e-12)
+
+
+def test_vote_histogram_numba_equals_numpy():
+    rng = np.random.default_rng(2)
+    a, ta, b, tb, _ = _region(rng)
+    tb[:20] = ta[:20]  # pairs fired at the same time vote for nothing
+    hists = {}
+    for name in ("numpy", "numba"):
+        h = np.zeros(200 * 200)
+        with K.use_backend(name):
+            K.vote_hist(a[:48], ta[:48], b, tb, 50.0, 0.5, 200, h)
+        hists[name] = h
+    assert hists["numpy"].sum() > 1000
+    assert np.array_equal(hists["numpy"], hists["numba"])
+
+
+@pytest.mark.parametrize("voxel", [0.6, 0.3, 0.15])
+def test_voxel_components_numba_equals_scipy(voxel):
+    rng = np.random.default_rng(int(voxel * 100))
+    pts = np.concatenate([rng.normal(size=(400, 3)) * 0.5 + o for o in ([0, 0, 0], [3, 0, 0], [3.5, 0.4, 0], [0, 9, 1])])
+    with K.use_backend("numpy"):
+        ref = voxel_components(pts, voxel)
+    with K.use_backend("numba"):
+        got = voxel_components(pts, voxel)
+    assert ref.max() >= 2
+    assert np.array_equal(got, ref)  # the same components, numbered the same way
+
+
+def test_rigid_estimator_same_flow_with_either_backend(tmp_path):
+    """The estimator end to end: the kernels are drop-in (same decisions, same flow)."""
+    scene = simulate(rig="av2", frames=3, seed=4, scenario="urban")
+    flows = {}
+    for name in ("numpy", "numba"):
+        with K.use_backend(name):
+            est = build_estimator("rigid")
+            flows[name] = [est.estimate(window(scene, i)).residual_flow for i in range(len(scene))]
+    moving = sum(int((np.abs(f).sum(axis=1) > 0).sum()) for f in flows["numpy"])
+    assert moving > 1000  # the scene has movers and the estimator found them
+    for f_np, f_nb in zip(flows["numpy"], flows["numba"]):
+        np.testing.assert_allclose(f_nb, f_np, atol=1e-4)
+
+
+def test_backend_names_are_checked():
+    with pytest.raises(ValueError, match="numba' or 'numpy"):
+        with K.use_backend("cuda"):
+            pass
