@@ -155,3 +155,20 @@ def test_backend_names_are_checked():
     with pytest.raises(ValueError, match="numba' or 'numpy"):
         with K.use_backend("cuda"):
             pass
+
+
+def test_vote_peaks_are_scipys_bits():
+    """The 3×3 mean and 5×5 maxima equal scipy.ndimage's exactly (same running sum), so the
+    estimator picks the same candidates (ties included)."""
+    rng = np.random.default_rng(1)
+    for it in range(60):
+        h = np.zeros(200 * 200)
+        k = int(rng.integers(1, 4000))
+        cells = rng.integers(0, 40000, k) if it % 2 else rng.integers(0, 200, k) * 200 + rng.integers(90, 110, k)
+        np.add.at(h, cells, 1.0)
+        with K.use_backend("numpy"):
+            s1, p1 = K.vote_peaks(h, 200)
+        with K.use_backend("numba"):
+            s2, p2 = K.vote_peaks(h, 200)
+        assert p1.any()
+        assert np.array_equal(s1, s2) and np.array_equal(p1, p2)

@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 log = logging.getLogger(__name__)
 
 __all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "local_rows",
-           "use_backend", "vote_hist"]
+           "use_backend", "vote_hist", "vote_peaks"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
     import numba
@@ -76,6 +76,17 @@ def _jit(fn):
         return numba.njit(cache=True, nogil=True)(fn)
     except RuntimeError:  # no writable cache location (read-only install and home): no disk cache
         return numba.njit(nogil=True)(fn)
+
+
+def _jit_inline(fn):
+    """A helper inlined into its callers at numba's IR level: a call that passes arrays costs
+    reference counting on every call (measured: a grid query 20× slower as calls than inlined)."""
+    if numba is None:
+        return fn
+    try:
+        return numba.njit(cache=True, nogil=True, inline="always")(fn)
+    except RuntimeError:
+        return numba.njit(nogil=True, inline="always")(fn)
 
 
 # --------------------------------------------------------------------------------- NumPy twins
@@ -192,19 +203,34 @@ def _grid_build(ref, cell):
     keys = np.empty(n, np.int64)
     for i in range(n):
         keys[i] = (ijk[i, 0] * dims[1] + ijk[i, 1]) * dims[2] + ijk[i, 2]
-    order = np.argsort(keys, kind="mergesort")
-    skeys = keys[order]
-    # where each (x, y) column of cells starts in the sorted keys: a cell's points are then found
-    # by a short binary search inside its column instead of one over the whole frame
+    n_cells = dims[0] * dims[1] * dims[2]
     n_cols = dims[0] * dims[1]
-    if n >= _COLUMNS_MIN and n_cols <= _MAX_COLUMNS:  # (small sets: one search is as fast)
+    if n_cells <= max(4 * n, 4096):
+        # compact grid (a cluster and its surroundings): a stable counting sort, and every cell's
+        # start in a table: lookups are O(1)
+        cols = np.zeros(n_cells + 1, np.int64)
+        for i in range(n):
+            cols[keys[i] + 1] += 1
+        for c in range(n_cells):
+            cols[c + 1] += cols[c]
+        nxt = cols[:-1].copy()
+        order = np.empty(n, np.int64)
+        for i in range(n):
+            order[nxt[keys[i]]] = i
+            nxt[keys[i]] += 1
+        skeys = keys[order]
+    else:
+        order = np.argsort(keys, kind="mergesort")  # stable: the same order as the table's
+        skeys = keys[order]
+        cols = np.zeros(0, np.int64)
+    if cols.shape[0] == 0 and n >= _COLUMNS_MIN and n_cols <= _MAX_COLUMNS:
+        # a whole frame: where each (x, y) column of cells starts in the sorted keys, so that a
+        # cell's points are found by a short binary search inside its column
         cols = np.zeros(n_cols + 1, np.int64)
         for i in range(n):
             cols[skeys[i] // dims[2] + 1] += 1
         for c in range(n_cols):
             cols[c + 1] += cols[c]
-    else:
-        cols = np.zeros(0, np.int64)
     # the points themselves in cell order: a cell's scan reads consecutive memory
     sref = np.empty((n, 3))
     for i in range(n):
@@ -212,50 +238,45 @@ def _grid_build(ref, cell):
     return lo, dims, order, skeys, cols, sref
 
 
-@_jit
-def _cell_range(skeys, cols, d2, key):
-    """Rows [s, e) of the sorted keys equal to ``key``."""
-    if cols.shape[0] == 0:
-        return np.searchsorted(skeys, key), np.searchsorted(skeys, key + 1)
-    c = key // d2
-    s, e = cols[c], cols[c + 1]
-    while s < e:  # lower bound of key within its column
+@_jit_inline
+def _grid_mode(cols, dims):
+    """0: ``cols`` holds every cell's start; 1: every (x, y) column's start; 2: nothing."""
+    if cols.shape[0] == dims[0] * dims[1] * dims[2] + 1:  # (one z layer: columns are cells)
+        return 0
+    return 2 if cols.shape[0] == 0 else 1
+
+
+@_jit_inline
+def _column(cols, mode, n1, n2, x, y):
+    """Rows [s, e) of the sorted keys that can hold column (x, y): the column's own range with a
+    column table, else everything (the cell search then bisects it)."""
+    if mode == 1:
+        c = x * n1 + y
+        return cols[c], cols[c + 1]
+    if mode == 0:
+        c = (x * n1 + y) * n2
+        return cols[c], cols[c + n2]
+    return 0, -1  # no table: the whole array (see _cell_in)
+
+
+@_jit_inline
+def _cell_in(skeys, cols, mode, cs, ce, key):
+    """Rows [s, e) of the sorted keys equal to ``key``, inside the column range [cs, ce)."""
+    if mode == 0:
+        return cols[key], cols[key + 1]
+    if ce < 0:
+        cs, ce = 0, skeys.shape[0]
+    s, e = cs, ce
+    while s < e:  # lower bound of key
         mid = (s + e) >> 1
         if skeys[mid] < key:
             s = mid + 1
         else:
             e = mid
     e = s
-    end = cols[c + 1]
-    while e < end and skeys[e] == key:
+    while e < ce and skeys[e] == key:
         e += 1
     return s, e
-
-
-@_jit
-def _scan_cell(qx, qy, qz, sref, order, skeys, cols, dz_cells, key, best, bj):
-    s, e = _cell_range(skeys, cols, dz_cells, key)
-    for p in range(s, e):
-        dx = qx - sref[p, 0]
-        dy = qy - sref[p, 1]
-        dz = qz - sref[p, 2]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 < best:
-            best = d2
-            bj = order[p]
-    return best, bj
-
-
-@_jit
-def _any_in_cell(qx, qy, qz, sref, skeys, cols, dz_cells, key, g2):
-    s, e = _cell_range(skeys, cols, dz_cells, key)
-    for p in range(s, e):
-        dx = qx - sref[p, 0]
-        dy = qy - sref[p, 1]
-        dz = qz - sref[p, 2]
-        if dx * dx + dy * dy + dz * dz < g2:
-            return True
-    return False
 
 
 @_jit
@@ -268,6 +289,8 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
     most of the 26 neighbours are skipped)."""
     g2 = gate * gate
     n_ref = ref.shape[0]
+    mode = _grid_mode(cols, dims)
+    n0, n1, n2 = dims[0], dims[1], dims[2]
     for i in range(q.shape[0]):
         best = g2
         bj = -1
@@ -277,7 +300,7 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
         f2 = (qz - lo[2]) / cell
         c0, c1, c2 = np.floor(f0), np.floor(f1), np.floor(f2)
         # far outside the grid (also guards the integer conversion below)
-        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > dims[0] or c1 > dims[1] or c2 > dims[2]:
+        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > n0 or c1 > n1 or c2 > n2:
             d[i] = np.inf
             j[i] = n_ref
             continue
@@ -286,31 +309,43 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
         lo0, hi0 = ((f0 - c0) * cell) ** 2, ((c0 + 1 - f0) * cell) ** 2
         lo1, hi1 = ((f1 - c1) * cell) ** 2, ((c1 + 1 - f1) * cell) ** 2
         lo2, hi2 = ((f2 - c2) * cell) ** 2, ((c2 + 1 - f2) * cell) ** 2
-        if 0 <= i0 < dims[0] and 0 <= i1 < dims[1] and 0 <= i2 < dims[2]:
-            best, bj = _scan_cell(qx, qy, qz, sref, order, skeys, cols, dims[2],
-                                  (i0 * dims[1] + i1) * dims[2] + i2, best, bj)
-        for a in range(-1, 2):
-            x = i0 + a
-            if x < 0 or x >= dims[0]:
-                continue
-            b0 = lo0 if a < 0 else (hi0 if a > 0 else 0.0)
-            if b0 >= best:
-                continue
-            for b in range(-1, 2):
-                y = i1 + b
-                if y < 0 or y >= dims[1]:
+        for rnd in range(2):  # round 0: the own cell only; round 1: the other 26
+            for a in range(-1, 2):
+                x = i0 + a
+                if x < 0 or x >= n0:
                     continue
-                b1 = b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0))
-                if b1 >= best:
+                b0 = lo0 if a < 0 else (hi0 if a > 0 else 0.0)
+                if rnd == 1 and b0 >= best:
                     continue
-                for c in range(-1, 2):
-                    z = i2 + c
-                    if z < 0 or z >= dims[2] or (a == 0 and b == 0 and c == 0):
+                for b in range(-1, 2):
+                    if rnd == 0 and (a != 0 or b != 0):
                         continue
-                    if b1 + (lo2 if c < 0 else (hi2 if c > 0 else 0.0)) >= best:
+                    y = i1 + b
+                    if y < 0 or y >= n1:
                         continue
-                    best, bj = _scan_cell(qx, qy, qz, sref, order, skeys, cols, dims[2],
-                                          (x * dims[1] + y) * dims[2] + z, best, bj)
+                    b1 = b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0))
+                    if rnd == 1 and b1 >= best:
+                        continue
+                    cs, ce = _column(cols, mode, n1, n2, x, y)
+                    if cs == ce:
+                        continue
+                    for c in range(-1, 2):
+                        if (rnd == 0) != (a == 0 and b == 0 and c == 0):
+                            continue
+                        z = i2 + c
+                        if z < 0 or z >= n2:
+                            continue
+                        if rnd == 1 and b1 + (lo2 if c < 0 else (hi2 if c > 0 else 0.0)) >= best:
+                            continue
+                        s, e = _cell_in(skeys, cols, mode, cs, ce, (x * n1 + y) * n2 + z)
+                        for p in range(s, e):
+                            dx = qx - sref[p, 0]
+                            dy = qy - sref[p, 1]
+                            dz = qz - sref[p, 2]
+                            dd = dx * dx + dy * dy + dz * dz
+                            if dd < best:
+                                best = dd
+                                bj = order[p]
         if bj >= 0:
             d[i] = np.sqrt(best)
             j[i] = bj
@@ -321,34 +356,47 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
 
 @_jit
 def _grid_any(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, out):
-    """out[i] = whether any ``ref`` point lies closer than ``gate`` (≤ cell) to ``q[i]`` (own
-    cell first; stops at the first one found)."""
+    """out[i] = the index of *a* ``ref`` point closer than ``gate`` (≤ cell) to ``q[i]``, the
+    first one found (own column first), or ``len(ref)`` when there is none."""
     g2 = gate * gate
+    n_ref = ref.shape[0]
+    mode = _grid_mode(cols, dims)
+    n0, n1, n2 = dims[0], dims[1], dims[2]
     for i in range(q.shape[0]):
-        out[i] = False
+        out[i] = n_ref
         qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
         c0 = np.floor((qx - lo[0]) / cell)
         c1 = np.floor((qy - lo[1]) / cell)
         c2 = np.floor((qz - lo[2]) / cell)
-        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > dims[0] or c1 > dims[1] or c2 > dims[2]:
+        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > n0 or c1 > n1 or c2 > n2:
             continue
         i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
-        found = False
-        for a in range(3):  # offsets in the order 0, −1, +1: the own cell first
-            x = i0 + (0, -1, 1)[a]
-            if found or x < 0 or x >= dims[0]:
+        found = -1
+        for a in (0, -1, 1):
+            x = i0 + a
+            if found >= 0 or x < 0 or x >= n0:
                 continue
-            for b in range(3):
-                y = i1 + (0, -1, 1)[b]
-                if found or y < 0 or y >= dims[1]:
+            for b in (0, -1, 1):
+                y = i1 + b
+                if found >= 0 or y < 0 or y >= n1:
                     continue
-                for c in range(3):
-                    z = i2 + (0, -1, 1)[c]
-                    if found or z < 0 or z >= dims[2]:
+                cs, ce = _column(cols, mode, n1, n2, x, y)
+                if cs == ce:
+                    continue
+                for c in (0, -1, 1):
+                    z = i2 + c
+                    if found >= 0 or z < 0 or z >= n2:
                         continue
-                    found = _any_in_cell(qx, qy, qz, sref, skeys, cols, dims[2],
-                                         (x * dims[1] + y) * dims[2] + z, g2)
-        out[i] = found
+                    s, e = _cell_in(skeys, cols, mode, cs, ce, (x * n1 + y) * n2 + z)
+                    for p in range(s, e):
+                        dx = qx - sref[p, 0]
+                        dy = qy - sref[p, 1]
+                        dz = qz - sref[p, 2]
+                        if dx * dx + dy * dy + dz * dz < g2:
+                            found = order[p]
+                            break
+        if found >= 0:
+            out[i] = found
 
 
 @_jit
@@ -364,7 +412,7 @@ def _nn(q, ref, gate):
     return d, j
 
 
-@_jit
+@_jit_inline
 def _at0_nb(p, t, vx, vy, vz, w, cx, cy):
     out = np.empty_like(p)
     for i in range(p.shape[0]):
@@ -528,6 +576,53 @@ def _vote_hist_numpy(a, ta, pts, t, vmax, b, nb, hist):
 
 
 @_jit
+def _uniform3_lines(a, out):
+    """``scipy.ndimage.uniform_filter1d(size=3, mode="constant")`` along each row of ``a``, with
+    SciPy's running sum (the same floating-point operations, so the same bits)."""
+    n, m = a.shape
+    for i in range(n):
+        tmp = 0.0 + a[i, 0] + (a[i, 1] if m > 1 else 0.0)
+        out[i, 0] = tmp / 3.0
+        for k in range(1, m):
+            tmp += (a[i, k + 1] if k + 1 < m else 0.0) - (a[i, k - 2] if k >= 2 else 0.0)
+            out[i, k] = tmp / 3.0
+
+
+@_jit
+def _vote_peaks_nb(hist, nb):
+    """The vote histogram smoothed by a 3×3 mean and its local maxima over 5×5 bins (both with
+    zeros outside), exactly as ``scipy.ndimage.uniform_filter`` / ``maximum_filter`` give them."""
+    h = hist.reshape((nb, nb))
+    t = np.empty((nb, nb))
+    _uniform3_lines(np.ascontiguousarray(h.T), t)  # axis 0 first, as SciPy filters axis by axis
+    sm = np.empty((nb, nb))
+    _uniform3_lines(np.ascontiguousarray(t.T), sm)
+    peaks = np.zeros((nb, nb), np.bool_)
+    for i in range(nb):
+        for j in range(nb):
+            v = sm[i, j]
+            if not v > 0:
+                continue
+            top = True
+            for di in range(-2, 3):
+                ii = i + di
+                if ii < 0 or ii >= nb:
+                    if v < 0.0:
+                        top = False
+                    continue
+                for dj in range(-2, 3):
+                    jj = j + dj
+                    w = sm[ii, jj] if 0 <= jj < nb else 0.0
+                    if w > v:
+                        top = False
+                        break
+                if not top:
+                    break
+            peaks[i, j] = top
+    return sm, peaks
+
+
+@_jit_inline
 def _find(parent, x):
     while parent[x] != x:
         parent[x] = parent[parent[x]]
@@ -617,14 +712,19 @@ class FrameGrid:
             self._tree = cKDTree(self.points)
         return self._tree.query(q, k=1, distance_upper_bound=self.gate, workers=-1)
 
-    def has_near(self, q: np.ndarray) -> np.ndarray:
-        """Whether each q has a point within the gate (stops at the first one found)."""
+    def any_within(self, q: np.ndarray) -> np.ndarray:
+        """Index of *a* point within the gate of each q (``len(points)`` where none): the first
+        one found, not necessarily the nearest (the NumPy twin returns the nearest)."""
         if BACKEND == "numba" and self.points.shape[0]:
             q = _f64(q)
-            out = np.empty(q.shape[0], np.bool_)
+            out = np.empty(q.shape[0], np.int64)
             self._chunks(_grid_any, q, out)
             return out
-        return np.isfinite(self.query(q)[0])
+        return self.query(q)[1]
+
+    def has_near(self, q: np.ndarray) -> np.ndarray:
+        """Whether each q has a point within the gate (stops at the first one found)."""
+        return self.any_within(q) < self.points.shape[0]
 
 
 # ---------------------------------------------------------------------------------- dispatch
@@ -683,6 +783,17 @@ def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
     return None
 
 
+def vote_peaks(hist: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """(smoothed (nb, nb), local-maximum mask (nb, nb)) of the flat vote histogram: a 3×3 mean,
+    then the bins equal to the maximum of their 5×5 window and above zero."""
+    if BACKEND == "numba":
+        return _vote_peaks_nb(np.ascontiguousarray(hist, np.float64), int(nb))
+    from scipy import ndimage
+
+    sm = ndimage.uniform_filter(hist.reshape(nb, nb), size=3, mode="constant")
+    return sm, (sm == ndimage.maximum_filter(sm, size=5, mode="constant")) & (sm > 0)
+
+
 def warmup() -> float:
     """Compile (or load from the disk cache) every kernel with the argument types the estimator
     passes; returns the seconds it took. Installs and images run it once so that no request pays
@@ -699,6 +810,7 @@ def warmup() -> float:
     cost_term(a, np.arange(10), b, tb, np.ones(60, np.int64), np.zeros(3), 0.1, a[0], 0.3, 2.0, 0.1)
     icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
+    vote_peaks(np.zeros(200 * 200), 200)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)
     grid.query(a)

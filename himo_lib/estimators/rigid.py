@@ -64,7 +64,6 @@ from collections import OrderedDict
 from dataclasses import dataclass, fields
 
 import numpy as np
-from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -360,8 +359,15 @@ class RigidFlowEstimator:
         pts_cur = transform_points(cur_T_nb, dn.points).astype(np.float64)
         near_label = np.full(pts_cur.shape[0], -1, np.int64)
         if pts_cur.shape[0] and d0.points.shape[0]:
-            d, j = d0.grid(self.cfg.static_screen_m).query(pts_cur)
-            hit = np.isfinite(d)
+            grid = d0.grid(self.cfg.static_screen_m)
+            if self.cfg.static_screen_m <= self.cfg.voxel_m / 2:
+                # points of different voxel clusters are more than voxel_m apart, so every frame-t
+                # point within voxel_m / 2 of a neighbour point is of one cluster: any of them
+                # gives the nearest one's label (and the search stops at the first)
+                j = grid.any_within(pts_cur)
+            else:
+                j = grid.query(pts_cur)[1]
+            hit = j < d0.points.shape[0]
             near_label[hit] = d0.labels[j[hit]]
         return _Neighbour(dn, nb_T_cur, cur_T_nb, offset, pts_cur, near_label)
 
@@ -631,8 +637,7 @@ class RigidFlowEstimator:
                 keep = rng.choice(pts.shape[0], cfg.vote_region_points, replace=False)
                 pts, t = pts[keep], t[keep]
             _k.vote_hist(a[s], ta[s], pts, t, vmax, b, nb, hist)
-        hist = ndimage.uniform_filter(hist.reshape(nb, nb), size=3, mode="constant")
-        peaks = (hist == ndimage.maximum_filter(hist, size=5, mode="constant")) & (hist > 0)
+        hist, peaks = _k.vote_peaks(hist, nb)
         pi, pj = np.nonzero(peaks)
         order = np.argsort(-hist[pi, pj])[: cfg.vote_peaks]
         return [np.zeros(3)] + [np.array([(pi[o] + 0.5) * b - vmax, (pj[o] + 0.5) * b - vmax, 0.0])
