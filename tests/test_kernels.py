@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from himo_lib.estimators import _kernels as K
@@ -167,8 +168,11 @@ def test_vote_peaks_are_scipys_bits():
         cells = rng.integers(0, 40000, k) if it % 2 else rng.integers(0, 200, k) * 200 + rng.integers(90, 110, k)
         np.add.at(h, cells, 1.0)
         with K.use_backend("numpy"):
-            s1, p1 = K.vote_peaks(h, 200)
+            v1, i1, j1 = K.vote_peaks(h, 200)
         with K.use_backend("numba"):
-            s2, p2 = K.vote_peaks(h, 200)
-        assert p1.any()
-        assert np.array_equal(s1, s2) and np.array_equal(p1, p2)
+            v2, i2, j2 = K.vote_peaks(h, 200)
+        assert v1.size
+        assert np.array_equal(v1, v2) and np.array_equal(i1, i2) and np.array_equal(j1, j2)
+        sm, peaks, _, _, _ = K._vote_peaks_nb(h, 200)  # and the smoothed histogram itself
+        assert np.array_equal(sm, ndimage.uniform_filter(h.reshape(200, 200), size=3, mode="constant"))
+

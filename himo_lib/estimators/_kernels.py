@@ -598,6 +598,7 @@ def _vote_peaks_nb(hist, nb):
     sm = np.empty((nb, nb))
     _uniform3_lines(np.ascontiguousarray(t.T), sm)
     peaks = np.zeros((nb, nb), np.bool_)
+    n_peaks = 0
     for i in range(nb):
         for j in range(nb):
             v = sm[i, j]
@@ -619,7 +620,19 @@ def _vote_peaks_nb(hist, nb):
                 if not top:
                     break
             peaks[i, j] = top
-    return sm, peaks
+            if top:
+                n_peaks += 1
+    # the peaks in row-major order (as np.nonzero lists them) and their smoothed values
+    pi = np.empty(n_peaks, np.int64)
+    pj = np.empty(n_peaks, np.int64)
+    vals = np.empty(n_peaks)
+    k = 0
+    for i in range(nb):
+        for j in range(nb):
+            if peaks[i, j]:
+                pi[k], pj[k], vals[k] = i, j, sm[i, j]
+                k += 1
+    return sm, peaks, vals, pi, pj
 
 
 @_jit_inline
@@ -783,15 +796,18 @@ def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
     return None
 
 
-def vote_peaks(hist: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray]:
-    """(smoothed (nb, nb), local-maximum mask (nb, nb)) of the flat vote histogram: a 3×3 mean,
-    then the bins equal to the maximum of their 5×5 window and above zero."""
+def vote_peaks(hist: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Local maxima of the flat vote histogram smoothed by a 3×3 mean: the bins equal to the
+    maximum of their 5×5 window and above zero, as (smoothed values, rows, columns) in row-major
+    order."""
     if BACKEND == "numba":
-        return _vote_peaks_nb(np.ascontiguousarray(hist, np.float64), int(nb))
+        _, _, vals, pi, pj = _vote_peaks_nb(np.ascontiguousarray(hist, np.float64), int(nb))
+        return vals, pi, pj
     from scipy import ndimage
 
     sm = ndimage.uniform_filter(hist.reshape(nb, nb), size=3, mode="constant")
-    return sm, (sm == ndimage.maximum_filter(sm, size=5, mode="constant")) & (sm > 0)
+    pi, pj = np.nonzero((sm == ndimage.maximum_filter(sm, size=5, mode="constant")) & (sm > 0))
+    return sm[pi, pj], pi, pj
 
 
 def warmup() -> float:

@@ -637,9 +637,8 @@ class RigidFlowEstimator:
                 keep = rng.choice(pts.shape[0], cfg.vote_region_points, replace=False)
                 pts, t = pts[keep], t[keep]
             _k.vote_hist(a[s], ta[s], pts, t, vmax, b, nb, hist)
-        hist, peaks = _k.vote_peaks(hist, nb)
-        pi, pj = np.nonzero(peaks)
-        order = np.argsort(-hist[pi, pj])[: cfg.vote_peaks]
+        vals, pi, pj = _k.vote_peaks(hist, nb)
+        order = np.argsort(-vals)[: cfg.vote_peaks]
         return [np.zeros(3)] + [np.array([(pi[o] + 0.5) * b - vmax, (pj[o] + 0.5) * b - vmax, 0.0])
                                 for o in order]
 
