@@ -61,7 +61,8 @@ def run_estimator(name: str, scene_path: Path, withhold_ground: bool) -> tuple[d
     read_s = (time.perf_counter() - t0) / len(scene)
     if withhold_ground:
         scene = strip_ground(scene)
-    est = build_estimator(name)
+    base, options = _parse_estimator(name)
+    est = build_estimator(base, **options)
     rot, lin, times = {}, {}, []
     for i in range(len(scene)):
         t0 = time.perf_counter()
@@ -75,6 +76,21 @@ def run_estimator(name: str, scene_path: Path, withhold_ground: bool) -> tuple[d
             pts, d = compensate_points(f.points, out.residual_flow, f.lidar_dt_s, scene.sensor_period_s)
             lin[f.key] = FrameResult(f.key, pts, d, out.residual_flow, out.dynamic)
     return rot, lin, times
+
+
+def _parse_estimator(spec: str) -> tuple[str, dict]:
+    """``name`` or ``name@key=value@key=value`` (an ablation: ``rigid@resplit_depth=0``)."""
+    import ast
+
+    name, *opts = spec.split("@")
+    cfg = {}
+    for opt in opts:
+        key, _, value = opt.partition("=")
+        try:
+            cfg[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            cfg[key] = value
+    return name, cfg
 
 
 def yaw_rates(scene: Scene) -> dict[tuple[str, int], float]:

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "local_rows",
+__all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
            "use_backend", "vote_hist", "vote_peaks"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
@@ -591,36 +591,55 @@ def _uniform3_lines(a, out):
 @_jit
 def _vote_peaks_nb(hist, nb):
     """The vote histogram smoothed by a 3×3 mean and its local maxima over 5×5 bins (both with
-    zeros outside), exactly as ``scipy.ndimage.uniform_filter`` / ``maximum_filter`` give them."""
-    h = hist.reshape((nb, nb))
-    t = np.empty((nb, nb))
-    _uniform3_lines(np.ascontiguousarray(h.T), t)  # axis 0 first, as SciPy filters axis by axis
+    zeros outside), exactly as ``scipy.ndimage.uniform_filter`` / ``maximum_filter`` give them:
+    the same running sums per axis (axis 0 first), and a separable maximum (exact)."""
+    # zero-padded copy (two cells each side): the running sums need no branches
+    e = np.zeros((nb + 4, nb + 4))
+    for i in range(nb):
+        for j in range(nb):
+            e[i + 2, j + 2] = hist[i * nb + j]
+    # axis 0: one running sum per column, rows in order (SciPy's line filter, column-parallel);
+    # with e[k] = h[k − 2]: sum(0) = (0 + h[0]) + h[1], then += h[i + 1] − h[i − 2]
+    t = np.zeros((nb, nb + 4))
+    tmp = np.empty(nb + 4)
+    for j in range(nb + 4):
+        tmp[j] = (0.0 + e[2, j]) + e[3, j]
+        t[0, j] = tmp[j] / 3.0
+    for i in range(1, nb):
+        for j in range(nb + 4):
+            tmp[j] += e[i + 3, j] - e[i, j]
+            t[i, j] = tmp[j] / 3.0
+    # axis 1 the same way along each row of t (its columns 2 .. nb+1 are the data)
     sm = np.empty((nb, nb))
-    _uniform3_lines(np.ascontiguousarray(t.T), sm)
-    peaks = np.zeros((nb, nb), np.bool_)
+    for i in range(nb):
+        acc = (0.0 + t[i, 2]) + t[i, 3]
+        sm[i, 0] = acc / 3.0
+        for j in range(1, nb):
+            acc += t[i, j + 3] - t[i, j]
+            sm[i, j] = acc / 3.0
+    # 5×5 maxima, separable: along axis 1, then along axis 0 (values outside count as 0)
+    rmax = np.empty((nb, nb))
+    for i in range(nb):
+        for j in range(nb):
+            m = 0.0
+            for k in range(max(j - 2, 0), min(j + 3, nb)):
+                if sm[i, k] > m:
+                    m = sm[i, k]
+            rmax[i, j] = m
     n_peaks = 0
+    peaks = np.zeros((nb, nb), np.bool_)
     for i in range(nb):
         for j in range(nb):
             v = sm[i, j]
             if not v > 0:
                 continue
             top = True
-            for di in range(-2, 3):
-                ii = i + di
-                if ii < 0 or ii >= nb:
-                    if v < 0.0:
-                        top = False
-                    continue
-                for dj in range(-2, 3):
-                    jj = j + dj
-                    w = sm[ii, jj] if 0 <= jj < nb else 0.0
-                    if w > v:
-                        top = False
-                        break
-                if not top:
+            for k in range(max(i - 2, 0), min(i + 3, nb)):
+                if rmax[k, j] > v:
+                    top = False
                     break
-            peaks[i, j] = top
             if top:
+                peaks[i, j] = True
                 n_peaks += 1
     # the peaks in row-major order (as np.nonzero lists them) and their smoothed values
     pi = np.empty(n_peaks, np.int64)
@@ -740,6 +759,39 @@ class FrameGrid:
         return self.any_within(q) < self.points.shape[0]
 
 
+@_jit
+def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridge, max_w):
+    """The whole time-aware ICP loop of ``RigidFlowEstimator._refine`` (no intra-frame pairs):
+    per gate, the normal equations of every neighbour-frame segment, a ridge on ω, the solve,
+    the clip, and the stop when the motion changes by less than 1 mm/s and 1 mrad/s."""
+    for g_i in range(gates.shape[0]):
+        gate = gates[g_i]
+        ata = np.zeros((3, 3))
+        atb = np.zeros(3)
+        for r in range(seg.shape[0] - 1):
+            s, e = seg[r], seg[r + 1]
+            ata_r, atb_r = _icp_normal_nb(a, ta, pb[s:e], tb[s:e], vx, vy, vz, w, cx, cy, gate)
+            ata += ata_r
+            atb += atb_r
+        if ata[0, 0] <= 1e-12:
+            break
+        ata[2, 0], ata[2, 1] = ata[0, 2], ata[1, 2]
+        if n_par == 3:
+            ata[2, 2] += ridge * ata[0, 0]
+            sol = np.linalg.solve(ata, atb)
+            nvx, nvy = sol[0], sol[1]
+            w_new = min(max(sol[2], -max_w), max_w)
+        else:
+            nvx, nvy = atb[0] / ata[0, 0], atb[1] / ata[0, 0]
+            w_new = 0.0
+        dv = np.sqrt((nvx - vx) ** 2 + (nvy - vy) ** 2 + vz ** 2)
+        done = dv < 1e-3 and abs(w_new - w) < 1e-3
+        vx, vy, vz, w = nvx, nvy, 0.0, w_new
+        if done:
+            break
+    return vx, vy, vz, w
+
+
 # ---------------------------------------------------------------------------------- dispatch
 def _f64(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
@@ -810,6 +862,22 @@ def vote_peaks(hist: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.nd
     return sm[pi, pj], pi, pj
 
 
+
+def icp_refine(a, ta, locals_, v, w, c, gates, n_par: int, ridge: float, max_w: float):
+    """The time-aware ICP loop, compiled (numba backend only): ``locals_`` = [(pb, tb), ...] the
+    fixed neighbour-frame points per neighbour frame. Returns (v (3,), ω)."""
+    if locals_:
+        pb = np.concatenate([p for p, _ in locals_])
+        tb = np.concatenate([t for _, t in locals_])
+        seg = np.cumsum([0] + [p.shape[0] for p, _ in locals_]).astype(np.int64)
+    else:
+        pb, tb, seg = np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64)
+    vx, vy, vz, w = _icp_refine_nb(_f64(a), _f64(ta), _f64(pb), _f64(tb), seg, float(v[0]), float(v[1]),
+                                   float(v[2]), float(w), float(c[0]), float(c[1]),
+                                   np.ascontiguousarray(gates, np.float64), int(n_par), float(ridge),
+                                   float(max_w))
+    return np.array([vx, vy, vz]), float(w)
+
 def warmup() -> float:
     """Compile (or load from the disk cache) every kernel with the argument types the estimator
     passes; returns the seconds it took. Installs and images run it once so that no request pays
@@ -825,6 +893,7 @@ def warmup() -> float:
     gated_nn(a, b, 0.3)
     cost_term(a, np.arange(10), b, tb, np.ones(60, np.int64), np.zeros(3), 0.1, a[0], 0.3, 2.0, 0.1)
     icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
+    icp_refine(a, ta, [(b, tb), (b[:30], tb[:30])], np.ones(3), 0.1, a[0], np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_peaks(np.zeros(200 * 200), 200)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))

@@ -127,7 +127,9 @@ class RigidConfig:
     small_cluster_points: int = 100  #: (a fragment of a car matches many wrong places)
     separate_margin_m: float = 0.05  #: distance gain that makes a point "static" or "moving"
     resplit_depth: int = 1  #: halve the voxel this often for clusters no motion explains
-    resplit_min_far_frac: float = 0.05  #: motion evidence a sub-cluster needs to be tried
+    #: motion evidence (points without a partner in a neighbour frame) a sub-cluster needs to be
+    #: tried; 0.15 instead of 0.05: the same CDE/MPE on 4 seeds of every scene, 7–12 % faster
+    resplit_min_far_frac: float = 0.15
     yaw_rate: bool = True  #: fit a yaw rate with the velocity (SE(2) twist), not a translation only
     max_yaw_rate_rps: float = 1.2  #: |ω| beyond this is clipped (road users turn at ≤ ~0.8 rad/s)
     min_yaw_rate_rps: float = 0.05  #: smaller fitted yaw rates are noise: translation only
@@ -579,16 +581,19 @@ class RigidFlowEstimator:
         out = []
         ca, tca = a.mean(axis=0), float(ta.mean())
         for r in regions:
-            ok = r.votable if r.votable is not None else np.ones(r.labels.size, bool)
-            labs, counts = np.unique(r.labels[ok], return_counts=True)
+            if r.votable is not None:
+                labels, times, points = r.labels[r.votable], r.times[r.votable], r.points[r.votable]
+            else:
+                labels, times, points = r.labels, r.times, r.points
+            labs, counts = np.unique(labels, return_counts=True)
             good = (counts >= max(cfg.min_cluster_points, 0.25 * n_all)) & (counts <= 4.0 * n_all)
             cand = []
             for lab in labs[good]:
-                sel = ok & (r.labels == lab)
-                dt = float(r.times[sel].mean()) - tca
+                sel = labels == lab
+                dt = float(times[sel].mean()) - tca
                 if abs(dt) < 0.01:
                     continue
-                v = (r.points[sel].mean(axis=0) - ca) / dt
+                v = (points[sel].mean(axis=0) - ca) / dt
                 v[2] = 0.0
                 sp = float(np.linalg.norm(v))
                 if cfg.min_speed_mps <= sp <= cfg.max_speed_mps:
@@ -665,12 +670,13 @@ class RigidFlowEstimator:
         g, tie = self.cfg.inlier_m, self.cfg.tie_weight
         terms = np.zeros((len(vs), len(views)))
         for i, view in enumerate(views):
-            pred = np.stack([self._predict(view, v, sub) for v in vs])  # (C, S, 3)
+            _, a_nb, rot, _, _, off = view  # (C, S, 3) predictions as _predict makes them
+            pred = a_nb[sub][None] + np.stack([(rot @ v) * off for v in vs])[:, None, :]
             d, _ = view[0].query(pred.reshape(-1, 3))
             d = d.reshape(len(vs), -1)
             out = (d.shape[1] - np.count_nonzero(np.isfinite(d), axis=1)) / d.shape[1]
             terms[:, i] = out + tie * (np.minimum(d, g).mean(axis=1) / g)
-        return [float(np.mean(t)) for t in terms]
+        return [float(t) for t in terms.mean(axis=1)]
 
     def _local(self, bp: np.ndarray, labels: np.ndarray, ap: np.ndarray) -> np.ndarray:
         """Rows of the neighbour-frame points that can belong to the object at ``ap``: the whole
@@ -727,7 +733,12 @@ class RigidFlowEstimator:
             if loc.size:
                 locals_.append((r.points[loc], r.times[loc]))
         n_par = 3 if cfg.yaw_rate else 2
-        for gate in np.linspace(1.0, cfg.inlier_m, cfg.icp_iters):
+        gates = np.linspace(1.0, cfg.inlier_m, cfg.icp_iters)
+        if split is None and _k.BACKEND == "numba":  # the same loop, compiled
+            v, w = _k.icp_refine(a, ta, locals_, m0.v, m0.w, c, gates, n_par, _YAW_RIDGE,
+                                 cfg.max_yaw_rate_rps)
+            return Twist(v, w, c)
+        for gate in gates:
             ata, atb = np.zeros((3, 3)), np.zeros(3)
             for pb, tb in locals_:  # both directions' nearest pairs with each neighbour frame
                 ata_r, atb_r = _k.icp_normal(a, ta, pb, tb, m.v, m.w, c, gate)
