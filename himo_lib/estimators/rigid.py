@@ -55,6 +55,14 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     the cluster each lands on gets that motion as a candidate, and a motion that agrees with it is
     kept unless "static" explains the cluster clearly better — so an object is not lost in the
     frames where two sweeps alone are ambiguous. Frames estimated alone simply have no prior.
+
+Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/RESULTS.md "Speed"):
+the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
+votes of step 4, voxel components — are numba kernels with NumPy/SciPy twins
+(:mod:`himo_lib.estimators._kernels`, ``HIMO_KERNELS=numpy``); the screens of steps 3 and 10 and
+the "votable" masks of step 9 share one whole-frame grid query per neighbour frame; and a cluster
+without a prior whose quick score no candidate beats is static without exact scores
+(``quick_static_reject``).
 """
 
 from __future__ import annotations
