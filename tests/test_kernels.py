@@ -176,3 +176,34 @@ def test_vote_peaks_are_scipys_bits():
         sm, peaks, _, _, _ = K._vote_peaks_nb(h, 200)  # and the smoothed histogram itself
         assert np.array_equal(sm, ndimage.uniform_filter(h.reshape(200, 200), size=3, mode="constant"))
 
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_whole_frame_queries_work_in_a_forked_child():
+    """The two-thread path after a fork (Celery prefork children): the pool the parent made is
+    not inherited, so the child's query runs instead of waiting forever."""
+    import os
+
+    rng = np.random.default_rng(4)
+    pts = rng.random((K._PARALLEL_MIN + 100, 3)) * 50
+    with K.use_backend("numba"):
+        grid = K.FrameGrid(pts, 0.3)
+        ref = grid.has_near(pts).sum()  # creates the pool in the parent
+        r, w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # child: answer through the pipe, then leave without running pytest's exit
+            try:
+                os.write(w, str(int(K.FrameGrid(pts, 0.3).has_near(pts).sum())).encode())
+            finally:
+                os._exit(0)
+        os.close(w)
+        import select
+
+        ready, _, _ = select.select([r], [], [], 120)
+        if not ready:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+        assert ready, "the forked child's whole-frame query hung"
+        got = int(os.read(r, 64).decode())
+        os.waitpid(pid, 0)
+    assert got == ref == pts.shape[0]

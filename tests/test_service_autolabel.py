@@ -144,6 +144,15 @@ def tiny(tmp_path_factory):
     return {"src": src, "bytes": src.read_bytes(), "ref": ref}
 
 
+@pytest.fixture(scope="module")
+def slow(tmp_path_factory):
+    """A scene whose auto-labelling surely outlasts a 3 s limit on any machine: 4 full-density
+    frames (~100k points each; 8–10 s of labelling per frame here, docs/RESULTS.md), i.e. more than
+    10× the limit. (The 2-frame `tiny` scene labels in under 2 s on a quiet machine.)"""
+    d = tmp_path_factory.mktemp("slow")
+    return write_scene(simulate(rig="av2", frames=4, seed=1), d / "slow.h5").read_bytes()
+
+
 # ------------------------------------------------------------------------------ helpers
 
 def _job(url: str, jid: str) -> dict:
@@ -441,7 +450,7 @@ def _start_worker(c: Cluster, name: str, queues: str) -> None:
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
-def test_dedicated_autolabel_worker_its_time_limit_and_503_without_one(tmp_path, tiny):
+def test_dedicated_autolabel_worker_its_time_limit_and_503_without_one(tmp_path, tiny, slow):
     """Workers of the undistort queues only: /readyz stays 200 (autolabel is reported, not
     required) and an autolabel job is refused with 503 + Retry-After rather than left waiting.
     Then a dedicated `--queues himo.autolabel` worker: autolabel jobs run there under their own
@@ -463,7 +472,7 @@ def test_dedicated_autolabel_worker_its_time_limit_and_503_without_one(tmp_path,
         _start_worker(c, "al", "himo.autolabel")
         until(lambda: httpx.get(c.url + "/readyz", timeout=15).json()["checks"]["autolabel"]["ok"], 180,
               "the autolabel worker", every=0.3)
-        r = _submit(c.url, tiny["bytes"], preset="av2")
+        r = _submit(c.url, slow, preset="av2")
         assert r.status_code == 202, r.text
         und = httpx.post(c.url + "/v1/jobs", content=tiny["bytes"], headers={"content-type": wire.HDF5})
         j = _wait_job(c.url, r.json()["id"], timeout=300)

@@ -707,6 +707,17 @@ def _pool():
     return _POOL
 
 
+def _forget_pool() -> None:
+    """In a forked child (a Celery prefork worker): the parent's threads do not exist here, so a
+    pool inherited from it would take work and never run it."""
+    global _POOL
+    _POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 class FrameGrid:
     """Gated nearest-neighbour queries against one whole frame's points, the index built once
     (numba backend: a sorted-cell hash with cell = gate; NumPy twin: the frame's KD-tree)."""
