@@ -223,3 +223,25 @@ def test_rigid_in_the_city_finds_turning_movers_with_their_yaw_rate(urban_scene)
     base = evaluate_scene(urban_scene).reference["Total"]
     got = evaluate_scene(urban_scene, {f.key: f.comp_dis for f in res.frames}).reference["Total"]
     assert got["cde"] < 0.4 * base["cde"] and got["mpe"] < 0.3 * base["mpe"], (got, base)
+
+
+def test_a_car_sliding_along_its_own_side_is_found_on_the_first_frame():
+    """A car passing broadside 6 m from the sensor at 10 m/s, in the first frame of a city scene
+    (no motion prior yet): each sweep samples a different part of its side, so the votes form a
+    ridge along it and the centre offsets are off; the sweep along its long axis finds it. With the
+    sweep off it is left static (the reason the sweep exists)."""
+    from himo_lib.compensation import next_T_cur, residual_from_full_flow
+    from himo_lib.sim import simulate
+
+    scene = simulate(rig="av2", frames=5, seed=1, scenario="urban")
+    f = scene.frames[0]
+    obj = f.gt.instance_id == 169
+    centre = f.points[obj].mean(axis=0)
+    r_gt = residual_from_full_flow(f, f.gt.flow, next_T_cur(scene, 0))[obj]
+    assert obj.sum() > 1000 and np.hypot(*centre[:2]) < 8 and np.linalg.norm(r_gt.mean(axis=0)) > 0.9
+    errs = {}
+    for sweep in (True, False):
+        out = build_estimator("rigid", axis_sweep=sweep).estimate(window(scene, 0))
+        err = np.linalg.norm(out.residual_flow[obj] - r_gt, axis=1).mean()
+        errs[sweep] = err / np.linalg.norm(r_gt, axis=1).mean()
+    assert errs[True] < 0.45 and errs[False] > 0.9, errs

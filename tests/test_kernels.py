@@ -96,6 +96,29 @@ def test_cost_term_numba_equals_numpy(w, margin):
         assert K.cost_term(ap, sub, far, tb, lab, v, w, c, 0.3, margin, 0.1) is None
 
 
+def test_sweep_costs_numba_equal_numpy_and_cost_term():
+    rng = np.random.default_rng(5)
+    a, ta, b, tb, lab = _region(rng)
+    sub = rng.choice(a.shape[0], 80, replace=False)
+    c = a.mean(axis=0)
+    regions = [(b, tb, lab), (b[:350] + [0.3, 0.0, 0.0], tb[:350] - 0.2, lab[:350]),
+               (b + 500.0, tb, lab)]  # the last one far away: no point can belong to the object
+    vels = np.array([[0.0, 0.0, 0.0], [8.0, 1.0, 0.0], [-12.0, 0.5, 0.0], [3.0, -3.0, 0.0]])
+    with K.use_backend("numpy"):
+        ref = K.sweep_costs(a, ta, sub, regions, vels, c, 0.3, 2.0, 0.1)
+    with K.use_backend("numba"):
+        got = K.sweep_costs(a, ta, sub, regions, vels, c, 0.3, 2.0, 0.1)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    # each entry is the mean of the per-region exact scores (1 + tie where none can belong)
+    for k, v in enumerate(vels):
+        ap = K._at0(a, ta, v, 0.0, c)
+        terms = [K.cost_term(ap, sub, rp, rt, rl, v, 0.0, c, 0.3, 2.0, 0.1) for rp, rt, rl in regions]
+        assert terms[-1] is None
+        assert got[k] == pytest.approx(np.mean([1.1 if t is None else t for t in terms]), abs=1e-12)
+    # the region's true shift (b = a + 0.8 m in x over ≈ 0.1 s) scores best of these
+    assert int(np.argmin(got)) == 1
+
+
 @pytest.mark.parametrize("w", [0.0, -0.4])
 def test_icp_normal_numba_equals_numpy(w):
     rng = np.random.default_rng(5)

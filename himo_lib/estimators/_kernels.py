@@ -512,6 +512,26 @@ def _cost_term_nb(ap, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
 
 
 @_jit
+def _sweep_costs_nb(a, ta, sub, rp, rt, rl, seg, vels, cx, cy, g, margin, tie, empty):
+    """:func:`_cost_term_nb` of every translation ``vels[k]`` (rows (vx, vy, vz)), averaged over
+    the neighbour-frame segments ``seg`` of (rp, rt, rl); a segment no point of which can belong to
+    the object scores ``empty``."""
+    out = np.empty(vels.shape[0])
+    n_seg = seg.shape[0] - 1
+    for k in range(vels.shape[0]):
+        vx, vy, vz = vels[k, 0], vels[k, 1], vels[k, 2]
+        ap = _at0_nb(a, ta, vx, vy, vz, 0.0, cx, cy)
+        tot = 0.0
+        for r in range(n_seg):
+            s0, e0 = seg[r], seg[r + 1]
+            term = _cost_term_nb(ap, sub, rp[s0:e0], rt[s0:e0], rl[s0:e0], vx, vy, vz, 0.0, cx, cy,
+                                 g, margin, tie)
+            tot += empty if term < 0 else term
+        out[k] = tot / n_seg if n_seg else 1.0
+    return out
+
+
+@_jit
 def _icp_normal_nb(a, ta, pb, tb, vx, vy, vz, w, cx, cy, gate):
     ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
     bp = _at0_nb(pb, tb, vx, vy, vz, w, cx, cy)
@@ -831,6 +851,28 @@ def cost_term(ap, sub, rp, rt, rl, v, w, c, g, margin, tie) -> float | None:
     return _cost_term_numpy(ap, sub, rp, rt, rl, v, w, c, g, margin, tie)
 
 
+def sweep_costs(a, ta, sub, regions, vels, c, g, margin, tie) -> np.ndarray:
+    """(K,) exact scores (:func:`cost_term`, averaged over the regions, ``1 + tie`` for a region
+    none of whose points can belong to the object) of the translations ``vels`` (K, 3) of the
+    cluster (a, ta), about the centre c: the axis sweep of ``rigid``. ``regions`` = [(points,
+    times, labels), ...]."""
+    empty = 1.0 + tie
+    if BACKEND == "numba" and regions:
+        rp = np.concatenate([r[0] for r in regions])
+        rt = np.concatenate([r[1] for r in regions])
+        rl = np.concatenate([r[2] for r in regions])
+        seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
+        return _sweep_costs_nb(_f64(a), _f64(ta), np.ascontiguousarray(sub, np.int64), _f64(rp),
+                               _f64(rt), np.ascontiguousarray(rl, np.int64), seg, _f64(vels),
+                               float(c[0]), float(c[1]), float(g), float(margin), float(tie), empty)
+    out = np.empty(len(vels))
+    for k, v in enumerate(vels):
+        ap = _at0(a, ta, v, 0.0, c)
+        terms = [cost_term(ap, sub, rp, rt, rl, v, 0.0, c, g, margin, tie) for rp, rt, rl in regions]
+        out[k] = float(np.mean([empty if t is None else t for t in terms])) if terms else 1.0
+    return out
+
+
 def icp_normal(a, ta, pb, tb, v, w, c, gate) -> tuple[np.ndarray, np.ndarray]:
     """The time-aware ICP's normal equations (3×3, 3) from the nearest pairs within ``gate``,
     both directions, between the cluster (a, ta) and neighbour-frame points (pb, tb), each
@@ -904,6 +946,7 @@ def warmup() -> float:
     gated_nn(a, b, 0.3)
     cost_term(a, np.arange(10), b, tb, np.ones(60, np.int64), np.zeros(3), 0.1, a[0], 0.3, 2.0, 0.1)
     icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
+    sweep_costs(a, ta, np.arange(10), [(b, tb, np.ones(60, np.int64))], np.ones((3, 3)), a[0], 0.3, 2.0, 0.1)
     icp_refine(a, ta, [(b, tb), (b[:30], tb[:30])], np.ones(3), 0.1, a[0], np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_peaks(np.zeros(200 * 200), 200)

@@ -55,6 +55,13 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     the cluster each lands on gets that motion as a candidate, and a motion that agrees with it is
     kept unless "static" explains the cluster clearly better — so an object is not lost in the
     frames where two sweeps alone are ambiguous. Frames estimated alone simply have no prior.
+13. **Axis sweep** (``axis_sweep``): a car passing broadside close to the sensor slides along its
+    own visible side, and each sweep samples a different part of it, so its point pairs vote along
+    a ridge and its centre offsets are off; in the first frame of a scene no prior rescues it.
+    Where static beats every candidate, the speeds ±1…±20 m/s along the cluster's long axis are
+    scored exactly (one compiled call, on a crop of the regions that holds every point the score
+    can reach), and the best, when it beats static, is refined and accepted like any candidate.
+    Only for clusters within 30 m, at least 0.3 m wide and of 100 points or more.
 
 Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/RESULTS.md "Speed"):
 the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
@@ -142,6 +149,17 @@ class RigidConfig:
     max_yaw_rate_rps: float = 1.2  #: |ω| beyond this is clipped (road users turn at ≤ ~0.8 rad/s)
     min_yaw_rate_rps: float = 0.05  #: smaller fitted yaw rates are noise: translation only
     yaw_margin: float = 0.005  #: score a yaw rate must gain over translation alone to be kept
+    #: where static beats every candidate, try velocities along the cluster's long axis (module
+    #: doc, step 13): urban av2 rig MPE −87 % → −89 % (2 seeds), the other scenes unchanged
+    axis_sweep: bool = True
+    sweep_max_mps: float = 20.0  #: the sweep's speeds: ±step, ±2·step, … ±sweep_max_mps
+    sweep_step_mps: float = 1.0
+    sweep_samples: int = 80  #: cluster points scored per speed
+    #: only clusters this close (xy) and at least this wide across their axis, of at least
+    #: ``small_cluster_points``: far clusters are sparse, and a line (one scan ring on a facade)
+    #: slides along itself at any speed (without these limits 14 of 16 swept "movers" were walls)
+    sweep_max_range_m: float = 30.0
+    sweep_min_width_m: float = 0.3
     seed: int = 0
 
 
@@ -540,14 +558,20 @@ class RigidFlowEstimator:
         # choose and accept on the inter-frame score when a neighbour frame exists: the intra-frame
         # score cannot tell "static" from "sliding along itself" and would only dilute it
         score_split = split if not regions or cfg.intra_in_score else None
+        swept = False  # the axis sweep (a fallback, only where static would win) has been run
+        centre = a.mean(axis=0)
         if len(cands) > cfg.exact_candidates + 1 and views:
             # cheap pre-selection: one-directional score on the neighbours' own KD-trees
             quick = self._quick_costs(cands, views, sub)
             if cfg.quick_static_reject and prior is None and min(quick[1:]) >= quick[0]:
-                return None, regions  # no candidate explains the cluster's points better than static
-            keep = np.argsort(quick[1:])[: cfg.exact_candidates] + 1
-            cands = [cands[0]] + [cands[i] for i in keep]
-        centre = a.mean(axis=0)
+                # no candidate explains the cluster's points better than static: the sweep may
+                sweep = self._axis_sweep(a, ta, regions, rng) if cfg.axis_sweep and regions else None
+                if sweep is None:
+                    return None, regions
+                swept, cands = True, [cands[0], sweep]
+            else:
+                keep = np.argsort(quick[1:])[: cfg.exact_candidates] + 1
+                cands = [cands[0]] + [cands[i] for i in keep]
         twists = [Twist(v, 0.0, centre) for v in cands]
         if prior is not None:
             # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
@@ -559,11 +583,29 @@ class RigidFlowEstimator:
             mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
         if best == 0 and prior is not None and costs[-1] <= costs[0] + cfg.prior_slack:
             best = len(costs) - 1  # static and the prior explain it equally: the sequence decides
-        if best == 0:  # "static" explains the cluster best
+        if best > 0:
+            return self._accept(twists[best], costs[0], a, ta, n_all, regions, split, score_split,
+                                sub, agrees), regions
+        if swept or not cfg.axis_sweep or not regions:
+            return None, regions  # "static" explains the cluster best
+        # static explains it best of these candidates; but the object may slide along its own
+        # visible side, where votes and centre offsets miss its motion
+        sweep = self._axis_sweep(a, ta, regions, rng)
+        if sweep is None:
             return None, regions
-        m = self._refine(twists[best], a, ta, regions, split)
+        m = Twist(sweep, 0.0, centre)
+        if self._cost(m, a, ta, regions, score_split, sub) >= costs[0]:
+            return None, regions
+        return self._accept(m, costs[0], a, ta, n_all, regions, split, score_split, sub, agrees), regions
+
+    def _accept(self, m0: Twist, cost_static: float, a, ta, n_all: int, regions, split, score_split,
+                sub, agrees) -> Twist | None:
+        """The candidate m0 refined by the ICP, with a yaw rate only where it earns it, or None
+        where it is too slow or fast, or explains too little beyond "static" (``cost_static``)."""
+        cfg = self.cfg
+        m = self._refine(m0, a, ta, regions, split)
         if not cfg.min_speed_mps <= m.speed <= cfg.max_speed_mps:
-            return None, regions
+            return None
         cost = self._cost(m, a, ta, regions, score_split, sub)
         if m.w:  # keep the yaw rate only where it explains the points better than translation
             flat = Twist(m.v, 0.0, m.c)
@@ -571,12 +613,46 @@ class RigidFlowEstimator:
             if cost_flat - cost <= cfg.yaw_margin or abs(m.w) < cfg.min_yaw_rate_rps:
                 m, cost = flat, cost_flat
         if agrees(m):
-            if cost > costs[0] + cfg.prior_slack:
-                return None, regions
-        elif costs[0] - cost < cfg.accept_margin or cost > (
+            if cost > cost_static + cfg.prior_slack:
+                return None
+        elif cost_static - cost < cfg.accept_margin or cost > (
                 cfg.max_moving_cost if n_all >= cfg.small_cluster_points else cfg.max_moving_cost_small):
-            return None, regions
-        return m, regions
+            return None
+        return m
+
+    def _axis_sweep(self, a, ta, regions, rng) -> np.ndarray | None:
+        """The best velocity along the cluster's long axis (both senses), by the exact score on a
+        small sample, when it beats static's: the candidate for an object sliding along its own
+        visible side, which votes (a ridge along the axis) and centre offsets (a different part
+        seen in each sweep) miss."""
+        cfg = self.cfg
+        centre = a.mean(axis=0)
+        if a.shape[0] < cfg.small_cluster_points or np.hypot(centre[0], centre[1]) > cfg.sweep_max_range_m:
+            return None
+        xy = a[:, :2] - centre[:2]
+        _, vecs = np.linalg.eigh(xy.T @ xy)
+        if float(np.ptp(xy @ vecs[:, 0])) < cfg.sweep_min_width_m:
+            return None  # a line (one scan ring on a wall) slides along itself at any speed
+        axis = np.array([vecs[0, 1], vecs[1, 1], 0.0])
+        steps = np.arange(cfg.sweep_step_mps, cfg.sweep_max_mps + 1e-9, cfg.sweep_step_mps)
+        sub = rng.choice(a.shape[0], min(a.shape[0], cfg.sweep_samples), replace=False)
+        # every region point that can come within the score's box under a velocity of the sweep
+        # (moved by at most sweep_max·|τ| along the axis), so each score scans a crop only
+        lo, hi = a.min(axis=0), a.max(axis=0)
+        crops = []
+        for r in regions:
+            reach = cfg.sweep_max_mps * (float(np.abs(r.times).max()) + float(np.abs(ta).max()))
+            grow = cfg.local_margin_m + cfg.inlier_m + np.abs(axis) * reach
+            keep = np.all((r.points >= lo - grow) & (r.points <= hi + grow), axis=1)
+            crops.append((r.points[keep], r.times[keep], r.labels[keep]))
+        self.stats["sweeps"] = self.stats.get("sweeps", 0) + 1
+        vels = np.concatenate([[0.0], steps, -steps])[:, None] * axis
+        costs = _k.sweep_costs(a, ta, sub, crops, vels, centre, cfg.inlier_m, cfg.local_margin_m,
+                               cfg.tie_weight)
+        k = int(np.argmin(costs))
+        best = vels[k] if costs[k] < costs[0] else None
+        self.stats["sweeps_found"] = self.stats.get("sweeps_found", 0) + int(best is not None)
+        return best
 
     def _match_candidates(self, a: np.ndarray, ta: np.ndarray, n_all: int,
                           regions: list[_Region]) -> list[np.ndarray]:
