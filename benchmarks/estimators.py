@@ -35,12 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from himo_lib.compensation import compensate_points, next_T_cur, residual_from_full_flow
-from himo_lib.estimators import build_estimator, window
+from himo_lib.compensation import next_T_cur, residual_from_full_flow
+from himo_lib.estimators import build_estimator
 from himo_lib.estimators.simple import fit_rigid
 from himo_lib.io.h5 import read_scene, write_scene
 from himo_lib.metrics import aggregate_reference, evaluate_scene, get_preset, instance_scores
-from himo_lib.types import FrameResult, Scene
+from himo_lib.pipeline import FrameFlow, compensate_frame, estimate_flows
+from himo_lib.types import Scene
 
 AV2_LOG = "av2_sensor_test_logs/sensor/val/7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
 #: GT yaw rate from which an object counts as turning, rad/s.
@@ -64,17 +65,16 @@ def run_estimator(name: str, scene_path: Path, withhold_ground: bool) -> tuple[d
     base, options = _parse_estimator(name)
     est = build_estimator(base, **options)
     rot, lin, times = {}, {}, []
-    for i in range(len(scene)):
+
+    def on_frame(ff: FrameFlow) -> None:  # the library's frame loop; time = flow + compensation
+        f = scene.frames[ff.index]
         t0 = time.perf_counter()
-        out = est.estimate(window(scene, i))
-        f = scene.frames[i]
-        pts, d = compensate_points(f.points, out.residual_flow, f.lidar_dt_s, scene.sensor_period_s,
-                                   motion=out.motion)
-        times.append(time.perf_counter() - t0 + read_s)
-        rot[f.key] = FrameResult(f.key, pts, d, out.residual_flow, out.dynamic)
-        if out.motion is not None:
-            pts, d = compensate_points(f.points, out.residual_flow, f.lidar_dt_s, scene.sensor_period_s)
-            lin[f.key] = FrameResult(f.key, pts, d, out.residual_flow, out.dynamic)
+        rot[f.key] = compensate_frame(f, ff.estimate, scene.sensor_period_s, rotation_aware=True)
+        times.append(ff.seconds + time.perf_counter() - t0 + read_s)
+        if ff.estimate.motion is not None:
+            lin[f.key] = compensate_frame(f, ff.estimate, scene.sensor_period_s, rotation_aware=False)
+
+    estimate_flows(scene, est, on_frame=on_frame)
     return rot, lin, times
 
 

@@ -5,7 +5,7 @@ Redis layout (every key under ``himo:``; the Celery broker uses its own queue ke
 ==============================  =====  ===========================================================
 key                             type   content
 ==============================  =====  ===========================================================
-``himo:job:{id}``               hash   job record; each field a JSON value (see :mod:`services.jobs`)
+``himo:job:{id}``               hash   job record; each field a JSON value (:mod:`services.jobs.model`)
 ``himo:idem:{key}``             str    Idempotency-Key → job id (TTL = result TTL)
 ``himo:blob:{digest}``          str    input scenes, intermediate arrays, results (TTL)
 ``himo:jobs:{state}``           set    ids of queued / running jobs (for the metrics gauge)
@@ -28,6 +28,8 @@ import json
 import threading
 import time
 from typing import Any, Iterable, Optional
+
+from .jobs.model import Fields
 
 TERMINAL = ("succeeded", "failed", "cancelled")
 ACTIVE = ("queued", "running")
@@ -297,8 +299,8 @@ class RedisStore(Store):
 
     def acquire_stage(self, job_id, item, stage, token, ttl_ms):
         st, n = self._acquire(keys=self._lease_keys(job_id, item, stage),
-                              args=[token, int(ttl_ms), f"stage_done:{item}:{stage}", f"attempts:{item}:{stage}",
-                                    f"lease_token:{item}:{stage}", json.dumps(token)])
+                              args=[token, int(ttl_ms), Fields.stage_done(item, stage), Fields.attempts(item, stage),
+                                    Fields.lease_token(item, stage), json.dumps(token)])
         return (st.decode() if isinstance(st, bytes) else st), int(n)
 
     def renew_stage(self, job_id, item, stage, token, ttl_ms):
@@ -306,7 +308,7 @@ class RedisStore(Store):
 
     def end_stage(self, job_id, item, stage, token, done):
         self._end(keys=self._lease_keys(job_id, item, stage),
-                  args=[token, "1" if done else "0", f"stage_done:{item}:{stage}", json.dumps(time.time())])
+                  args=[token, "1" if done else "0", Fields.stage_done(item, stage), json.dumps(time.time())])
 
     def put_blob(self, key, data, ttl_s):
         self.r.set(f"himo:blob:{key}", data, ex=int(ttl_s))
@@ -571,7 +573,7 @@ class MemoryStore(Store):
             if v is None:
                 return "gone", 0
             job = v[0]
-            if f"stage_done:{item}:{stage}" in job:
+            if Fields.stage_done(item, stage) in job:
                 return "done", 0
             lk = f"{job_id}:{item}:{stage}"
             now = time.monotonic()
@@ -579,10 +581,10 @@ class MemoryStore(Store):
             if cur is not None and cur[1] > now and cur[0] != token:
                 return "busy", int((cur[1] - now) * 1000)
             self._leases[lk] = (token, now + ttl_ms / 1000)
-            if job.get(f"lease_token:{item}:{stage}") == token:
-                return "run", int(job.get(f"attempts:{item}:{stage}", 0))
-            job[f"lease_token:{item}:{stage}"] = token
-            return "run", self.incr(job_id, f"attempts:{item}:{stage}")
+            if job.get(Fields.lease_token(item, stage)) == token:
+                return "run", int(job.get(Fields.attempts(item, stage), 0))
+            job[Fields.lease_token(item, stage)] = token
+            return "run", self.incr(job_id, Fields.attempts(item, stage))
 
     def renew_stage(self, job_id, item, stage, token, ttl_ms):
         with self._lock:
@@ -596,7 +598,7 @@ class MemoryStore(Store):
     def end_stage(self, job_id, item, stage, token, done):
         with self._lock:
             if done and job_id in self._jobs:
-                self._jobs[job_id][0][f"stage_done:{item}:{stage}"] = time.time()
+                self._jobs[job_id][0][Fields.stage_done(item, stage)] = time.time()
             lk = f"{job_id}:{item}:{stage}"
             cur = self._leases.get(lk)
             if cur is not None and cur[0] == token:

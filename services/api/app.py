@@ -52,7 +52,8 @@ from himo_lib.metrics import PRESETS
 
 from ..config import QUEUE_AUTOLABEL, Settings
 from ..decode import DecodeFailure, DecodeSandbox
-from ..jobs import TASK_AUTOLABEL, TASK_UNDISTORT, TASKS, digest, job_view, make_dispatcher, new_job, task_of
+from ..jobs.model import TASK_AUTOLABEL, TASK_UNDISTORT, TASKS, ItemView, digest, job_view, new_job, task_of
+from ..worker.dispatch import make_dispatcher
 from ..store import TERMINAL, BlobBudgetExceeded, IdempotencyConflict, open_store
 from .metrics import ApiMetrics
 from .schema import AUTOLABEL_LABEL_FNS, AUTOLABEL_PRESET_NAMES, RESULT, job_response, problems, scene_body
@@ -619,12 +620,12 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                           fix=err.get("fix", ""), code=err.get("code", "job_failed"))
         if job["state"] == "cancelled":
             raise Problem(409, "Job cancelled", "the job was cancelled; it has no result", code="cancelled")
-        if job["state"] != "succeeded" and not job.get(f"item_result:{item}"):
+        iv = ItemView(job, item)
+        if job["state"] != "succeeded" and not iv.result:
             raise Problem(409, "Not ready", f"the job is {job['state']} (stage {job.get('stage')})",
                           fix=f"poll GET /v1/jobs/{job['id']} until state is succeeded", code="not_ready",
                           headers={"Retry-After": "1"})
-        res = job.get(f"item_result:{item}")
-        err = job.get(f"item_error:{item}")
+        res, err = iv.result, iv.error
         if not res and err:  # one bad scene of a batch
             raise Problem(500 if err.get("code") == "internal" else 422, "Scene failed", err.get("problem", ""),
                           field=err.get("field"), fix=err.get("fix", ""), code=err.get("code", "item_failed"))
@@ -635,7 +636,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             raise Problem(410, "Gone", "the result expired", fix=f"results are kept {settings.result_ttl_s} s")
         name = job["items"][item]["name"]
         if task_of(job) == TASK_AUTOLABEL:  # the labelled scene, as `himo autolabel` writes it
-            al = job.get(f"item_autolabel:{item}") or {}
+            al = iv.autolabel or {}
             headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Task": TASK_AUTOLABEL,
                        "Content-Disposition": content_disposition(f"{name}.autolabel.h5")}
             preset = al.get("preset") or job["params"].get("preset")
@@ -643,7 +644,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                 headers["X-Himo-Autolabel-Preset"] = content_disposition_token(preset)
             return Response(data, media_type=res["content_type"], headers=headers)
         headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Estimator": job["params"]["estimator"]}
-        rep = job.get(f"item_report:{item}")
+        rep = iv.report
         if rep:
             tot = rep["after"]["reference"].get("Total") or {}
             for k in ("cde", "mpe"):

@@ -13,7 +13,7 @@ from himo_lib.autolabel import AUTOLABEL_PRESETS, LABEL_FUNCTIONS
 from himo_lib.estimators import REGISTRY
 from himo_lib.metrics import PRESETS
 
-from ..jobs import TASKS
+from ..jobs.model import TASKS
 
 #: ``preset`` and ``label_fn`` of an autolabel job (POST /v1/jobs, ``task=autolabel``)
 AUTOLABEL_PRESET_NAMES = tuple(AUTOLABEL_PRESETS)

@@ -50,7 +50,7 @@ from grpc_reflection.v1alpha import reflection as _reflection
 
 from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import DEFAULT_ESTIMATOR, build_estimator
-from himo_lib.pipeline import undistort_frame
+from himo_lib.pipeline import compensate_frame, estimate_flows, undistort_frame
 from himo_lib.types import SWEEP_TOLERANCE, Frame, Scene
 
 from . import wire
@@ -447,22 +447,36 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
 
     def _run_scene(self, scene: Scene, est, name: str, deadline: Optional[float],
                    cancel: threading.Event):
+        """The library's frame loop (:func:`himo_lib.pipeline.estimate_flows`); before each frame
+        the client's cancellation and the deadline (the frame's cost lower bound) are checked."""
         outs, total = [], 0.0
-        for i, f in enumerate(scene.frames):
+
+        def check(i: int) -> None:
             if cancel.is_set():
                 raise _Abort(grpc.StatusCode.CANCELLED, "cancelled by the client")
-            if deadline is not None and time.monotonic() + self.cost.lower_bound(name, f.num_points) > deadline:
+            if deadline is not None and \
+                    time.monotonic() + self.cost.lower_bound(name, scene.frames[i].num_points) > deadline:
                 raise _Abort(grpc.StatusCode.DEADLINE_EXCEEDED,
                              f"stopped at frame {i} of {len(scene)}: the rest cannot finish before the deadline")
+
+        def on_frame(ff) -> None:
+            nonlocal total
+            f = scene.frames[ff.index]
             t0 = time.perf_counter()
-            try:
-                res = undistort_frame(scene, i, est)
-            except HimoError as exc:
-                raise _input_abort(exc) from None
-            dt = time.perf_counter() - t0
+            res = compensate_frame(f, ff.estimate, scene.sensor_period_s)
+            dt = ff.seconds + time.perf_counter() - t0
             self.cost.add(name, f.num_points, dt)
             total += dt
             outs.append(wire.output_to_proto(res, f.timestamp_ns, dt))
+            if ff.index + 1 < len(scene):
+                check(ff.index + 1)
+
+        if len(scene):
+            check(0)
+        try:
+            estimate_flows(scene, est, on_frame=on_frame)
+        except HimoError as exc:
+            raise _input_abort(exc) from None
         return outs, total
 
     # ------------------------------------------------------------------------- streaming

@@ -1,4 +1,7 @@
-"""Celery on Redis: the stage tasks, their settings, and the worker child's start-up.
+"""Celery on Redis: the app, its settings, the worker child's start-up and the supervised worker.
+
+The stage tasks are in :mod:`services.worker.tasks` (loaded by the worker through ``include``;
+task names ``himo.{stage}`` unchanged, so messages in flight across an upgrade still run).
 
 Settings follow service-notes §3.2: late ack + reject on worker loss (a SIGKILLed worker's task is
 redelivered), prefetch 1, JSON only (no pickle), hard/soft time limits (prefork pool only),
@@ -31,20 +34,16 @@ import socket
 import sys
 import threading
 import time
-import uuid
 from pathlib import Path
 from typing import Optional
 
 from celery import Celery, signals
-from celery.exceptions import SoftTimeLimitExceeded
-from kombu.exceptions import OperationalError as KombuOperationalError
 from kombu.transport import redis as _kredis
-from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import OutOfMemoryError, ReadOnlyError, TryAgainError
-from redis.exceptions import TimeoutError as RedisTimeoutError
+from redis.exceptions import OutOfMemoryError, ReadOnlyError
 
 from ..config import QUEUE_CPU, WORKER_QUEUES, Settings, soft_time_limit_s
-from ..jobs import NEXT_STAGE, STAGE_QUEUE, StageBusy, WorkerEnv, fail_unexpected, run_stage
+from ..jobs.model import STAGE_QUEUE
+from ..jobs.runtime import WorkerEnv
 from ..store import RedisStore
 
 log = logging.getLogger("himo.worker")
@@ -96,6 +95,7 @@ def configure(settings: Settings) -> Celery:
         worker_send_task_events=False,
         worker_hijack_root_logger=False,
         broker_heartbeat=0,
+        include=["services.worker.tasks"],  # the stage tasks, registered when a worker starts
     )
     return app
 
@@ -144,102 +144,6 @@ def _child_start(**_):
             time.sleep(5)
 
     threading.Thread(target=beat, name="himo-heartbeat", daemon=True).start()
-
-
-# Transient store errors: connection loss, timeouts, Redis loading its AOF after a restart, and
-# Redis out of memory (noeviction). They are retried *in the worker process* with capped backoff
-# until the store answers (bounded by the task's soft time limit), never through Celery's retry:
-# that needs the broker, which is the thing that is down, and a failed retry publish drops the task.
-TRANSIENT = (RedisConnectionError, RedisTimeoutError, OutOfMemoryError, ReadOnlyError, TryAgainError,
-             KombuOperationalError)
-
-
-def _retrying(fn, what: str, give_up_after: Optional[float] = None):
-    delay, t0 = 0.25, time.monotonic()
-    while True:
-        try:
-            return fn()
-        except TRANSIENT as exc:
-            if give_up_after is not None and time.monotonic() - t0 > give_up_after:
-                raise
-            log.warning("%s: store unavailable (%s: %s); retrying in %.1f s", what, type(exc).__name__, exc, delay)
-            time.sleep(delay)
-            delay = min(delay * 2, 5.0)
-
-
-def _sig(stage: str, ctx: dict):
-    settings = _ensure_configured()
-    limits = {}
-    hard = settings.time_limit_s(stage)
-    if hard != settings.task_time_limit_s:  # per message (autolabel: HIMO_AUTOLABEL_TIME_LIMIT_S)
-        limits = {"time_limit": hard, "soft_time_limit": soft_time_limit_s(hard)}
-    return app.signature(f"himo.{stage}", args=(ctx,), queue=STAGE_QUEUE[stage],
-                         link_error=[on_error.s(ctx["job_id"], ctx["item"]).set(queue=QUEUE_CPU)], **limits)
-
-
-def _send(stage: str, ctx: dict, countdown: Optional[float] = None) -> None:
-    """Publish a stage task (retried until the broker takes it: the current task is acked only
-    after this returns, so a stage is never lost between two tasks)."""
-    _retrying(lambda: _sig(stage, ctx).apply_async(countdown=countdown), f"publish himo.{stage}")
-
-
-def _task(stage: str):
-    @app.task(name=f"himo.{stage}", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
-    def _run(self, ctx):
-        if not ctx:
-            return None
-        e = env()
-        token = f"{e.worker_id}:{uuid.uuid4().hex[:12]}"  # this delivery
-        try:
-            out = _retrying(lambda: run_stage(stage, ctx, e, token=token), f"stage {stage}")
-            nxt = NEXT_STAGE[stage]
-            if out is not None and nxt is not None:
-                _send(nxt, out)
-        except StageBusy as busy:
-            # a duplicate delivery while the stage runs elsewhere: a copy re-checks later (if that
-            # execution dies its lease lapses and the copy runs it: redelivered once, not lost)
-            log.info("himo.%s of %s/%s runs elsewhere; re-checking in %.1f s", stage, ctx["job_id"],
-                     ctx["item"], busy.retry_in_s)
-            _send(stage, ctx, countdown=busy.retry_in_s)
-        except SoftTimeLimitExceeded:
-            _retrying(lambda: fail_unexpected(e, ctx["job_id"], ctx["item"],
-                                              f"stage '{stage}' exceeded its time limit "
-                                              f"({e.settings.time_limit_s(stage)} s)", code="timeout"),
-                      "fail job", give_up_after=60)
-        return None
-
-    return _run
-
-
-ground = _task("ground")
-flow = _task("flow")
-compensate = _task("compensate")
-metrics = _task("metrics")
-autolabel = _task("autolabel")
-
-
-@app.task(name="himo.on_error", acks_late=True)
-def on_error(request, exc, traceback, job_id, item):
-    """Errback of each stage task (an unexpected exception, the hard time limit): the item fails
-    visibly instead of hanging. Celery calls a link_error task whose signature takes more than one
-    argument in the failing worker as ``errback(request, exc, traceback, *its own args)``
-    (``celery.backends.base.Backend._call_task_errbacks``); a one-argument errback would instead be
-    sent as a task with the failed task's id."""
-    from celery.exceptions import TimeLimitExceeded
-
-    task = getattr(request, "task", None) or "stage"
-    code = "timeout" if isinstance(exc, TimeLimitExceeded) else "internal"
-    what = (f"{task} exceeded its hard time limit ({env().settings.time_limit_s(str(task).rsplit('.', 1)[-1])} s)"
-            if code == "timeout"
-            else f"{task} crashed: {type(exc).__name__}: {exc}")
-    _retrying(lambda: fail_unexpected(env(), job_id, item, what, code=code), "fail job", give_up_after=30)
-
-
-def chain_for(job_id: str, item: int, stage: str = "ground"):
-    """The first stage of item ``item`` (``ground`` for undistortion, ``autolabel``); each stage
-    sends the next one itself, see ``_send``."""
-    _ensure_configured()
-    return _sig(stage, {"job_id": job_id, "item": item})
 
 
 # ----------------------------------------------------------------------------- broker OOM

@@ -1,4 +1,4 @@
-"""Jobs and pipeline stages: the code that both the Celery tasks and the embedded runner execute.
+"""Pipeline stages: the code that both the Celery tasks and the embedded runner execute.
 
 A job holds one or more *items* (scenes). Each item runs four stages, passing blob keys, never
 arrays (claim-check):
@@ -27,60 +27,43 @@ A job's ``params.task`` picks its pipeline: ``undistort`` (the default; the four
 It runs under the same lease, attempt counting and content-addressed result as the other stages,
 so a redelivered or duplicate autolabel task completes the job once.
 
-Job record fields (JSON values): ``id, kind (sync|batch), state (queued|running|succeeded|failed|
-cancelled), stage, params, items [{name, source, frames, points}], created_at, started_at,
-finished_at, error {code, field, problem, fix}, fingerprint``; per item ``item_progress:{i}``,
-``item_timing:{i}:{stage}`` (seconds), ``item_size:{i}`` ({frames, points}), ``item_result:{i}`` ({key, content_type, bytes}), ``item_report:{i}``,
-``item_done:{i}``, ``item_error:{i}``, ``item_autolabel:{i}`` ({preset, label_fn, timings_s}); counters ``items_done``, ``items_failed`` and
-``attempts:{i}:{stage}``.
+The job record and its field names: :mod:`services.jobs.model`. This module imports nothing of
+Celery: the Celery tasks (:mod:`services.worker.tasks`) call :func:`run_stage`.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
-import socket
 import tempfile
 import threading
 import time
 import uuid
-from collections import OrderedDict
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
 
-from himo_lib import __version__ as LIB_VERSION
 from himo_lib import wire
-from himo_lib.compensation import compensate_points
-from himo_lib.errors import ConfigError, HimoError, InputError
-from himo_lib.estimators import build_estimator, window
+from himo_lib.errors import HimoError
+from himo_lib.estimators.base import FlowEstimate, ObjectMotions
 from himo_lib.ground import ensure_ground_mask
-from himo_lib.pipeline import ROTATION_AWARE
+from himo_lib.pipeline import ROTATION_AWARE, FrameFlow, compensate_frame, estimate_flows
 from himo_lib.types import FrameResult, Scene, SceneResult
 
-from .config import QUEUE_AUTOLABEL, QUEUE_CPU, QUEUE_FLOW, Settings
-from .store import TERMINAL, BlobBudgetExceeded, JobFinished, Store
+from ..config import Settings
+from ..store import TERMINAL, BlobBudgetExceeded, JobFinished, Store
+from .model import (CODE_VERSION, NEXT_STAGE, TASK_STAGES, Fields, ItemView, digest, error_of, task_of)
+from .runtime import WorkerEnv
 
 log = logging.getLogger("himo.jobs")
 
-TASK_UNDISTORT, TASK_AUTOLABEL = "undistort", "autolabel"
-TASKS = (TASK_UNDISTORT, TASK_AUTOLABEL)
-STAGES = ("ground", "flow", "compensate", "metrics")  # the undistort pipeline
-TASK_STAGES = {TASK_UNDISTORT: STAGES, TASK_AUTOLABEL: ("autolabel",)}
-ALL_STAGES = STAGES + TASK_STAGES[TASK_AUTOLABEL]
-STAGE_QUEUE = {"ground": QUEUE_CPU, "flow": QUEUE_FLOW, "compensate": QUEUE_CPU, "metrics": QUEUE_CPU,
-               "autolabel": QUEUE_AUTOLABEL}
-NEXT_STAGE = {"ground": "flow", "flow": "compensate", "compensate": "metrics", "metrics": None,
-              "autolabel": None}
-CODE_VERSION = f"himo-{LIB_VERSION}"
 #: a stage execution holds ``himo:lease:{job}:{item}:{stage}`` for this long, renewed every quarter
 #: of it while it runs: a duplicate delivery (visibility-timeout restore of a task still running)
 #: is not executed while the lease lives; a SIGKILLed worker's lease lapses within this time
 LEASE_TTL_MS = int(float(os.environ.get("HIMO_LEASE_TTL_S") or 10) * 1000)
+
 
 
 class Stop(Exception):
@@ -99,128 +82,6 @@ class StageBusy(Exception):
         super().__init__(f"stage is running elsewhere; re-check in {retry_in_s:.1f} s")
         self.retry_in_s = retry_in_s
 
-
-def task_of(job: dict) -> str:
-    """The job's pipeline (``undistort`` for records without ``params.task``: jobs from before it)."""
-    return (job.get("params") or {}).get("task") or TASK_UNDISTORT
-
-
-def first_stage(job: dict) -> str:
-    return TASK_STAGES[task_of(job)][0]
-
-
-def digest(*parts: Any) -> str:
-    h = hashlib.sha256()
-    for p in parts:
-        h.update(p if isinstance(p, (bytes, bytearray, memoryview)) else json.dumps(p, sort_keys=True).encode())
-        h.update(b"\0")
-    return h.hexdigest()
-
-
-def new_job(*, kind: str, items: list[dict], params: dict, fingerprint: str) -> dict:
-    now = time.time()
-    return {"id": uuid.uuid4().hex, "kind": kind, "state": "queued", "stage": "queued", "params": params,
-            "items": items, "created_at": now, "started_at": None, "finished_at": None, "error": None,
-            "fingerprint": fingerprint, "items_done": 0}
-
-
-def error_of(exc: BaseException) -> dict:
-    if isinstance(exc, InputError):
-        return {"code": "invalid_input", "field": exc.field, "problem": exc.problem, "fix": exc.fix}
-    if isinstance(exc, ConfigError):
-        return {"code": "invalid_config", "field": "params", "problem": str(exc), "fix": ""}
-    return {"code": "internal", "field": None, "problem": f"{type(exc).__name__}: {exc}", "fix": ""}
-
-
-# ------------------------------------------------------------------------------ per-process state
-
-class WorkerEnv:
-    """What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
-
-    def __init__(self, settings: Settings, store: Store) -> None:
-        self.settings = settings
-        self.store = store
-        self._local = threading.local()  # one estimator instance per thread: their caches are not thread-safe
-        self._loaded: set[str] = set()
-        self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
-        # blobs this process wrote or read recently (inputs, stage arrays): when the next stage of a
-        # chain lands on the same worker it skips the Redis round trip; bounded by count
-        self._blobs: "OrderedDict[str, Any]" = OrderedDict()
-        self._lock = threading.Lock()
-        self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
-
-    def estimator(self, name: str):
-        ests = getattr(self._local, "estimators", None)
-        if ests is None:
-            ests = self._local.estimators = {}
-        est = ests.get(name)
-        if est is None:
-            est = ests[name] = build_estimator(name)
-            with self._lock:
-                self._loaded.add(name)
-        return est
-
-    @property
-    def loaded_estimators(self) -> list[str]:
-        return sorted(self._loaded)
-
-    def remember(self, key: str, scene: Scene) -> None:
-        """Seed the scene cache (embedded mode: the API already decoded and validated it)."""
-        with self._lock:
-            self._scenes[key] = scene
-            while len(self._scenes) > 2:
-                self._scenes.popitem(last=False)
-
-    def cached(self, key: str, value: Any = None) -> Any:
-        """Get (``value`` None) or put an entry of the per-process blob cache (8 entries, LRU)."""
-        with self._lock:
-            if value is None:
-                v = self._blobs.get(key)
-                if v is not None:
-                    self._blobs.move_to_end(key)
-                return v
-            self._blobs[key] = value
-            while len(self._blobs) > 8:
-                self._blobs.popitem(last=False)
-            return value
-
-    def input_bytes(self, item: dict) -> Optional[bytes]:
-        src = item["source"]
-        if "blob" in src:
-            data = self.cached(src["blob"])
-            if data is None:
-                data = self.store.get_blob(src["blob"])
-                if data is None:
-                    raise InputError("input", "the uploaded scene expired before it was processed",
-                                     f"resubmit, or raise HIMO_BLOB_TTL_S (now {self.settings.blob_ttl_s} s)")
-                self.cached(src["blob"], data)
-            return data
-        p = Path(src["path"])
-        return p.read_bytes() if p.suffix.lower() in (".h5", ".hdf5") else None
-
-    def scene(self, job: dict, i: int) -> Scene:
-        item = job["items"][i]
-        key = item["digest"]
-        with self._lock:
-            if key in self._scenes:
-                self._scenes.move_to_end(key)
-                return self._scenes[key]
-        period = job["params"].get("sensor_period_s")
-        src = item["source"]
-        if "blob" in src:
-            scene = wire.decode_scene(self.input_bytes(item), src["encoding"], sensor_period_s=period,
-                                      scene_id=item["name"])
-        else:
-            from himo_lib.io import load_scene
-
-            scene = load_scene(src["path"], sensor_period_s=period)
-        if task_of(job) == TASK_UNDISTORT:  # autolabel_scene checks its own input (InputError)
-            scene.require_frames(2, "scene-flow-based undistortion")
-        self.remember(key, scene)
-        return scene
-
-
-# ------------------------------------------------------------------------------ stages
 
 def _put(env: WorkerEnv, job: dict, i: int, key: str, data: bytes, kind: str = "t") -> None:
     """Store a stage output held by the job (counted against its blob budget; intermediates are
@@ -300,22 +161,22 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     key = digest(ctx["ground"], "flow", est_name, CODE_VERSION)
     if not ctx.get("reuse") and not _have(env, job, i, key):
         scene = _scene_with_ground(env, job, i, ctx["ground"])
-        est = env.estimator(est_name)
-        out, per_frame = [], []
-        for t in range(len(scene)):
-            if t:
-                _check_live(env, job["id"])  # cancellation is honoured between frames
-            t0 = time.perf_counter()
-            fe = est.estimate(window(scene, t))
-            per_frame.append(time.perf_counter() - t0)
+        out: list[dict] = []
+
+        def on_frame(ff: FrameFlow) -> None:  # the library's frame loop (himo_lib.pipeline)
+            fe = ff.estimate
             arrays = {"flow_est": np.asarray(fe.residual_flow, np.float32),
                       "dynamic_est": np.asarray(fe.dynamic, bool)}
             if fe.motion is not None:  # the objects' rigid motions, for rotation-aware compensation
                 arrays["motion_cluster"] = np.asarray(fe.motion.cluster, np.int32)
                 arrays["motion_transforms"] = np.asarray(fe.motion.transforms, np.float64).reshape(-1, 4, 4)
             out.append(arrays)
-            env.store.update_job(job["id"], **{f"item_progress:{i}": {
-                "stage": "flow", "frames_done": t + 1, "frames_total": len(scene)}})
+            env.store.update_job(job["id"], **{Fields.progress(i): {
+                "stage": "flow", "frames_done": ff.index + 1, "frames_total": len(scene)}})
+            if ff.index + 1 < len(scene):
+                _check_live(env, job["id"])  # cancellation is honoured between frames
+
+        per_frame = [ff.seconds for ff in estimate_flows(scene, env.estimator(est_name), on_frame=on_frame)]
         _arrays_blob(env, job, i, key, scene, out)
         ctx = {**ctx, "flow_per_frame_s": per_frame}
     return {**ctx, "flow": key}
@@ -328,11 +189,11 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         flows = _load_arrays(env, ctx["flow"])
         out = []
         for f, fl in zip(scene.frames, flows):
-            motion = ((fl["motion_cluster"], fl["motion_transforms"])
-                      if ROTATION_AWARE and "motion_cluster" in fl else None)
-            pts, d = compensate_points(f.points, fl["flow_est"], f.lidar_dt_s, scene.sensor_period_s,
-                                       motion=motion)
-            out.append({"lidar_undistorted": pts, "comp_dis": d})
+            motion = (ObjectMotions(fl["motion_cluster"], fl["motion_transforms"])
+                      if "motion_cluster" in fl else None)
+            res = compensate_frame(f, FlowEstimate(fl["flow_est"], fl["dynamic_est"], motion),
+                                   scene.sensor_period_s, rotation_aware=ROTATION_AWARE)
+            out.append({"lidar_undistorted": res.points_undistorted, "comp_dis": res.comp_dis})
         _arrays_blob(env, job, i, key, scene, out)
     return {**ctx, "compensate": key}
 
@@ -372,9 +233,9 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         data = wire.encode_result(result, enc, source=src, scene=scene, report=report)
         _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
-    fields = {f"item_result:{i}": {"key": key, "content_type": enc, "bytes": nbytes}}
+    fields = {Fields.result(i): {"key": key, "content_type": enc, "bytes": nbytes}}
     if report is not None:
-        fields[f"item_report:{i}"] = report
+        fields[Fields.report(i)] = report
     env.store.update_job(job["id"], **fields)
     _finish_item(env.store, env.settings, job, i)
     return {**ctx, "result": key}
@@ -418,7 +279,7 @@ def _stage_autolabel(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
 
         def on_frame(frames_done: int, frames_total: int) -> None:  # each frame whose labels are complete
             _check_live(env, job["id"])  # cancellation is honoured between frames
-            env.store.update_job(job["id"], **{f"item_progress:{i}": {
+            env.store.update_job(job["id"], **{Fields.progress(i): {
                 "stage": "autolabel", "frames_done": int(frames_done), "frames_total": int(frames_total)}})
 
         labels = autolabel_scene(scene, cfg, on_frame=on_frame)
@@ -430,12 +291,12 @@ def _stage_autolabel(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         _put(env, job, i, info_key, json.dumps(info).encode(), kind="k")  # before the result: found with it
         _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
-    fields: dict[str, Any] = {f"item_result:{i}": {"key": key, "content_type": wire.HDF5, "bytes": nbytes},
+    fields: dict[str, Any] = {Fields.result(i): {"key": key, "content_type": wire.HDF5, "bytes": nbytes},
                               # with the result, before the job is final (a client that sees it
                               # succeeded sees the cost); run_stage refines it right after
-                              f"item_timing:{i}:autolabel": time.perf_counter() - t_stage}
+                              Fields.timing(i, "autolabel"): time.perf_counter() - t_stage}
     if info is not None:
-        fields[f"item_autolabel:{i}"] = info
+        fields[Fields.autolabel(i)] = info
     env.store.update_job(job["id"], **fields)
     _finish_item(env.store, env.settings, job, i)
     return {**ctx, "result": key}
@@ -459,12 +320,12 @@ def _finish_item(store: Store, settings: Settings, job: dict, i: int, error: Opt
     the others go on, and the job succeeds unless every item failed (``items_failed`` counts them).
     """
     if error is not None:
-        store.update_job(job["id"], **{f"item_error:{i}": error})
-    if not store.setnx_field(job["id"], f"item_done:{i}", time.time()):
+        store.update_job(job["id"], **{Fields.error(i): error})
+    if not store.setnx_field(job["id"], Fields.done(i), time.time()):
         return
     store.release_blobs(job["id"], i)  # its input and intermediates; the result stays
-    failed = store.incr(job["id"], "items_failed", 1 if error is not None else 0)
-    done = store.incr(job["id"], "items_done")
+    failed = store.incr(job["id"], Fields.ITEMS_FAILED, 1 if error is not None else 0)
+    done = store.incr(job["id"], Fields.ITEMS_DONE)
     n = len(job["items"])
     if error is not None and n == 1:
         store.set_state(job["id"], "failed", stage=job.get("stage"), finished_at=time.time(), error=error)
@@ -526,7 +387,7 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
     job_id, i = ctx["job_id"], ctx["item"]
     store = env.store
     job = store.get_job(job_id)
-    if job is None or job["state"] in TERMINAL or job.get(f"item_done:{i}"):
+    if job is None or job["state"] in TERMINAL or ItemView(job, i).done:
         return None
     token = token or f"{env.worker_id}:{uuid.uuid4().hex[:12]}"
     status, n = store.acquire_stage(job_id, i, stage, token, LEASE_TTL_MS)
@@ -536,7 +397,7 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
         raise StageBusy(max(0.5, min(n / 1000, LEASE_TTL_MS / 1000)))
     if status == "done":
         nxt = NEXT_STAGE[stage]
-        if nxt is None or f"attempts:{i}:{nxt}" in job or f"stage_done:{i}:{nxt}" in job:
+        if nxt is None or ItemView(job, i).started(nxt):
             return None  # a duplicate delivery: the chain went on from the first one
         # the first execution may have died between finishing and sending the next stage: go on
         # (uncounted; the outputs exist, so this only looks them up)
@@ -595,7 +456,7 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
     dt = time.perf_counter() - t0
     frames, points = _size(env, job, i)
     store.observe_stage(stage, dt, frames, points)
-    store.update_job(job_id, **{f"item_timing:{i}:{stage}": dt})
+    store.update_job(job_id, **{Fields.timing(i, stage): dt})
     return out
 
 
@@ -604,12 +465,12 @@ def _size(env: WorkerEnv, job: dict, i: int) -> tuple[int, int]:
     item = job["items"][i]
     if item.get("frames"):
         return int(item["frames"]), int(item["points"])
-    size = job.get(f"item_size:{i}")
+    size = ItemView(job, i).size
     if size is None:
         scene = env.scene(job, i)
         size = {"frames": len(scene), "points": int(sum(f.num_points for f in scene.frames))}
-        env.store.update_job(job["id"], **{f"item_size:{i}": size})
-        job[f"item_size:{i}"] = size
+        env.store.update_job(job["id"], **{Fields.size(i): size})
+        job[Fields.size(i)] = size
     return int(size["frames"]), int(size["points"])
 
 
@@ -635,183 +496,3 @@ def fail_unexpected(env: WorkerEnv, job_id: str, i: int, exc: BaseException | st
         return
     log.error("job %s item %d failed: %s", job_id, i, err["problem"])
     _finish_item(env.store, env.settings, job, i, {**err, "item": i})
-
-
-# ------------------------------------------------------------------------------ dispatchers
-
-class EmbeddedDispatcher:
-    """Runs items on a thread pool in this process (``himo serve`` without Redis)."""
-
-    mode = "embedded"
-
-    def __init__(self, settings: Settings, store: Store) -> None:
-        self.settings = settings
-        self.env = WorkerEnv(settings, store)
-        self.env.estimator(settings.estimator)  # loaded before we report ready
-        self._pool = ThreadPoolExecutor(max_workers=max(1, settings.embedded_workers),
-                                        thread_name_prefix="himo-job")
-        self._pending = 0
-        self._lock = threading.Lock()
-        self._waiters: dict[str, list] = {}
-
-    def queue_depth(self) -> dict[str, int]:
-        return {"embedded": self._pending}
-
-    def consumers(self, queue: str) -> int:
-        """Processes that would run a task of ``queue``: this process's job threads."""
-        return max(1, self.settings.embedded_workers)
-
-    async def wait_final(self, job_id: str, timeout: float) -> None:
-        """Return when the job reaches a final state or after ``timeout`` s, without polling:
-        a poller waking the event loop every few ms slowed the job thread by ~20 % (measured)."""
-        import asyncio
-
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        with self._lock:
-            self._waiters.setdefault(job_id, []).append((loop, fut))
-        try:
-            if self.env.store.job_state(job_id) in (None, *TERMINAL):
-                return
-            await asyncio.wait_for(fut, timeout)
-        except asyncio.TimeoutError:
-            pass
-        finally:
-            with self._lock:
-                ws = self._waiters.get(job_id, [])
-                if (loop, fut) in ws:
-                    ws.remove((loop, fut))
-                if not ws:
-                    self._waiters.pop(job_id, None)
-
-    def notify(self, job_id: str) -> None:
-        """Wake the requests waiting on ``job_id`` (after it finished or was cancelled)."""
-        with self._lock:
-            ws = list(self._waiters.get(job_id, []))
-        for loop, fut in ws:
-            loop.call_soon_threadsafe(lambda f=fut: f.done() or f.set_result(None))
-
-    def ready(self) -> dict:
-        return {"workers": {"ok": True, "detail": f"embedded, {self.settings.embedded_workers} threads"},
-                "estimator": {"ok": self.settings.estimator in self.env.loaded_estimators,
-                              "detail": self.env.loaded_estimators}}
-
-    def submit(self, job: dict) -> None:
-        for i in range(len(job["items"])):
-            with self._lock:
-                self._pending += 1
-            self._pool.submit(self._run, job["id"], i)
-
-    def _run(self, job_id: str, i: int) -> None:
-        with self._lock:
-            self._pending -= 1
-        try:
-            run_item(self.env, job_id, i)
-        except Exception as exc:  # a bug: fail the job visibly, keep the pool alive
-            log.exception("embedded job %s crashed", job_id)
-            fail_unexpected(self.env, job_id, i, exc)
-        if self.env.store.job_state(job_id) in (None, *TERMINAL):
-            self.notify(job_id)
-
-    def shutdown(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
-
-
-class CeleryDispatcher:
-    """Sends each item as a Celery chain of the four stage tasks."""
-
-    mode = "celery"
-
-    def __init__(self, settings: Settings, store: Store) -> None:
-        from .worker.celery_app import configure
-
-        self.settings = settings
-        self.store = store
-        self.app = configure(settings)
-
-    def queue_depth(self) -> dict[str, int]:
-        from .config import WORKER_QUEUES
-
-        return self.store.queue_depths(WORKER_QUEUES)
-
-    def consumers(self, queue: str) -> int:
-        """Worker processes with a fresh heartbeat that consume ``queue``."""
-        return sum(1 for w in self.store.workers() if queue in w.get("queues", []))
-
-    def ready(self) -> dict:
-        from .config import QUEUES
-
-        ws = self.store.workers()
-        per_q = {q: [w for w in ws if q in w.get("queues", [])] for q in QUEUES}
-        est = [w for w in per_q[QUEUE_FLOW] if self.settings.estimator in w.get("estimators", [])]
-        n_auto = sum(1 for w in ws if QUEUE_AUTOLABEL in w.get("queues", []))
-        return {"workers": {"ok": all(per_q.values()),
-                            "detail": {q: len(v) for q, v in per_q.items()}},
-                "estimator": {"ok": bool(est), "detail": f"{len(est)} flow workers have "
-                                                         f"'{self.settings.estimator}' loaded"},
-                # not required for readiness: undistortion works without it; autolabel submissions
-                # get 503 while no worker consumes the queue
-                "autolabel": {"ok": n_auto > 0, "required": False,
-                              "detail": f"{n_auto} workers consume {QUEUE_AUTOLABEL}"}}
-
-    async def wait_final(self, job_id: str, timeout: float) -> None:
-        await self.store.wait_final(job_id, timeout)
-
-    def submit(self, job: dict) -> None:
-        from .worker.celery_app import chain_for
-
-        stage = first_stage(job)
-        for i in range(len(job["items"])):
-            chain_for(job["id"], i, stage).apply_async()
-
-    def shutdown(self) -> None:
-        pass
-
-
-def make_dispatcher(settings: Settings, store: Store):
-    return CeleryDispatcher(settings, store) if settings.redis_url else EmbeddedDispatcher(settings, store)
-
-
-def job_view(job: dict, base_url: str = "") -> dict:
-    """The public JSON of a job (GET /v1/jobs/{id})."""
-    items = []
-    frames_total = frames_done = 0
-    for i, it in enumerate(job["items"]):
-        prog = job.get(f"item_progress:{i}") or {}
-        res = job.get(f"item_result:{i}")
-        size = job.get(f"item_size:{i}") or {}
-        n = int(it.get("frames") or size.get("frames") or prog.get("frames_total") or 0)
-        done = n if job.get(f"item_done:{i}") else int(prog.get("frames_done") or 0)
-        frames_total += n
-        frames_done += done
-        entry = {"index": i, "name": it["name"], "frames": n or None, "points": it.get("points") or size.get("points"),
-                 "done": bool(job.get(f"item_done:{i}")),
-                 "timings_s": {s: job[f"item_timing:{i}:{s}"] for s in ALL_STAGES if f"item_timing:{i}:{s}" in job},
-                 "attempts": {s: int(job[f"attempts:{i}:{s}"]) for s in ALL_STAGES if f"attempts:{i}:{s}" in job},
-                 "result_url": (f"{base_url}/v1/jobs/{job['id']}/result?item={i}" if res else None)}
-        if job.get(f"item_error:{i}"):
-            entry["error"] = job[f"item_error:{i}"]
-        rep = job.get(f"item_report:{i}")
-        if rep:
-            entry["metrics"] = {"before": rep["before"]["reference"], "after": rep["after"]["reference"]}
-        al = job.get(f"item_autolabel:{i}")
-        if al:
-            t = al.get("timings_s") or {}
-            per_frame = [float(x) for x in t.get("per_frame") or []]
-            entry["autolabel"] = {"preset": al.get("preset"), "label_fn": al.get("label_fn"), "timings_s": t,
-                                  "per_frame_mean_s": (sum(per_frame) / len(per_frame)) if per_frame else None}
-        items.append(entry)
-    started, finished = job.get("started_at"), job.get("finished_at")
-    timings = {"queued_s": (started - job["created_at"]) if started else None,
-               "running_s": (finished - started) if (started and finished) else None}
-    return {"id": job["id"], "kind": job["kind"], "task": task_of(job), "state": job["state"],
-            "stage": job.get("stage"),
-            "progress": {"items_done": int(job.get("items_done") or 0), "items_total": len(job["items"]),
-                         "items_failed": int(job.get("items_failed") or 0),
-                         "frames_done": frames_done, "frames_total": frames_total,
-                         "fraction": (frames_done / frames_total) if frames_total else None},
-            "params": job["params"], "timings": timings, "error": job.get("error"),
-            "worker": job.get("worker"),
-            "created_at": job["created_at"], "started_at": started, "finished_at": finished,
-            "items": items, "url": f"{base_url}/v1/jobs/{job['id']}"}
-

@@ -1,0 +1,107 @@
+"""What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Optional
+
+from himo_lib import wire
+from himo_lib.errors import InputError
+from himo_lib.estimators import build_estimator
+from himo_lib.types import Scene
+
+from ..config import Settings
+from ..store import Store
+from .model import TASK_UNDISTORT, task_of
+
+__all__ = ["WorkerEnv"]
+
+
+class WorkerEnv:
+    """What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
+
+    def __init__(self, settings: Settings, store: Store) -> None:
+        self.settings = settings
+        self.store = store
+        self._local = threading.local()  # one estimator instance per thread: their caches are not thread-safe
+        self._loaded: set[str] = set()
+        self._scenes: "OrderedDict[str, Scene]" = OrderedDict()
+        # blobs this process wrote or read recently (inputs, stage arrays): when the next stage of a
+        # chain lands on the same worker it skips the Redis round trip; bounded by count
+        self._blobs: "OrderedDict[str, Any]" = OrderedDict()
+        self._lock = threading.Lock()
+        self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
+
+    def estimator(self, name: str):
+        ests = getattr(self._local, "estimators", None)
+        if ests is None:
+            ests = self._local.estimators = {}
+        est = ests.get(name)
+        if est is None:
+            est = ests[name] = build_estimator(name)
+            with self._lock:
+                self._loaded.add(name)
+        return est
+
+    @property
+    def loaded_estimators(self) -> list[str]:
+        return sorted(self._loaded)
+
+    def remember(self, key: str, scene: Scene) -> None:
+        """Seed the scene cache (embedded mode: the API already decoded and validated it)."""
+        with self._lock:
+            self._scenes[key] = scene
+            while len(self._scenes) > 2:
+                self._scenes.popitem(last=False)
+
+    def cached(self, key: str, value: Any = None) -> Any:
+        """Get (``value`` None) or put an entry of the per-process blob cache (8 entries, LRU)."""
+        with self._lock:
+            if value is None:
+                v = self._blobs.get(key)
+                if v is not None:
+                    self._blobs.move_to_end(key)
+                return v
+            self._blobs[key] = value
+            while len(self._blobs) > 8:
+                self._blobs.popitem(last=False)
+            return value
+
+    def input_bytes(self, item: dict) -> Optional[bytes]:
+        src = item["source"]
+        if "blob" in src:
+            data = self.cached(src["blob"])
+            if data is None:
+                data = self.store.get_blob(src["blob"])
+                if data is None:
+                    raise InputError("input", "the uploaded scene expired before it was processed",
+                                     f"resubmit, or raise HIMO_BLOB_TTL_S (now {self.settings.blob_ttl_s} s)")
+                self.cached(src["blob"], data)
+            return data
+        p = Path(src["path"])
+        return p.read_bytes() if p.suffix.lower() in (".h5", ".hdf5") else None
+
+    def scene(self, job: dict, i: int) -> Scene:
+        item = job["items"][i]
+        key = item["digest"]
+        with self._lock:
+            if key in self._scenes:
+                self._scenes.move_to_end(key)
+                return self._scenes[key]
+        period = job["params"].get("sensor_period_s")
+        src = item["source"]
+        if "blob" in src:
+            scene = wire.decode_scene(self.input_bytes(item), src["encoding"], sensor_period_s=period,
+                                      scene_id=item["name"])
+        else:
+            from himo_lib.io import load_scene
+
+            scene = load_scene(src["path"], sensor_period_s=period)
+        if task_of(job) == TASK_UNDISTORT:  # autolabel_scene checks its own input (InputError)
+            scene.require_frames(2, "scene-flow-based undistortion")
+        self.remember(key, scene)
+        return scene
