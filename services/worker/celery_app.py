@@ -9,7 +9,7 @@ visibility timeout above the hard limit, transient Redis errors (down, loading, 
 retried in the worker until Redis answers, and an attempt counter per stage in the job record that
 dead-letters an input after ``HIMO_MAX_ATTEMPTS`` executions (Celery requeues worker-lost tasks
 unconditionally, so without it an input that kills its worker would loop forever). Attempts count
-executions, not deliveries: a stage holds a lease while it runs (services/jobs.py), so a duplicate
+executions, not deliveries: a stage holds a lease while it runs (services/jobs/stages.py), so a duplicate
 delivery is re-checked later instead of run twice.
 
 Each stage task sends the next one itself (after its output is stored, before its late ack) with
@@ -88,7 +88,7 @@ def configure(settings: Settings) -> Celery:
         # a stage running when the broker connection drops keeps going: its store calls retry until
         # Redis is back (``_retrying``), it sends the next stage and finishes. Its late ack may be
         # lost with the old connection; the redelivered copy then finds the stage done and is
-        # dropped (stage leases, services/jobs.py). Cancelling it instead (True) would leave the job
+        # dropped (stage leases, services/jobs/stages.py). Cancelling it instead (True) would leave the job
         # waiting a whole visibility timeout (2 h by default) after every Redis blip.
         worker_cancel_long_running_tasks_on_connection_loss=False,
         worker_max_tasks_per_child=200,
