@@ -119,6 +119,28 @@ def test_sweep_costs_numba_equal_numpy_and_cost_term():
     assert int(np.argmin(got)) == 1
 
 
+
+@pytest.mark.parametrize("w", [0.0, 0.35])
+def test_exact_costs_of_twists_equal_cost_term_bit_for_bit(w):
+    """The batched candidate scores of ``rigid`` equal one cost_term call per twist and region,
+    averaged, on either backend (the estimator's decisions must not depend on the batching)."""
+    rng = np.random.default_rng(9)
+    a, ta, b, tb, lab = _region(rng)
+    sub = rng.choice(a.shape[0], 150, replace=False)
+    c = a.mean(axis=0)
+    regions = [(b, tb, lab), (b[::2] - [0.2, 0.1, 0.0], tb[::2] - 0.2, lab[::2])]
+    motions = np.array([[0.0, 0.0, 0.0, 0.0], [8.0, 1.0, 0.0, w], [-3.0, 2.0, 0.0, -w]])
+    for backend in ("numba", "numpy"):
+        with K.use_backend(backend):
+            got = K.exact_costs(a, ta, sub, regions, motions, c, 0.3, 2.0, 0.1)
+            for k, (vx, vy, vz, wk) in enumerate(motions):
+                v = np.array([vx, vy, vz])
+                ap = K._at0(a, ta, v, wk, c)
+                terms = [K.cost_term(ap, sub, rp, rt, rl, v, wk, c, 0.3, 2.0, 0.1) for rp, rt, rl in regions]
+                assert got[k] == float(np.mean([1.1 if t is None else t for t in terms])), (backend, k)
+        assert K.exact_costs(a, ta, sub, [], motions, c, 0.3, 2.0, 0.1).tolist() == [1.0, 1.0, 1.0]
+
+
 @pytest.mark.parametrize("w", [0.0, -0.4])
 def test_icp_normal_numba_equals_numpy(w):
     rng = np.random.default_rng(5)

@@ -512,19 +512,19 @@ def _cost_term_nb(ap, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
 
 
 @_jit
-def _sweep_costs_nb(a, ta, sub, rp, rt, rl, seg, vels, cx, cy, g, margin, tie, empty):
-    """:func:`_cost_term_nb` of every translation ``vels[k]`` (rows (vx, vy, vz)), averaged over
-    the neighbour-frame segments ``seg`` of (rp, rt, rl); a segment no point of which can belong to
-    the object scores ``empty``."""
-    out = np.empty(vels.shape[0])
+def _exact_costs_nb(a, ta, sub, rp, rt, rl, seg, motions, cx, cy, g, margin, tie, empty):
+    """:func:`_cost_term_nb` of every twist ``motions[k]`` = (vx, vy, vz, ω) about (cx, cy),
+    averaged over the neighbour-frame segments ``seg`` of (rp, rt, rl); a segment no point of which
+    can belong to the object scores ``empty``."""
+    out = np.empty(motions.shape[0])
     n_seg = seg.shape[0] - 1
-    for k in range(vels.shape[0]):
-        vx, vy, vz = vels[k, 0], vels[k, 1], vels[k, 2]
-        ap = _at0_nb(a, ta, vx, vy, vz, 0.0, cx, cy)
+    for k in range(motions.shape[0]):
+        vx, vy, vz, w = motions[k, 0], motions[k, 1], motions[k, 2], motions[k, 3]
+        ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
         tot = 0.0
         for r in range(n_seg):
             s0, e0 = seg[r], seg[r + 1]
-            term = _cost_term_nb(ap, sub, rp[s0:e0], rt[s0:e0], rl[s0:e0], vx, vy, vz, 0.0, cx, cy,
+            term = _cost_term_nb(ap, sub, rp[s0:e0], rt[s0:e0], rl[s0:e0], vx, vy, vz, w, cx, cy,
                                  g, margin, tie)
             tot += empty if term < 0 else term
         out[k] = tot / n_seg if n_seg else 1.0
@@ -851,27 +851,34 @@ def cost_term(ap, sub, rp, rt, rl, v, w, c, g, margin, tie) -> float | None:
     return _cost_term_numpy(ap, sub, rp, rt, rl, v, w, c, g, margin, tie)
 
 
-def sweep_costs(a, ta, sub, regions, vels, c, g, margin, tie) -> np.ndarray:
-    """(K,) exact scores (:func:`cost_term`, averaged over the regions, ``1 + tie`` for a region
-    none of whose points can belong to the object) of the translations ``vels`` (K, 3) of the
-    cluster (a, ta), about the centre c: the axis sweep of ``rigid``. ``regions`` = [(points,
-    times, labels), ...]."""
+def exact_costs(a, ta, sub, regions, motions, c, g, margin, tie) -> np.ndarray:
+    """(K,) exact scores of the twists ``motions`` (K, 4) = (vx, vy, vz, ω) about the centre c of
+    the cluster (a, ta): :func:`cost_term` per region, averaged (``1 + tie`` for a region none of
+    whose points can belong to the object; 1 with no region). ``regions`` = [(points, times,
+    labels), ...]. The candidates' scores of ``rigid`` and its axis sweep, in one call."""
+    motions = np.asarray(motions, np.float64).reshape(-1, 4)
     empty = 1.0 + tie
     if BACKEND == "numba" and regions:
         rp = np.concatenate([r[0] for r in regions])
         rt = np.concatenate([r[1] for r in regions])
         rl = np.concatenate([r[2] for r in regions])
         seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
-        return _sweep_costs_nb(_f64(a), _f64(ta), np.ascontiguousarray(sub, np.int64), _f64(rp),
-                               _f64(rt), np.ascontiguousarray(rl, np.int64), seg, _f64(vels),
+        return _exact_costs_nb(_f64(a), _f64(ta), np.ascontiguousarray(sub, np.int64), _f64(rp),
+                               _f64(rt), np.ascontiguousarray(rl, np.int64), seg, _f64(motions),
                                float(c[0]), float(c[1]), float(g), float(margin), float(tie), empty)
-    out = np.empty(len(vels))
-    for k, v in enumerate(vels):
-        ap = _at0(a, ta, v, 0.0, c)
-        terms = [cost_term(ap, sub, rp, rt, rl, v, 0.0, c, g, margin, tie) for rp, rt, rl in regions]
+    out = np.empty(motions.shape[0])
+    for k, (vx, vy, vz, w) in enumerate(motions):
+        v = np.array([vx, vy, vz])
+        ap = _at0(a, ta, v, float(w), c)
+        terms = [cost_term(ap, sub, rp, rt, rl, v, float(w), c, g, margin, tie) for rp, rt, rl in regions]
         out[k] = float(np.mean([empty if t is None else t for t in terms])) if terms else 1.0
     return out
 
+
+def sweep_costs(a, ta, sub, regions, vels, c, g, margin, tie) -> np.ndarray:
+    """:func:`exact_costs` of translations ``vels`` (K, 3)."""
+    vels = np.asarray(vels, np.float64).reshape(-1, 3)
+    return exact_costs(a, ta, sub, regions, np.c_[vels, np.zeros(len(vels))], c, g, margin, tie)
 
 def icp_normal(a, ta, pb, tb, v, w, c, gate) -> tuple[np.ndarray, np.ndarray]:
     """The time-aware ICP's normal equations (3×3, 3) from the nearest pairs within ``gate``,
@@ -946,7 +953,7 @@ def warmup() -> float:
     gated_nn(a, b, 0.3)
     cost_term(a, np.arange(10), b, tb, np.ones(60, np.int64), np.zeros(3), 0.1, a[0], 0.3, 2.0, 0.1)
     icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
-    sweep_costs(a, ta, np.arange(10), [(b, tb, np.ones(60, np.int64))], np.ones((3, 3)), a[0], 0.3, 2.0, 0.1)
+    exact_costs(a, ta, np.arange(10), [(b, tb, np.ones(60, np.int64))], np.ones((3, 4)), a[0], 0.3, 2.0, 0.1)
     icp_refine(a, ta, [(b, tb), (b[:30], tb[:30])], np.ones(3), 0.1, a[0], np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_peaks(np.zeros(200 * 200), 200)

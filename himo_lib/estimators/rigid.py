@@ -65,7 +65,7 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
 
 Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/RESULTS.md "Speed"):
 the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
-votes of step 4, voxel components — are numba kernels with NumPy/SciPy twins
+votes of step 4, voxel components, the candidates' exact scores (one call per cluster) — are numba kernels with NumPy/SciPy twins
 (:mod:`himo_lib.estimators._kernels`, ``HIMO_KERNELS=numpy``); the screens of steps 3 and 10 and
 the "votable" masks of step 9 share one whole-frame grid query per neighbour frame; and a cluster
 without a prior whose quick score no candidate beats is static without exact scores
@@ -577,7 +577,7 @@ class RigidFlowEstimator:
             # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
             v_here = prior.velocity(centre[None])[0]
             twists.append(Twist(np.array([v_here[0], v_here[1], 0.0]), prior.w if cfg.yaw_rate else 0.0, centre))
-        costs = [self._cost(m, a, ta, regions, score_split, sub) for m in twists]
+        costs = self._costs(twists, a, ta, regions, score_split, sub)
         best = int(np.argmin(costs))
         agrees = lambda mm: prior is not None and float(np.linalg.norm(  # noqa: E731
             mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
@@ -784,6 +784,16 @@ class RigidFlowEstimator:
             _, _, d = self._intra_pairs(ap, split, g)
             terms.append(self.cfg.intra_weight * self._score([d]))
         return float(np.mean(terms)) if terms else 1.0
+
+    def _costs(self, twists: list[Twist], a, ta, regions, split, sub) -> list[float]:
+        """:meth:`_cost` of each twist (all about one centre): one compiled call for all of them
+        when there is no intra-frame term (the same numbers, bit for bit)."""
+        if split is not None or not twists or any(m.c is not twists[0].c for m in twists):
+            return [self._cost(m, a, ta, regions, split, sub) for m in twists]
+        motions = np.array([[m.v[0], m.v[1], m.v[2], m.w] for m in twists], np.float64)
+        return [float(x) for x in _k.exact_costs(a, ta, sub, [(r.points, r.times, r.labels) for r in regions],
+                                                  motions, twists[0].c, self.cfg.inlier_m,
+                                                  self.cfg.local_margin_m, self.cfg.tie_weight)]
 
     @staticmethod
     def _intra_pairs(ap: np.ndarray, split, gate: float):
