@@ -21,7 +21,26 @@ from services.config import WORKER_QUEUES
 __all__ = ["main"]
 
 
-@main.command()
+def _settings_or_exit(command: str, **overrides):
+    """The validated settings, or one line naming the bad variable and exit status 2."""
+    from himo_lib.errors import ConfigError
+    from services.config import Settings
+
+    try:
+        return Settings.from_env(**overrides)
+    except ConfigError as exc:
+        click.echo(f"himo {command}: configuration error: {exc}", err=True)
+        sys.exit(2)
+
+
+def _env_epilog() -> str:
+    from services.config import env_help
+
+    # \b: click prints the table as it is (no re-wrapping)
+    return "Environment variables (every one optional):\n\n\b\n" + env_help()
+
+
+@main.command(epilog=_env_epilog())
 @click.option("--host", default="127.0.0.1", show_default=True, help="Interface to bind (0.0.0.0 in containers).")
 @click.option("--port", default=8000, show_default=True, type=int, help="HTTP port.")
 @click.option("--grpc-port", default=50051, show_default=True, type=int,
@@ -46,7 +65,7 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
     from services.config import Settings
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = Settings.from_env(redis_url=redis_url, estimator=estimator)
+    settings = _settings_or_exit("serve", redis_url=redis_url, estimator=estimator)
     mode = f"Celery workers on {_redact(redis_url)}" if redis_url else "embedded (in-process jobs; no Redis)"
     click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
     app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)
@@ -89,7 +108,7 @@ def _redact(url: Optional[str]) -> str:
     return f"{scheme}://***@{rest.rsplit('@', 1)[1]}"
 
 
-@main.command()
+@main.command(epilog=_env_epilog())
 @click.option("--redis-url", required=True, envvar="HIMO_REDIS_URL", help="Redis broker [env HIMO_REDIS_URL].")
 @click.option("--queues", default=",".join(WORKER_QUEUES), show_default=True,
               help="Queues to consume: himo.cpu (ground, compensation, metrics), himo.flow (scene flow), "
@@ -102,6 +121,7 @@ def worker(redis_url: str, queues: str, concurrency: int, estimator: Optional[st
            log_level: str) -> None:
     """Run a Celery worker (prefork pool; the estimator is loaded in each child), supervised:
     restarted with backoff if it exits on its own (e.g. Redis out of memory)."""
+    _settings_or_exit("worker", redis_url=redis_url, estimator=estimator)  # before any child starts
     from services.worker.celery_app import run_worker
 
     sys.exit(run_worker(redis_url, queues=queues, concurrency=concurrency, node=name, log_level=log_level,

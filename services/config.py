@@ -14,7 +14,8 @@ HIMO_ESTIMATOR                 rigid           default estimator (loaded by ever
 HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
 HIMO_TASK_TIME_LIMIT_S         3600            hard limit per stage task (soft limit 30 s earlier)
 HIMO_AUTOLABEL_TIME_LIMIT_S    (unset)         hard limit of an autolabel task (one whole scene); unset = the above
-HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> time limit)
+HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> every task time limit: checked)
+HIMO_ALLOW_SHORT_VISIBILITY    0               1 = allow a visibility timeout <= a time limit (tests' fast redelivery)
 HIMO_RESTORE_INTERVAL_S        10              how often workers sweep for unacked tasks to redeliver
 HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
 HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
@@ -33,13 +34,20 @@ HIMO_GRPC_TLS_KEY              (unset)         PEM private key of that certifica
 HIMO_GRPC_TLS_CLIENT_CA        (unset)         PEM CA bundle; set = mutual TLS (client certificates required)
 HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
 =============================  ==============  ==================================================
+
+:meth:`Settings.validate` checks every value (sizes and limits positive, the visibility timeout above
+every task time limit, a known estimator; the gRPC server checks its TLS files itself) and raises
+:class:`~himo_lib.errors.ConfigError` naming the variable and the fix; ``himo serve`` and
+``himo worker`` print that one line and exit 2 instead of starting a service that would misbehave.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Optional
+
+from himo_lib.errors import ConfigError
 
 QUEUE_CPU = "himo.cpu"
 QUEUE_FLOW = "himo.flow"
@@ -54,7 +62,22 @@ WORKER_QUEUES = (QUEUE_CPU, QUEUE_FLOW, QUEUE_AUTOLABEL)
 
 def _int(name: str, default: int) -> int:
     v = os.environ.get(name)
-    return int(v) if v not in (None, "") else default
+    if v in (None, ""):
+        return default
+    try:
+        return int(v)
+    except ValueError:
+        raise ConfigError(f"{name}={v!r} is not a whole number; set it like {name}={default}") from None
+
+
+def _float(name: str, default: float) -> float:
+    v = os.environ.get(name)
+    if v in (None, ""):
+        return default
+    try:
+        return float(v)
+    except ValueError:
+        raise ConfigError(f"{name}={v!r} is not a number; set it like {name}={default}") from None
 
 
 def _bool(name: str, default: bool) -> bool:
@@ -95,6 +118,7 @@ class Settings:
     grpc_tls_key: Optional[str] = None
     grpc_tls_client_ca: Optional[str] = None
     grpc_reflection: bool = False
+    allow_short_visibility: bool = False
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -115,27 +139,71 @@ class Settings:
                 restore_interval_s=_int("HIMO_RESTORE_INTERVAL_S", cls.restore_interval_s),
                 embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
                 max_queued=_int("HIMO_MAX_QUEUED", cls.max_queued),
-                wait_max_s=float(os.environ.get("HIMO_WAIT_MAX_S", cls.wait_max_s)),
+                wait_max_s=_float("HIMO_WAIT_MAX_S", cls.wait_max_s),
                 worker_ready_file=os.environ.get("HIMO_WORKER_READY_FILE", cls.worker_ready_file),
                 protect_ops=_bool("HIMO_PROTECT_OPS", cls.protect_ops),
-                rate_per_key=float(os.environ.get("HIMO_RATE_PER_KEY") or cls.rate_per_key),
+                rate_per_key=_float("HIMO_RATE_PER_KEY", cls.rate_per_key),
                 rate_burst=_int("HIMO_RATE_BURST", cls.rate_burst),
                 max_active_per_key=_int("HIMO_MAX_ACTIVE_PER_KEY", cls.max_active_per_key),
                 max_blob_bytes_per_job=_int("HIMO_MAX_BLOB_BYTES_PER_JOB", cls.max_blob_bytes_per_job),
-                decode_timeout_s=float(os.environ.get("HIMO_DECODE_TIMEOUT_S") or cls.decode_timeout_s),
+                decode_timeout_s=_float("HIMO_DECODE_TIMEOUT_S", cls.decode_timeout_s),
                 decode_memory_bytes=_int("HIMO_DECODE_MEMORY_BYTES", cls.decode_memory_bytes),
-                header_timeout_s=float(os.environ.get("HIMO_HEADER_TIMEOUT_S") or cls.header_timeout_s),
+                header_timeout_s=_float("HIMO_HEADER_TIMEOUT_S", cls.header_timeout_s),
                 grpc_tls_cert=os.environ.get("HIMO_GRPC_TLS_CERT") or None,
                 grpc_tls_key=os.environ.get("HIMO_GRPC_TLS_KEY") or None,
                 grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
-                grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection))
-        return replace(s, **{k: v for k, v in overrides.items() if v is not None})
+                grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection),
+                allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility))
+        return replace(s, **{k: v for k, v in overrides.items() if v is not None}).validate()
+
+    def validate(self) -> "Settings":
+        """Self, when every value is usable; else :class:`ConfigError` naming the variable and the fix."""
+        for f in fields(self):
+            lo = _MINIMUM.get(f.name)
+            v = getattr(self, f.name)
+            if lo is not None and v < lo:
+                var = _var(f.name)
+                raise ConfigError(f"{var}={v} is below its minimum {lo}; set {var} >= {lo} "
+                                  f"(default {f.default})")
+        longest = max(self.task_time_limit_s, self.autolabel_time_limit_s)
+        if self.visibility_timeout_s <= longest and not self.allow_short_visibility:
+            which = ("HIMO_AUTOLABEL_TIME_LIMIT_S" if self.autolabel_time_limit_s > self.task_time_limit_s
+                     else "HIMO_TASK_TIME_LIMIT_S")
+            raise ConfigError(
+                f"HIMO_VISIBILITY_TIMEOUT_S={self.visibility_timeout_s} must exceed {which}={longest}: Redis would "
+                f"hand a task that is still running to a second worker; set HIMO_VISIBILITY_TIMEOUT_S >= "
+                f"{longest + 60} (or lower {which})")
+        from himo_lib.estimators import REGISTRY
+
+        if self.estimator not in REGISTRY:
+            raise ConfigError(f"HIMO_ESTIMATOR={self.estimator!r} is not an estimator; choose one of "
+                              f"{', '.join(sorted(REGISTRY))}")
+        return self
 
     def time_limit_s(self, stage: str) -> int:
         """The hard time limit of one task of ``stage`` (an autolabel task labels a whole scene)."""
         if stage == "autolabel" and self.autolabel_time_limit_s > 0:
             return self.autolabel_time_limit_s
         return self.task_time_limit_s
+
+
+#: the smallest usable value of each numeric setting
+_MINIMUM = {"max_body_bytes": 1, "max_json_bytes": 1, "blob_ttl_s": 1, "result_ttl_s": 1, "max_attempts": 1,
+            "task_time_limit_s": 1, "autolabel_time_limit_s": 0, "visibility_timeout_s": 1,
+            "restore_interval_s": 1, "embedded_workers": 1, "max_queued": 1, "wait_max_s": 0.0,
+            "rate_per_key": 0.0, "rate_burst": 1, "max_active_per_key": 0, "max_blob_bytes_per_job": 1,
+            "decode_timeout_s": 0.001, "decode_memory_bytes": 1 << 20, "header_timeout_s": 0.001}
+
+
+def _var(name: str) -> str:
+    """The environment variable of a setting."""
+    return "HIMO_" + name.upper()
+
+
+def env_help() -> str:
+    """The table of environment variables (this module's doc), for ``--help``."""
+    doc = __doc__ or ""
+    return doc[doc.index("====="):doc.rindex("=====") + 5] if "=====" in doc else ""
 
 
 def soft_time_limit_s(hard: int) -> int:

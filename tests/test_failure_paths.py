@@ -33,7 +33,9 @@ if REDIS is None:
     pytest.skip("redis-server not installed", allow_module_level=True)
 
 BUDGET = 5_000_000  # bytes of blobs one job may hold: a 0.5 MB scene fits, a 3 MB one does not
-ENV = {"HIMO_VISIBILITY_TIMEOUT_S": "20", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
+#: a visibility timeout below the time limit: a SIGKILLed worker's tasks come back within seconds
+#: (the stage leases keep a duplicate from running twice); production configs may not do this
+ENV = {"HIMO_ALLOW_SHORT_VISIBILITY": "1", "HIMO_VISIBILITY_TIMEOUT_S": "20", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
        "HIMO_TASK_TIME_LIMIT_S": "300", "HIMO_MAX_BLOB_BYTES_PER_JOB": str(BUDGET)}
 FINAL = ("succeeded", "failed", "cancelled")
 

@@ -23,7 +23,9 @@ pytestmark = pytest.mark.slow
 if REDIS is None:
     pytest.skip("redis-server not installed", allow_module_level=True)
 
-ENV = {"HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
+#: a visibility timeout below the time limit: a SIGKILLed worker's tasks come back within seconds
+#: (the stage leases keep a duplicate from running twice); production configs may not do this
+ENV = {"HIMO_ALLOW_SHORT_VISIBILITY": "1", "HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
        "HIMO_TASK_TIME_LIMIT_S": "300"}
 
 

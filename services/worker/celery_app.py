@@ -255,6 +255,13 @@ def main(argv: Optional[list[str]] = None) -> None:
     ap.add_argument("--estimator", default=None)
     ap.add_argument("--log-level", default="info")
     a = ap.parse_args(argv)
+    from himo_lib.errors import ConfigError
+
+    try:  # a bad setting is one line and status 2, not a child that crash-loops
+        Settings.from_env(redis_url=a.redis_url, estimator=a.estimator)
+    except ConfigError as exc:
+        print(f"himo worker: configuration error: {exc}", file=sys.stderr)
+        sys.exit(2)
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     sys.exit(run_worker(a.redis_url, a.queues, a.concurrency, a.name, a.log_level, a.estimator))
 
