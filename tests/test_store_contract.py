@@ -1,0 +1,177 @@
+"""The store contract: the in-memory store (embedded mode) and the Redis store (a real Redis,
+database 12) behave the same on every operation the job engine relies on — job records, the
+state machine, counters, claim-check blobs held by jobs, stage leases, idempotency, operations
+data. A difference here is a job that behaves differently in embedded and distributed mode."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from services.jobs.model import Fields, ItemView, new_job
+from services.store import (BlobBudgetExceeded, IdempotencyConflict, JobFinished, MemoryStore,
+                            RedisStore)
+
+URL = "redis://127.0.0.1:6379/12"
+
+
+@pytest.fixture(params=["memory", "redis"])
+def store(request):
+    if request.param == "memory":
+        yield MemoryStore()
+        return
+    try:
+        s = RedisStore(URL)
+        s.ping()
+    except Exception as exc:  # pragma: no cover - the machine has Redis
+        pytest.skip(f"no Redis at {URL}: {exc}")
+    s.r.flushdb()
+    yield s
+    s.r.flushdb()
+
+
+def _job(fingerprint="fp", **kw):
+    items = [{"name": "a", "source": {"path": "/data/a.h5"}, "frames": 2, "points": 10, "digest": "da"},
+             {"name": "b", "source": {"path": "/data/b.h5"}, "frames": 3, "points": 20, "digest": "db"}]
+    return new_job(kind="batch", items=items, params={"estimator": "rigid", **kw}, fingerprint=fingerprint)
+
+
+def _until(cond, timeout=30.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_a_job_record_round_trips_with_json_values(store):
+    job, created = store.create_job(_job(), 600)
+    assert created
+    got = store.get_job(job["id"])
+    assert got["items"] == job["items"] and got["params"] == job["params"] and got["state"] == "queued"
+    store.update_job(job["id"], **{Fields.progress(1): {"stage": "flow", "frames_done": 2, "frames_total": 3}})
+    iv = ItemView(store.get_job(job["id"]), 1)
+    assert iv.progress == {"stage": "flow", "frames_done": 2, "frames_total": 3} and not iv.done
+    assert store.job_state(job["id"]) == "queued"
+    assert store.get_job("0" * 32) is None and store.job_state("0" * 32) is None
+
+
+def test_the_state_machine_never_leaves_a_final_state(store):
+    job, _ = store.create_job(_job(), 600)
+    assert store.active_counts()["queued"] == 1
+    assert store.set_state(job["id"], "running", stage="flow")
+    assert store.active_counts() == {"queued": 0, "running": 1}
+    assert store.set_state(job["id"], "succeeded", stage="done", finished_at=1.0)
+    assert not store.set_state(job["id"], "running")  # final: no way back
+    assert not store.set_state(job["id"], "failed")
+    j = store.get_job(job["id"])
+    assert j["state"] == "succeeded" and j["stage"] == "done" and j["finished_at"] == 1.0
+    assert store.active_counts() == {"queued": 0, "running": 0}
+    assert not store.set_state("0" * 32, "running")  # an unknown job
+
+
+def test_counters_and_set_once_fields(store):
+    job, _ = store.create_job(_job(), 600)
+    assert store.incr(job["id"], Fields.ITEMS_DONE) == 1
+    assert store.incr(job["id"], Fields.ITEMS_DONE) == 2
+    assert store.incr(job["id"], Fields.ITEMS_FAILED, 0) == 0
+    assert store.setnx_field(job["id"], Fields.done(0), 12.5)
+    assert not store.setnx_field(job["id"], Fields.done(0), 99.0)  # once, however often
+    j = store.get_job(job["id"])
+    assert j[Fields.done(0)] == 12.5 and ItemView(j, 0).done and not ItemView(j, 1).done
+
+
+def test_idempotency_keys_return_the_first_job_and_refuse_another_request(store):
+    first, created = store.create_job(_job("fp-1"), 600, ("owner:k", "fp-1"))
+    again, created2 = store.create_job(_job("fp-1"), 600, ("owner:k", "fp-1"))
+    assert created and not created2 and again["id"] == first["id"]
+    with pytest.raises(IdempotencyConflict) as exc:  # the same key, another request
+        store.create_job(_job("fp-2"), 600, ("owner:k", "fp-2"))
+    assert exc.value.job_id == first["id"]
+    other, created3 = store.create_job(_job("fp-2"), 600, ("owner:other", "fp-2"))  # keys are per owner
+    assert created3 and other["id"] != first["id"]
+
+
+def test_stage_leases_one_execution_at_a_time_and_counted_attempts(store):
+    job, _ = store.create_job(_job(), 600)
+    jid = job["id"]
+    assert store.acquire_stage(jid, 0, "flow", "tok-a", 60_000) == ("run", 1)
+    status, left = store.acquire_stage(jid, 0, "flow", "tok-b", 60_000)
+    assert status == "busy" and 0 < left <= 60_000
+    assert store.acquire_stage(jid, 0, "flow", "tok-a", 60_000) == ("run", 1)  # the same delivery: uncounted
+    assert store.renew_stage(jid, 0, "flow", "tok-a", 60_000)
+    assert not store.renew_stage(jid, 0, "flow", "tok-b", 60_000)
+    assert store.acquire_stage(jid, 1, "flow", "tok-c", 60_000) == ("run", 1)  # another item: its own lease
+    store.end_stage(jid, 0, "flow", "tok-a", True)
+    assert store.acquire_stage(jid, 0, "flow", "tok-b", 60_000) == ("done", 0)
+    assert ItemView(store.get_job(jid), 0).started("flow")
+    assert store.acquire_stage("0" * 32, 0, "flow", "tok", 1000) == ("gone", 0)
+
+
+def test_a_lapsed_lease_lets_the_next_delivery_run_as_a_new_attempt(store):
+    job, _ = store.create_job(_job(), 600)
+    jid = job["id"]
+    assert store.acquire_stage(jid, 0, "ground", "dead-worker", 200) == ("run", 1)
+    # the holder died (no renewal): after the TTL another delivery takes over, counted
+    assert _until(lambda: store.acquire_stage(jid, 0, "ground", "next", 200)[0] == "run")
+    assert int(store.get_job(jid)[Fields.attempts(0, "ground")]) == 2
+    store.end_stage(jid, 0, "ground", "next", False)  # failed, not done: the lease is free at once
+    assert store.acquire_stage(jid, 0, "ground", "third", 60_000) == ("run", 3)
+
+
+def test_job_blobs_are_counted_against_the_budget_and_released_per_item(store):
+    job, _ = store.create_job(_job(), 600)
+    jid = job["id"]
+    store.put_job_blob(jid, 0, "k-flow-0", b"x" * 600, 600, 1000)
+    assert store.job_blob_bytes(jid) == 600 and store.get_blob("k-flow-0") == b"x" * 600
+    store.put_job_blob(jid, 0, "k-flow-0", b"x" * 600, 600, 1000)  # the same key again: not counted twice
+    assert store.job_blob_bytes(jid) == 600
+    with pytest.raises(BlobBudgetExceeded):
+        store.put_job_blob(jid, 1, "k-flow-1", b"y" * 500, 600, 1000)
+    store.put_job_blob(jid, 1, "k-res-1", b"r" * 100, 600, 1000, kind="k")  # a result: kept
+    assert not store.claim_blob(jid, 1, "no-such-blob", 1000)
+    store.release_blobs(jid, 0)  # item 0 ended: its intermediates go
+    assert store.get_blob("k-flow-0") is None
+    assert store.get_blob("k-res-1") == b"r" * 100
+    # a second job holding a blob keeps it alive when the first releases it
+    other, _ = store.create_job(_job(), 600)
+    store.put_job_blob(jid, 1, "shared", b"s" * 10, 600, 0)
+    assert store.claim_blob(other["id"], 0, "shared", 0)
+    store.release_blobs(jid, 1)
+    assert store.get_blob("shared") == b"s" * 10
+    store.release_blobs(other["id"], 0)
+    assert store.get_blob("shared") is None
+
+
+def test_no_blob_is_added_to_a_finished_job(store):
+    job, _ = store.create_job(_job(), 600)
+    store.set_state(job["id"], "cancelled", finished_at=time.time())
+    with pytest.raises(JobFinished):
+        store.put_job_blob(job["id"], 0, "late", b"z", 600, 0)
+    with pytest.raises(JobFinished):
+        store.put_job_blob("0" * 32, 0, "orphan", b"z", 600, 0)
+
+
+def test_operations_data_dead_letters_heartbeats_stats(store):
+    store.dead_letter({"job": "j1", "item": 0, "stage": "flow", "reason": "killed 3 times"})
+    store.dead_letter({"job": "j2", "item": 1, "stage": "ground", "reason": "again"})
+    assert [d["job"] for d in store.dead_letters()] == ["j2", "j1"]  # newest first
+    store.heartbeat("w1", {"id": "w1", "queues": ["himo.cpu"]}, ttl_s=30)
+    assert [w["id"] for w in store.workers()] == ["w1"]
+    store.inc_stat("task_redeliveries_total", 2, stage="flow")
+    store.observe_stage("flow", 0.3, 2, 1000)
+    st = store.stats()
+    assert any("task_redeliveries_total" in k and v == 2 for k, v in st.items()), st
+    assert any("dead_letter_total" in k for k in st)
+    assert store.ping() >= 0.0
+
+
+def test_expire_and_delete(store):
+    job, _ = store.create_job(_job(), 600)
+    store.expire_job(job["id"], 1)
+    assert _until(lambda: store.get_job(job["id"]) is None, timeout=10)
+    job2, _ = store.create_job(_job(), 600)
+    store.delete_job(job2["id"])
+    assert store.get_job(job2["id"]) is None and store.job_state(job2["id"]) is None
