@@ -79,18 +79,12 @@ def run_estimator(name: str, scene_path: Path, withhold_ground: bool) -> tuple[d
 
 
 def _parse_estimator(spec: str) -> tuple[str, dict]:
-    """``name`` or ``name@key=value@key=value`` (an ablation: ``rigid@resplit_depth=0``)."""
-    import ast
+    """``name`` or ``name@key=value@key=value`` (an ablation: ``rigid@resplit_depth=0``), typed and
+    checked like ``himo undistort --option``."""
+    from himo_lib.estimators.options import parse_options
 
     name, *opts = spec.split("@")
-    cfg = {}
-    for opt in opts:
-        key, _, value = opt.partition("=")
-        try:
-            cfg[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            cfg[key] = value
-    return name, cfg
+    return name, parse_options(name, opts)
 
 
 def yaw_rates(scene: Scene) -> dict[tuple[str, int], float]:

@@ -89,6 +89,29 @@ def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float, s
     click.echo(f"wrote {output}: {len(scene)} frames, ~{n} points per frame, {scenario}, rig {rig}, seed {seed}")
 
 
+@main.command(name="options")
+@click.argument("estimator", default=DEFAULT_ESTIMATOR)
+@_friendly
+def options_cmd(estimator: str) -> None:
+    """List ESTIMATOR's options (name, type, default) for --option KEY=VALUE."""
+    from .estimators.options import option_types
+
+    types = option_types(estimator)
+    defaults = {}
+    if estimator in ("rigid", "rigid-da"):
+        from dataclasses import fields
+
+        from .estimators.rigid import RigidConfig
+
+        defaults = {f.name: f.default for f in fields(RigidConfig)}
+    elif estimator == "nsfp":
+        from .estimators.nsfp import DEFAULTS as defaults  # noqa: N811
+    if not types:
+        click.echo(f"{estimator}: no options")
+    for k in sorted(types):
+        click.echo(f"{k:24s} {types[k].__name__:6s} default {defaults.get(k)!r}")
+
+
 @main.command()
 @click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
@@ -100,16 +123,21 @@ def simulate(output: Path, rig: str, frames: int, seed: int, sensor_hz: float, s
               show_default=True,
               help="rotation-aware: each object's rigid motion interpolated to the point's time (where the "
                    "estimator reports motions); linear: the paper's D = F/T·ΔT everywhere.")
+@click.option("--option", "-O", "options", multiple=True, metavar="KEY=VALUE",
+              help="An estimator option, typed and checked against its configuration (repeatable), e.g. "
+                   "-O voxel_m=0.5 -O axis_sweep=false; `himo options ESTIMATOR` lists them.")
 @_friendly
 def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float],
-              compensation: str) -> None:
+              compensation: str, options: tuple[str, ...]) -> None:
     """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording)."""
     from .estimators import build_estimator
     from .io import load_scene, scene_kind
     from .io.h5 import write_result
     from .pipeline import undistort_scene
 
-    est = build_estimator(estimator)  # fail on a bad name before reading anything
+    from .estimators.options import parse_options
+
+    est = build_estimator(estimator, **parse_options(estimator, options))  # fail before reading anything
     scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
     result = undistort_scene(scene, est, progress=True, rotation_aware=compensation == "rotation-aware")
     src = scene_path if scene_kind(scene_path) == "h5" else None

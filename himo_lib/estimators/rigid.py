@@ -162,6 +162,29 @@ class RigidConfig:
     sweep_min_width_m: float = 0.3
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        """Every number finite and not negative; sizes, counts and rates that divide or bound a
+        search strictly positive. A bad value is a ConfigError naming it."""
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            if not np.isfinite(v) or v < 0 or (f.name in _POSITIVE and v <= 0):
+                need = "> 0" if f.name in _POSITIVE else ">= 0"
+                raise ConfigError(f"rigid: option {f.name}={v!r} must be a finite number {need} "
+                                  f"(default {f.default})")
+        if self.min_speed_mps >= self.max_speed_mps:
+            raise ConfigError(f"rigid: min_speed_mps={self.min_speed_mps} must be below "
+                              f"max_speed_mps={self.max_speed_mps}")
+
+
+#: options of :class:`RigidConfig` that must be > 0 (the others >= 0)
+_POSITIVE = {"voxel_m", "max_range_m", "min_cluster_points", "max_speed_mps", "static_screen_m", "vote_samples",
+             "vote_region_points", "vote_bin_mps", "vote_peaks", "cost_samples", "inlier_m", "icp_iters",
+             "exact_candidates", "max_cluster_points", "max_object_length_m", "max_object_width_m",
+             "max_object_height_m", "small_cluster_points", "sweep_max_mps", "sweep_step_mps", "sweep_samples",
+             "max_yaw_rate_rps"}
+
 
 @dataclass
 class _FrameData:
