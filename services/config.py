@@ -17,6 +17,7 @@ HIMO_AUTOLABEL_TIME_LIMIT_S    (unset)         hard limit of an autolabel task (
 HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks (> every task time limit: checked)
 HIMO_ALLOW_SHORT_VISIBILITY    0               1 = allow a visibility timeout <= a time limit (tests' fast redelivery)
 HIMO_RESTORE_INTERVAL_S        10              how often workers sweep for unacked tasks to redeliver
+HIMO_FUSE_STAGES               1               a worker runs the next stage itself when it consumes its queue
 HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
 HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
 HIMO_WAIT_MAX_S                600             longest ?wait= on POST /v1/undistort
@@ -119,6 +120,7 @@ class Settings:
     grpc_tls_client_ca: Optional[str] = None
     grpc_reflection: bool = False
     allow_short_visibility: bool = False
+    fuse_stages: bool = True
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -153,7 +155,8 @@ class Settings:
                 grpc_tls_key=os.environ.get("HIMO_GRPC_TLS_KEY") or None,
                 grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
                 grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection),
-                allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility))
+                allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility),
+                fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages))
         return replace(s, **{k: v for k, v in overrides.items() if v is not None}).validate()
 
     def validate(self) -> "Settings":

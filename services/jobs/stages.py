@@ -369,13 +369,16 @@ class _Lease:
         self._stop.set()
 
 
-def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[str] = None) -> Optional[dict]:
+def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[str] = None, *,
+              follow: bool = False) -> Optional[dict]:
     """Run one stage of one item. Returns the context for the next stage, or None to stop the chain.
 
     At most one execution of a (job, item, stage) runs at a time: it holds a lease with a
     heartbeat. A delivery that finds a live lease raises :class:`StageBusy` (the caller re-checks
     later, it is not counted); one that finds the stage done is a duplicate and is dropped when
-    the next stage has started (else it continues the chain, uncounted). ``token`` identifies the
+    the next stage has started (else it continues the chain, uncounted; with ``follow`` — the
+    caller runs the next stages itself, see ``services.worker.tasks`` — it always continues, so a
+    redelivered message resumes a chain whose worker died in a later stage). ``token`` identifies the
     delivery: a retry of the same delivery (transient store error) is not a new attempt.
 
     Input and configuration errors fail the job (never retried); transient store errors propagate
@@ -397,7 +400,7 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
         raise StageBusy(max(0.5, min(n / 1000, LEASE_TTL_MS / 1000)))
     if status == "done":
         nxt = NEXT_STAGE[stage]
-        if nxt is None or ItemView(job, i).started(nxt):
+        if nxt is None or (ItemView(job, i).started(nxt) and not follow):
             return None  # a duplicate delivery: the chain went on from the first one
         # the first execution may have died between finishing and sending the next stage: go on
         # (uncounted; the outputs exist, so this only looks them up)

@@ -3,7 +3,12 @@
 
 Each stage task runs :func:`services.jobs.run_stage` and sends the next stage itself (after its
 output is stored, before its late ack) with retries, instead of a Celery chain whose publish
-failure would drop the rest of the pipeline. Transient store errors are retried in the worker
+failure would drop the rest of the pipeline. With ``HIMO_FUSE_STAGES`` (the default) a worker that
+consumes the next stage's queue runs it in the same task instead (the arrays are in its memory; no
+publish, no Redis round trip, no second decode of the input on another worker); every stage keeps
+its own lease, attempt count and stored output, and a redelivered message resumes the chain at the
+first stage not done (``run_stage(..., follow=True)``), so a worker killed in a later stage loses
+nothing. The task's time limit then bounds the stages it runs together. Transient store errors are retried in the worker
 (``_retrying``); a duplicate delivery of a stage running elsewhere re-checks later
 (:class:`services.jobs.StageBusy`).
 """
@@ -11,6 +16,7 @@ failure would drop the rest of the pipeline. Transient store errors are retried 
 from __future__ import annotations
 
 import logging
+import os
 import time
 import uuid
 from typing import Optional
@@ -21,7 +27,7 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import OutOfMemoryError, ReadOnlyError, TryAgainError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from ..config import QUEUE_CPU, soft_time_limit_s
+from ..config import QUEUE_CPU, WORKER_QUEUES, soft_time_limit_s
 from ..jobs.model import NEXT_STAGE, STAGE_QUEUE
 from ..jobs.stages import StageBusy, fail_unexpected, run_stage
 from .celery_app import _ensure_configured, app, env
@@ -68,6 +74,11 @@ def _send(stage: str, ctx: dict, countdown: Optional[float] = None) -> None:
     _retrying(lambda: _sig(stage, ctx).apply_async(countdown=countdown), f"publish himo.{stage}")
 
 
+def consumed_queues() -> tuple[str, ...]:
+    """The queues this worker consumes (``himo worker --queues``; all of them by default)."""
+    return tuple(q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(WORKER_QUEUES)).split(",") if q)
+
+
 def _task(stage: str):
     @app.task(name=f"himo.{stage}", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
     def _run(self, ctx):
@@ -75,21 +86,32 @@ def _task(stage: str):
             return None
         e = env()
         token = f"{e.worker_id}:{uuid.uuid4().hex[:12]}"  # this delivery
+        fuse = e.settings.fuse_stages
+        cur, cur_ctx = stage, ctx
         try:
-            out = _retrying(lambda: run_stage(stage, ctx, e, token=token), f"stage {stage}")
-            nxt = NEXT_STAGE[stage]
-            if out is not None and nxt is not None:
+            while True:
+                out = _retrying(lambda: run_stage(cur, cur_ctx, e, token=token, follow=fuse), f"stage {cur}")
+                nxt = NEXT_STAGE[cur]
+                if out is None or nxt is None:
+                    break
+                if fuse and STAGE_QUEUE[nxt] in consumed_queues():
+                    # this worker takes the next stage's queue: run it here, on the arrays this
+                    # process holds, instead of a publish and (on another worker) a Redis round
+                    # trip and a second decode of the input
+                    cur, cur_ctx = nxt, out
+                    continue
                 _send(nxt, out)
+                break
         except StageBusy as busy:
             # a duplicate delivery while the stage runs elsewhere: a copy re-checks later (if that
             # execution dies its lease lapses and the copy runs it: redelivered once, not lost)
-            log.info("himo.%s of %s/%s runs elsewhere; re-checking in %.1f s", stage, ctx["job_id"],
+            log.info("himo.%s of %s/%s runs elsewhere; re-checking in %.1f s", cur, ctx["job_id"],
                      ctx["item"], busy.retry_in_s)
-            _send(stage, ctx, countdown=busy.retry_in_s)
+            _send(cur, cur_ctx, countdown=busy.retry_in_s)
         except SoftTimeLimitExceeded:
             _retrying(lambda: fail_unexpected(e, ctx["job_id"], ctx["item"],
-                                              f"stage '{stage}' exceeded its time limit "
-                                              f"({e.settings.time_limit_s(stage)} s)", code="timeout"),
+                                              f"stage '{cur}' exceeded its time limit "
+                                              f"({e.settings.time_limit_s(cur)} s)", code="timeout"),
                       "fail job", give_up_after=60)
         return None
 
