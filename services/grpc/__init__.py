@@ -1,7 +1,10 @@
 """HiMo over gRPC (``himo.v1.Himo``): contract in ``proto/himo/v1/himo.proto``, docs in docs/grpc.md.
 
-* :mod:`.server` — ``start_grpc_server`` (grpc.aio; embeddable in the REST app's loop) and
-  ``python -m services.grpc.server``.
+* :mod:`.server` — lifecycle: ``start_grpc_server`` (grpc.aio; embeddable in the REST app's loop),
+  ``GrpcHandle`` and ``python -m services.grpc.server``; built from :mod:`.servicer` (the RPCs),
+  :mod:`.session` (stream sessions: open, resume, credit), :mod:`.chunks` (reassembly of chunked
+  frames, the server-wide buffer budget), :mod:`.limits`, :mod:`.cost` (unary deadline bound),
+  :mod:`.errors` (statuses) and :mod:`.security` (API keys, TLS).
 * :mod:`.client` — ``undistort`` (unary) and ``stream_scene`` (bidirectional stream with credit
   and automatic resume).
 * :mod:`.stream_cli` — the ``himo stream`` click command.
