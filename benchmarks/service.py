@@ -92,6 +92,7 @@ def main() -> None:
     ap.add_argument("--small-scale", type=float, default=0.25)
     ap.add_argument("--clients", default="1,4,16")
     ap.add_argument("--markdown", type=Path, default=None)
+    ap.add_argument("--modes", default="embedded,celery-2-workers,celery-2-workers-unfused")
     args = ap.parse_args()
     clients = [int(c) for c in args.clients.split(",")]
 
@@ -105,8 +106,11 @@ def main() -> None:
 
     rows_over, rows_conc = [], []
     tmp = Path(tempfile.mkdtemp(prefix="himo-bench-"))
-    for mode in ("embedded", "celery-2-workers"):
-        c = Cluster(tmp / mode, env={"HIMO_ESTIMATOR": "rigid", "HIMO_EMBEDDED_WORKERS": "2"},
+    modes = {"embedded": {}, "celery-2-workers": {},
+             # the same without fused stages (each stage its own task, wherever it lands)
+             "celery-2-workers-unfused": {"HIMO_FUSE_STAGES": "0"}}
+    for mode in [m for m in modes if m in args.modes.split(",")]:
+        c = Cluster(tmp / mode, env={"HIMO_ESTIMATOR": "rigid", "HIMO_EMBEDDED_WORKERS": "2", **modes[mode]},
                     embedded=(mode == "embedded"))
         try:
             if mode != "embedded":
