@@ -34,8 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import pose_flow, relative_pose, screw_points
-from .types import Frame, Scene
+from .geometry import screw_points
+from .motion import next_T_cur, residual_from_full_flow  # noqa: F401  (re-exported: public here too)
 
 __all__ = ["time_to_last_point", "correction_vectors", "rigid_correction_vectors", "compensate_points",
            "next_T_cur", "residual_from_full_flow"]
@@ -103,27 +103,3 @@ def compensate_points(points: np.ndarray, residual_flow: np.ndarray, lidar_dt_s:
         cluster, transforms = (motion.cluster, motion.transforms) if hasattr(motion, "cluster") else motion
         d = rigid_correction_vectors(points, residual_flow, lidar_dt_s, sensor_period_s, cluster, transforms)
     return (np.asarray(points, dtype=np.float32) + d).astype(np.float32), d
-
-
-def next_T_cur(scene: Scene, index: int) -> np.ndarray:
-    """Ego motion from frame ``index`` to the next sweep, ``ego(t+1) ← ego(t)`` (4×4 float64).
-
-    Uses the frame's ``ego_motion`` when stored (the reference does the same), else
-    ``inv(pose[t+1]) @ pose[t]``; on the last frame without ``ego_motion`` the previous step's
-    motion is repeated (constant velocity).
-    """
-    frames = scene.frames
-    f = frames[index]
-    if f.ego_next_T_ego is not None:
-        return f.ego_next_T_ego
-    if index + 1 < len(frames):
-        return relative_pose(f.world_T_ego, frames[index + 1].world_T_ego)
-    if index >= 1:
-        # constant velocity: the motion prev→cur, expressed in cur's frame, repeated
-        return relative_pose(frames[index - 1].world_T_ego, f.world_T_ego)
-    return np.eye(4)
-
-
-def residual_from_full_flow(frame: Frame, full_flow: np.ndarray, ego_next_T_ego: np.ndarray) -> np.ndarray:
-    """Residual flow = full flow (incl. ego motion) − pose flow; (N, 3) float32."""
-    return (np.asarray(full_flow, dtype=np.float32) - pose_flow(frame.points, ego_next_T_ego)).astype(np.float32)

@@ -35,7 +35,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .categories import BUCKETS
-from .compensation import correction_vectors, next_T_cur, residual_from_full_flow
+from .compensation import correction_vectors
+from .motion import next_T_cur, residual_from_full_flow
 from .errors import ConfigError, InputError
 from .types import Scene
 

@@ -12,7 +12,7 @@ from typing import Optional
 
 import numpy as np
 
-from .compensation import next_T_cur, residual_from_full_flow
+from .motion import next_T_cur, residual_from_full_flow
 from .types import Scene, SceneResult
 
 __all__ = ["moving_objects", "plot_result"]

@@ -106,6 +106,7 @@ def test_no_import_cycle_between_our_modules():
 
 
 def test_the_job_engine_imports_nothing_of_celery_and_the_library_nothing_of_the_service():
+    """Also: the estimators do not import the compensation step (ego motion: himo_lib.motion)."""
     mods = _modules()
     for name, path in mods.items():
         ext = _external_imports(path)
@@ -114,6 +115,8 @@ def test_the_job_engine_imports_nothing_of_celery_and_the_library_nothing_of_the
             assert not any(m.startswith("services.worker") for m in _imports(name, path, mods)), name
         if name.startswith("himo_lib"):
             assert not any(m.startswith("services") for m in _imports(name, path, mods)), name
+        if name.startswith("himo_lib.estimators"):  # ego motion is himo_lib.motion, not the compensation step
+            assert "himo_lib.compensation" not in _imports(name, path, mods), name
 
 
 #: the job hash's per-item field names (services.jobs.model.Fields)

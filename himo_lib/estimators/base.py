@@ -13,7 +13,7 @@ from typing import Optional, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..compensation import next_T_cur
+from ..motion import next_T_cur
 from ..geometry import relative_pose
 from ..types import Frame, Scene
 

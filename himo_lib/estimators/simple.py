@@ -6,7 +6,7 @@ import logging
 
 import numpy as np
 
-from ..compensation import residual_from_full_flow
+from ..motion import residual_from_full_flow
 from ..geometry import inv_se3
 from .base import FlowEstimate, FrameWindow, ObjectMotions
 
