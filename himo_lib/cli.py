@@ -252,21 +252,35 @@ def _echo_epe(epe: dict) -> None:
 
 @main.command(name="export-zip")
 @click.argument("results", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="Zip to write: <scene>/<timestamp>.feather with float32 comp_dis_{x,y,z}_m, "
-                   "one row per input point in input order.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Zip to write: <scene_id>/<timestamp>.feather with float32 comp_dis_{x,y,z}_m, "
+                   "one row per input point in input order (with --per-scene: a folder of <scene_id>.zip).")
+@click.option("--scene-id", default=None,
+              help="The zip folder of the (single) result; default: the AV2 log_id the result was made "
+                   "from, else the input scene's id, else the file name.")
+@click.option("--per-scene", is_flag=True, help="One zip per scene, <scene_id>.zip in the folder -o.")
 @_friendly
-def export_zip(results: tuple[Path, ...], output: Path) -> None:
+def export_zip(results: tuple[Path, ...], output: Path, scene_id: Optional[str], per_scene: bool) -> None:
     """Pack RESULTS (files of `himo undistort`) into a HiMo leaderboard submission zip."""
-    from .io.h5 import read_result_arrays
+    from .errors import InputError
+    from .io.h5 import read_result_arrays, result_scene_id
     from .io.leaderboard import write_submission_zip
     from .types import FrameResult, SceneResult
 
+    if scene_id is not None and len(results) != 1:
+        raise InputError("--scene-id", f"names one scene but {len(results)} results were given",
+                         "give one result per --scene-id, or leave it out (each file's own id is used)")
     scenes = []
     for path in results:
         comp = read_result_arrays(path, "comp_dis")
         frames = tuple(FrameResult(key=k, points_undistorted=v, comp_dis=v, flow_est=v) for k, v in comp.items())
-        scenes.append(SceneResult(scene_id=path.stem, estimator="", sensor_period_s=0.1, frames=frames))
+        sid = scene_id or result_scene_id(path)
+        scenes.append(SceneResult(scene_id=sid, estimator="", sensor_period_s=0.1, frames=frames))
+    if per_scene:
+        for sc in scenes:
+            out = write_submission_zip(sc, output / f"{sc.scene_id}.zip")
+            click.echo(f"wrote {out}: {len(sc.frames)} frames of {sc.scene_id}")
+        return
     write_submission_zip(scenes, output)
     click.echo(f"wrote {output}: {sum(len(s.frames) for s in scenes)} frames from {len(scenes)} scene(s)")
 

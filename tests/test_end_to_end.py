@@ -61,10 +61,12 @@ def test_gt_oracle_removes_the_distortion(tmp_path, rig):
     run("export-zip", result, "-o", z)
     sub = read_submission_zip(z)
     assert len(sub) == len(s)
+    # the folder is the input scene's id (its file's name), not the result file's ("r")
     for f in s.frames:
-        np.testing.assert_array_equal(sub[("r", f.key)], comp[f.key])
+        np.testing.assert_array_equal(sub[(s.scene_id, f.key)], comp[f.key])
     with zipfile.ZipFile(z) as zf:
-        assert all(n.startswith("r/") and n.endswith(".feather") for n in zf.namelist())
+        assert all(n.startswith(f"{s.scene_id}/") and n.endswith(".feather") for n in zf.namelist())
+    assert s.scene_id != "r"
 
     out = run("plot", result, "-o", tmp_path / "plots", "--frame", "1")
     assert "wrote 2 plots" in out

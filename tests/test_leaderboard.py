@@ -117,3 +117,71 @@ def test_write_rejects_bad_results_and_leaves_no_file(tmp_path):
         with pytest.raises(InputError, match=match):
             write_submission_zip(results, tmp_path / "out.zip")
     assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------- himo export-zip
+
+
+def _cli(*args):
+    from click.testing import CliRunner
+
+    from himo_lib.cli import main
+
+    return CliRunner().invoke(main, list(map(str, args)))
+
+
+def _names(path):
+    with zipfile.ZipFile(path) as zf:
+        return sorted(zf.namelist())
+
+
+def test_export_zip_uses_the_scenes_own_id_and_is_world_readable(tmp_path):
+    from himo_lib.io.h5 import write_result, write_scene
+    from himo_lib.pipeline import undistort_scene
+    from himo_lib.sim import simulate
+    from himo_lib.types import Scene
+
+    sc = simulate(rig="av2", frames=2, seed=3, column_scale=0.25)
+    log_id = "0c6e62d7-bdfa-3061-8d3d-03b13aa21f68"
+    av2_like = Scene(frames=sc.frames, sensor_period_s=sc.sensor_period_s, scene_id=log_id,
+                     attrs={**sc.attrs, "log_id": log_id})
+    res = undistort_scene(av2_like, "none")
+    r = write_result(res, tmp_path / "av2.h5", scene=av2_like)  # the file's name is not the log id
+    out = _cli("export-zip", r, "-o", tmp_path / "sub.zip")
+    assert out.exit_code == 0, out.output
+    names = _names(tmp_path / "sub.zip")
+    assert names == sorted(f"{log_id}/{f.key}.feather" for f in sc.frames)
+    assert (tmp_path / "sub.zip").stat().st_mode & 0o777 == 0o644
+    got = read_submission_zip(tmp_path / "sub.zip")
+    assert {scene for scene, _ in got} == {log_id}
+    # --scene-id overrides; a plain h5 scene keeps the input scene's id, not the result file's name
+    write_scene(sc, tmp_path / "city.h5")
+    from himo_lib.io.h5 import read_scene
+
+    city = read_scene(tmp_path / "city.h5")
+    r2 = write_result(undistort_scene(city, "none"), tmp_path / "r.h5", source=tmp_path / "city.h5")
+    assert _cli("export-zip", r2, "-o", tmp_path / "c.zip").exit_code == 0
+    assert {n.split("/")[0] for n in _names(tmp_path / "c.zip")} == {"city"}
+    assert _cli("export-zip", r2, "--scene-id", "my-log", "-o", tmp_path / "m.zip").exit_code == 0
+    assert {n.split("/")[0] for n in _names(tmp_path / "m.zip")} == {"my-log"}
+    bad = _cli("export-zip", r, r2, "--scene-id", "one", "-o", tmp_path / "x.zip")
+    assert bad.exit_code == 2 and "--scene-id" in bad.output and not (tmp_path / "x.zip").exists()
+    # many scenes: one zip with both folders, or one zip per scene
+    assert _cli("export-zip", r, r2, "-o", tmp_path / "both.zip").exit_code == 0
+    assert {n.split("/")[0] for n in _names(tmp_path / "both.zip")} == {log_id, "city"}
+    assert _cli("export-zip", r, r2, "--per-scene", "-o", tmp_path / "zips").exit_code == 0
+    assert sorted(p.name for p in (tmp_path / "zips").iterdir()) == sorted([f"{log_id}.zip", "city.zip"])
+
+
+def test_the_tours_av2_command_gives_the_log_id(tmp_path):
+    from pathlib import Path
+
+    log = (Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_sensor_test_logs" / "sensor" / "val"
+           / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
+    if not log.is_dir():
+        pytest.skip(f"the real AV2 log is not at {log} (../shared/data; licence: not in the repo)")
+    assert _cli("undistort", log, "-o", tmp_path / "av2.h5", "-e", "none").exit_code == 0
+    assert _cli("export-zip", tmp_path / "av2.h5", "-o", tmp_path / "submission.zip").exit_code == 0
+    names = _names(tmp_path / "submission.zip")
+    assert len(names) == 2 and all(n.startswith("7fab2350-7eaf-3b7e-a39d-6937a4c1bede/") and n.endswith(".feather")
+                                   for n in names), names

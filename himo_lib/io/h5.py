@@ -378,6 +378,8 @@ def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optiona
     with h5py.File(tmp, "r+") as f:
         f.attrs["himo_estimator"] = result.estimator
         f.attrs["sensor_period_s"] = result.sensor_period_s
+        if result.scene_id:  # the scene's own id (an AV2 log's log_id): the leaderboard zip's folder
+            f.attrs["himo_scene_id"] = str(result.scene_id)
         for fr in result.frames:
             if fr.key not in f:
                 raise InputError(fr.key, "frame of the result is not in the scene file")
@@ -393,6 +395,25 @@ def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optiona
                     g.create_dataset(name, data=arr.astype(bool if name == "dynamic_est" else np.float32))
     os.replace(tmp, path)
     return path
+
+
+def result_scene_id(path: str | os.PathLike) -> str:
+    """The scene id of a result (or scene) file: the AV2 ``log_id`` it was made from, else the id
+    ``himo undistort`` recorded (the input scene's), else the file's name without its suffix."""
+    h5py = _h5py()
+    path = Path(path)
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+    except Exception as exc:
+        raise FormatError(str(path), f"is not a readable HDF5 file ({exc})") from exc
+    for key in ("log_id", "himo_scene_id"):
+        v = attrs.get(key)
+        if isinstance(v, bytes):
+            v = v.decode("utf-8", "replace")
+        if isinstance(v, str) and v.strip():
+            return v.strip()
+    return path.stem
 
 
 def read_result_arrays(path: str | os.PathLike, name: str = "comp_dis") -> dict[str, np.ndarray]:

@@ -108,6 +108,7 @@ def write_submission_zip(results: Union[Iterable[SceneResult], SceneResult],
                     zf.writestr(arcname, _feather_bytes(cd))
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, 0o644)  # a submission is shared (mkstemp makes 0600)
         os.replace(tmp, path)
     except BaseException:
         try:
