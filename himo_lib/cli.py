@@ -126,9 +126,14 @@ def options_cmd(estimator: str) -> None:
 @click.option("--option", "-O", "options", multiple=True, metavar="KEY=VALUE",
               help="An estimator option, typed and checked against its configuration (repeatable), e.g. "
                    "-O voxel_m=0.5 -O axis_sweep=false; `himo options ESTIMATOR` lists them.")
+@click.option("--flow-key", default=None, metavar="KEY",
+              help="With --estimator file: the per-frame dataset holding another model's flow "
+                   "(e.g. seflowpp_best); `-e file:KEY` is the same.")
+@click.option("--flow-kind", type=click.Choice(["full", "residual"]), default="full", show_default=True,
+              help="With --estimator file: full = ego motion included (the OpenSceneFlow convention).")
 @_friendly
 def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float],
-              compensation: str, options: tuple[str, ...]) -> None:
+              compensation: str, options: tuple[str, ...], flow_key: Optional[str], flow_kind: str) -> None:
     """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording)."""
     from .estimators import build_estimator
     from .io import load_scene, scene_kind
@@ -137,7 +142,16 @@ def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optiona
 
     from .estimators.options import parse_options
 
-    est = build_estimator(estimator, **parse_options(estimator, options))  # fail before reading anything
+    from .errors import ConfigError
+
+    name, _, spec_key = estimator.partition(":") if estimator.startswith("file:") else (estimator, "", "")
+    opts = parse_options(name, options)
+    if name == "file":  # bring your own flow: from the scene file itself unless -O path=
+        key = flow_key or spec_key or None
+        opts = {"path": str(scene_path), "flow_kind": flow_kind, **({"flow_key": key} if key else {}), **opts}
+    elif flow_key:
+        raise ConfigError("--flow-key is for --estimator file (another model's flow in the scene file)")
+    est = build_estimator(name, **opts)  # fail before reading anything
     scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
     result = undistort_scene(scene, est, progress=True, rotation_aware=compensation == "rotation-aware")
     src = scene_path if scene_kind(scene_path) == "h5" else None

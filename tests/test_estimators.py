@@ -79,9 +79,20 @@ def small_sim():
 
 
 @pytest.mark.parametrize("name", sorted(REGISTRY))
-def test_every_estimator_runs_and_returns_the_right_shapes(name, small_sim):
+def test_every_estimator_runs_and_returns_the_right_shapes(name, small_sim, tmp_path):
     pytest.importorskip("torch") if name == "nsfp" else None
-    est = build_estimator(name, **FAST_OPTIONS.get(name, {}))
+    options = dict(FAST_OPTIONS.get(name, {}))
+    if name == "file":  # another model's flow in the scene file: here the GT flow under a result key
+        import h5py
+
+        from himo_lib.io.h5 import write_scene
+
+        path = write_scene(small_sim, tmp_path / "s.h5")
+        with h5py.File(path, "r+") as h:
+            for f in small_sim.frames:
+                h[f.key].create_dataset("model_flow", data=f.gt.flow.astype(np.float32))
+        options = {"path": str(path), "flow_key": "model_flow"}
+    est = build_estimator(name, **options)
     assert est.name == name
     for i in (0, len(small_sim) - 1):  # first (no previous) and last (no next) frame
         out = est.estimate(window(small_sim, i))

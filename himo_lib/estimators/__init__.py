@@ -22,6 +22,7 @@ REGISTRY: dict[str, str] = {
     "rigid": ".rigid:build",
     "rigid-da": ".rigid:build_da",
     "nsfp": ".nsfp:build",
+    "file": ".fileflow:build",
 }
 
 #: The estimator used when none is named (chosen by benchmarks/estimators.py; see docs/RESULTS.md).
@@ -36,6 +37,8 @@ DESCRIPTIONS: dict[str, str] = {
               "motions as a prior; reports each object's rigid motion"),
     "rigid-da": "'rigid' plus the distortion-aware intra-frame term (copies seen at different "
                 "times within one sweep must coincide)",
+    "file": ("bring your own flow: another model's per-frame flow read from the scene's HDF5 file "
+             "(--flow-key KEY, e.g. seflowpp_best; full flow incl. ego motion unless --flow-kind residual)"),
     "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no weights). On CPU it "
              "trains on a random subset of max_points=30000 points per cloud and is slow: "
              "3-8 min per simulated truck frame on 2 cores"),

@@ -37,6 +37,8 @@ def option_types(name: str) -> dict[str, type]:
         from .nsfp import DEFAULTS
 
         return {k: (type(v) if v is not None else int) for k, v in DEFAULTS.items()}
+    if name == "file":
+        return {"path": str, "flow_key": str, "flow_kind": str}
     return {}  # none, gt: no options
 
 

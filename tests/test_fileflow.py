@@ -1,0 +1,81 @@
+"""``file``: another model's flow read from the scene file (issue 14 item 2)."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from himo_lib.cli import main
+from himo_lib.errors import ConfigError, InputError
+from himo_lib.estimators import build_estimator, window
+from himo_lib.io.h5 import read_result_arrays, read_scene, write_scene
+from himo_lib.motion import next_T_cur, residual_from_full_flow
+from himo_lib.sim import simulate
+
+
+@pytest.fixture()
+def scene_file(tmp_path):
+    """A simulated scene whose frames carry a SeFlow++-style full-flow dataset (here: its GT flow)."""
+    sc = simulate(rig="av2", frames=3, seed=4, column_scale=0.25)
+    path = write_scene(sc, tmp_path / "scene.h5")
+    with h5py.File(path, "r+") as h:
+        for f in sc.frames:
+            h[f.key].create_dataset("seflowpp_best", data=f.gt.flow.astype(np.float32))
+    return path
+
+
+def _run(*args):
+    return CliRunner().invoke(main, list(map(str, args)))
+
+
+def test_a_models_full_flow_gives_what_the_gt_oracle_gives(scene_file, tmp_path):
+    for spec in (["--estimator", "file", "--flow-key", "seflowpp_best"], ["-e", "file:seflowpp_best"]):
+        r = _run("undistort", scene_file, "-o", tmp_path / "f.h5", *spec)
+        assert r.exit_code == 0, r.output
+        assert _run("undistort", scene_file, "-o", tmp_path / "g.h5", "-e", "gt").exit_code == 0
+        got, ref = read_result_arrays(tmp_path / "f.h5"), read_result_arrays(tmp_path / "g.h5")
+        assert set(got) == set(ref)
+        for k in ref:
+            np.testing.assert_array_equal(got[k], ref[k])
+        assert max(np.abs(v).max() for v in ref.values()) > 0.1  # something moved
+    ev = _run("eval", scene_file, "--result", tmp_path / "f.h5", "--json")
+    assert ev.exit_code == 0 and '"cde"' in ev.output
+
+
+def test_residual_kind_and_a_frame_without_the_dataset(scene_file):
+    sc = read_scene(scene_file)
+    with h5py.File(scene_file, "r+") as h:
+        f0 = sc.frames[0]
+        h[f0.key].create_dataset("resid", data=residual_from_full_flow(f0, f0.gt.flow, next_T_cur(sc, 0)))
+    est = build_estimator("file", path=str(scene_file), flow_key="resid", flow_kind="residual")
+    full = build_estimator("file", path=str(scene_file), flow_key="seflowpp_best")
+    np.testing.assert_allclose(est.estimate(window(sc, 0)).residual_flow, full.estimate(window(sc, 0)).residual_flow,
+                               atol=1e-5)
+    out = est.estimate(window(sc, 1))  # frame 1 has no 'resid': pose flow only, no object correction
+    assert not out.residual_flow.any() and not out.dynamic.any()
+
+
+def test_bad_datasets_and_options_are_named(scene_file, tmp_path):
+    sc = read_scene(scene_file)
+    with h5py.File(scene_file, "r+") as h:
+        h[sc.frames[0].key].create_dataset("short", data=np.zeros((5, 3), np.float32))
+        bad = np.zeros((sc.frames[0].num_points, 3), np.float32)
+        bad[3] = np.nan
+        h[sc.frames[0].key].create_dataset("nan", data=bad)
+    with pytest.raises(InputError) as exc:
+        build_estimator("file", path=str(scene_file), flow_key="short").estimate(window(sc, 0))
+    assert exc.value.field == f"{sc.frames[0].key}/short" and "points" in exc.value.problem
+    with pytest.raises(InputError, match="NaN"):
+        build_estimator("file", path=str(scene_file), flow_key="nan").estimate(window(sc, 0))
+    with pytest.raises(ConfigError, match="flow_key"):
+        build_estimator("file", path=str(scene_file))
+    with pytest.raises(ConfigError, match="flow_kind"):
+        build_estimator("file", path=str(scene_file), flow_key="x", flow_kind="partial")
+    with pytest.raises(ConfigError, match="not a file"):
+        build_estimator("file", path=str(tmp_path / "missing.h5"), flow_key="x")
+    r = _run("undistort", scene_file, "-o", tmp_path / "x.h5", "-e", "file", "--flow-key", "short")
+    assert r.exit_code == 2 and "short" in r.output and not (tmp_path / "x.h5").exists()
+    r = _run("undistort", scene_file, "-o", tmp_path / "x.h5", "-e", "rigid", "--flow-key", "k")
+    assert r.exit_code == 2 and "--flow-key" in r.output
