@@ -54,6 +54,10 @@ def problems(*codes: int) -> dict:
     return {c: {"description": _WHY[c], "content": {PROBLEM_MEDIA: {"schema": PROBLEM}}} for c in codes}
 
 
+#: the problems of every ``/v1`` route: keys, limits, parameters, store
+V1 = problems(401, 403, 422, 429, 500, 503)
+
+
 _NUM_ARRAY = {"type": "array", "items": {"type": "number"}}
 _ROWS3 = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 4}}
 _MAT4 = {"type": "array", "minItems": 4, "maxItems": 4,
