@@ -284,7 +284,7 @@ def test_serve_starts_grpc_with_health_tied_to_readiness(scene, library):
 
     app = create_app(Settings(estimator="rigid"), grpc_port=0, grpc_host="127.0.0.1")
     with TestClient(app) as c:
-        port = app.state.ctx["grpc"].port
+        port = app.state.grpc.port
         target = f"127.0.0.1:{port}"
         with grpc.insecure_channel(target) as ch:
             stub = health_pb2_grpc.HealthStub(ch)

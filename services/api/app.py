@@ -64,8 +64,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
 
     ``app.state`` holds the process state the routes read through :mod:`services.api.deps`:
     ``settings``, ``keys``, ``limiter`` and ``active`` from here; ``store``, ``dispatcher``,
-    ``decoder``, ``metrics`` (and ``grpc``) once started; ``readiness()`` for probes; ``ctx``, the
-    started objects by name (``ctx["grpc"]``: the gRPC server's handle).
+    ``decoder``, ``metrics`` (and ``grpc``, the gRPC server's handle) once started.
     """
     settings = settings or Settings.from_env()
 
@@ -78,7 +77,6 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                 memory_bytes=settings.decode_memory_bytes)
         st.store, st.dispatcher, st.decoder, st.ready_cache = store, dispatcher, decoder, (0.0, None)
         st.metrics = ApiMetrics(store, dispatcher.queue_depth, settings.estimator, __version__)
-        st.ctx.update(store=store, dispatcher=dispatcher, decoder=decoder)
         grpc_handle = None
         if grpc_port is not None:
             from ..grpc.server import start_grpc_server
@@ -90,7 +88,7 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                                   tls_key=settings.grpc_tls_key,
                                                   tls_client_ca=settings.grpc_tls_client_ca,
                                                   reflection=settings.grpc_reflection)
-            st.grpc = st.ctx["grpc"] = grpc_handle
+            st.grpc = grpc_handle
             log.info("gRPC listening on %s:%s", grpc_host, grpc_handle.port)
         log.info("himo API ready (%s mode, store=%s)", dispatcher.mode, store.kind)
         try:
@@ -114,7 +112,6 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
     st.limiter = KeyLimiter(settings.rate_per_key, settings.rate_burst)
     st.active = {}  # owner -> ids of its jobs not yet known final (this process)
     st.store = st.dispatcher = st.decoder = st.metrics = st.grpc = None  # set by the lifespan
-    st.ctx = {}
     st.readiness = lambda: readiness(st)
 
     install_handlers(app)
