@@ -176,10 +176,12 @@ def test_export_zip_uses_the_scenes_own_id_and_is_world_readable(tmp_path):
 def test_the_tours_av2_command_gives_the_log_id(tmp_path):
     from pathlib import Path
 
-    log = (Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_sensor_test_logs" / "sensor" / "val"
-           / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede")
+    import os
+
+    data = Path(os.environ.get("HIMO_SHARED_DATA") or Path(__file__).resolve().parents[2] / "shared" / "data")
+    log = data / "av2_sensor_test_logs" / "sensor" / "val" / "7fab2350-7eaf-3b7e-a39d-6937a4c1bede"
     if not log.is_dir():
-        pytest.skip(f"the real AV2 log is not at {log} (../shared/data; licence: not in the repo)")
+        pytest.skip(f"the real AV2 log is not at {log} (../shared/data or HIMO_SHARED_DATA; licence: not in the repo)")
     assert _cli("undistort", log, "-o", tmp_path / "av2.h5", "-e", "none").exit_code == 0
     assert _cli("export-zip", tmp_path / "av2.h5", "-o", tmp_path / "submission.zip").exit_code == 0
     names = _names(tmp_path / "submission.zip")
