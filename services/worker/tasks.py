@@ -79,6 +79,20 @@ def consumed_queues() -> tuple[str, ...]:
     return tuple(q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(WORKER_QUEUES)).split(",") if q)
 
 
+def _soft_limit(exc: BaseException) -> bool:
+    """Whether ``exc`` is the soft time limit, also when the signal landed inside compiled code: a
+    numba kernel interrupted by it returns with the exception set, and Python raises SystemError
+    with the SoftTimeLimitExceeded as its cause (seen as a rare ``internal`` failure of a timed-out
+    job)."""
+    seen = 0
+    while exc is not None and seen < 8:
+        if isinstance(exc, SoftTimeLimitExceeded):
+            return True
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return False
+
+
 def _task(stage: str):
     @app.task(name=f"himo.{stage}", bind=True, acks_late=True, reject_on_worker_lost=True, max_retries=None)
     def _run(self, ctx):
@@ -108,7 +122,9 @@ def _task(stage: str):
             log.info("himo.%s of %s/%s runs elsewhere; re-checking in %.1f s", cur, ctx["job_id"],
                      ctx["item"], busy.retry_in_s)
             _send(cur, cur_ctx, countdown=busy.retry_in_s)
-        except SoftTimeLimitExceeded:
+        except Exception as exc:
+            if not _soft_limit(exc):
+                raise
             _retrying(lambda: fail_unexpected(e, ctx["job_id"], ctx["item"],
                                               f"stage '{cur}' exceeded its time limit "
                                               f"({e.settings.time_limit_s(cur)} s)", code="timeout"),
