@@ -90,7 +90,7 @@ def test_cancellation_stops_the_flow_stage_between_frames(scene):
     env = WorkerEnv(Settings(estimator="rigid"), store)
     job = _submit(store, scene)
     est = _CancelOnFirstFrame(store, job["id"])
-    env.estimator = lambda name: est  # the per-process estimator cache, replaced for this test
+    env.estimator = lambda name, options=None: est  # the per-process estimator cache, replaced here
     ctx = run_stage("ground", {"job_id": job["id"], "item": 0}, env)
     assert run_stage("flow", ctx, env) is None
     assert est.frames == 1  # frames 2 and 3 were never estimated

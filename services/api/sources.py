@@ -30,8 +30,9 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from himo_lib import wire
-from himo_lib.errors import HimoError, InputError
+from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import REGISTRY
+from himo_lib.estimators.options import parse_options
 from himo_lib.metrics import PRESETS
 
 from ..config import QUEUE_AUTOLABEL, Settings
@@ -74,9 +75,19 @@ def base_url(request: Request) -> str:
 
 
 # ---------------------------------------------------------------------- parameters
+#: the ``option`` query parameter of the undistortion routes
+OPTION_HELP = ("an estimator option KEY=VALUE, typed and checked against the estimator's configuration "
+               "(repeatable, e.g. option=voxel_m=0.5&option=axis_sweep=false; `himo options ESTIMATOR` lists them)")
+
+
 def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional[float],
-               eval_preset: Optional[str], response_encoding: str, metrics: bool = True) -> dict:
-    """The parameters of an undistortion job; 422 naming the field for an unknown name."""
+               eval_preset: Optional[str], response_encoding: str, metrics: bool = True,
+               options: Any = None, options_field: str = "option") -> dict:
+    """The parameters of an undistortion job; 422 naming the field for an unknown name.
+
+    ``options``: the estimator's options, ``key=value`` texts (the ``option`` query parameter) or a
+    JSON object (the ``options`` field of a path job), typed and checked against the estimator's
+    configuration (:func:`himo_lib.estimators.options.parse_options`)."""
     for name, v in (("estimator", estimator), ("eval_preset", eval_preset)):
         if v is not None and not isinstance(v, str):
             raise Problem(422, "Invalid parameter", f"{name} must be a string, got {type(v).__name__}",
@@ -86,11 +97,29 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
     if est not in REGISTRY:
         raise Problem(422, "Invalid parameter", f"unknown estimator '{est}'", field="estimator",
                       fix=f"use one of {', '.join(REGISTRY)}", code="invalid_parameter")
+    if est == "file":
+        raise Problem(422, "Invalid parameter", "estimator 'file' (another model's flow read from the scene "
+                      "file) is not served over the API yet", field="estimator",
+                      fix="run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY", code="invalid_parameter")
     if eval_preset is not None and eval_preset not in PRESETS:
         raise Problem(422, "Invalid parameter", f"unknown eval_preset '{eval_preset}'", field="eval_preset",
                       fix=f"use one of {', '.join(PRESETS)}", code="invalid_parameter")
-    return {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
-            "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
+    field = options_field
+    if options is not None and not isinstance(options, (dict, list, tuple)):
+        raise Problem(422, "Invalid parameter", f"options must be an object of estimator options, got "
+                      f"{type(options).__name__}", field=field, fix='e.g. "options": {"voxel_m": 0.5}',
+                      code="invalid_parameter")
+    try:
+        opts = parse_options(est, options)
+    except ConfigError as exc:
+        raise Problem(422, "Invalid parameter", str(exc), field=field,
+                      fix=f"GET /v1/estimators lists the estimators; `himo options {est}` their options",
+                      code="invalid_parameter") from None
+    out = {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
+           "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
+    if opts:  # only when given: the content-addressed keys of option-less jobs stay what they were
+        out["estimator_options"] = opts
+    return out
 
 
 def autolabel_params(preset: Any, label_fn: Any, sensor_hz: Optional[float], unused: dict) -> dict:
@@ -270,7 +299,7 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
     """POST /v1/jobs with JSON ``{"source": path, ...}``: the fields checked (422 naming the one at
     fault), the scenes listed by :func:`path_items`, the job created; 202 (200 for a replay)."""
     allowed = {"source", "estimator", "sensor_hz", "eval_preset", "response_encoding", "task", "preset",
-               "label_fn"}
+               "label_fn", "options"}
     extra = set(doc) - allowed
     if extra:
         raise Problem(422, "Invalid parameter", f"unknown field(s) {sorted(extra)}", field=sorted(extra)[0],
@@ -292,10 +321,12 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
             raise Problem(422, "Invalid parameter", "task=autolabel results are HDF5 only",
                           field="response_encoding", fix=f"leave it out, or send {wire.HDF5}")
         params = autolabel_params(doc.get("preset"), doc.get("label_fn"), hz,
-                                  {"estimator": doc.get("estimator"), "eval_preset": doc.get("eval_preset")})
+                                  {"estimator": doc.get("estimator"), "eval_preset": doc.get("eval_preset"),
+                                   "options": doc.get("options")})
     else:
         autolabel_only(preset=doc.get("preset"), label_fn=doc.get("label_fn"))
-        params = job_params(svc.settings, doc.get("estimator"), hz, doc.get("eval_preset"), renc)
+        params = job_params(svc.settings, doc.get("estimator"), hz, doc.get("eval_preset"), renc,
+                            options=doc.get("options"), options_field="options")
     items = await run_in_threadpool(path_items, svc.settings, doc.get("source"), params["sensor_period_s"])
     await run_in_threadpool(shed_if_full, svc.settings, svc.dispatcher, svc.metrics)
     await run_in_threadpool(require_consumers, svc.dispatcher, svc.metrics, task)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import threading
@@ -36,13 +37,15 @@ class WorkerEnv:
         self._lock = threading.Lock()
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
 
-    def estimator(self, name: str):
+    def estimator(self, name: str, options: Optional[dict] = None):
+        """This thread's instance of estimator ``name`` with ``options`` (one per distinct options)."""
         ests = getattr(self._local, "estimators", None)
         if ests is None:
             ests = self._local.estimators = {}
-        est = ests.get(name)
+        key = (name, json.dumps(options or {}, sort_keys=True))
+        est = ests.get(key)
         if est is None:
-            est = ests[name] = build_estimator(name)
+            est = ests[key] = build_estimator(name, **(options or {}))
             with self._lock:
                 self._loaded.add(name)
         return est

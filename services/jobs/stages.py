@@ -103,7 +103,7 @@ def stage_keys(job: dict, i: int) -> dict[str, str]:
     """The content-addressed output keys of item ``i``'s stages (what each stage computes)."""
     params = job["params"]
     g = digest(job["items"][i]["digest"], "ground", CODE_VERSION)
-    f = digest(g, "flow", params["estimator"], CODE_VERSION)
+    f = _flow_key(g, params)
     c = digest(f, "compensate", CODE_VERSION)
     r = digest(c, "result", params["response_encoding"], params.get("eval_preset"), params.get("metrics", True),
                CODE_VERSION)
@@ -156,9 +156,18 @@ def _scene_with_ground(env: WorkerEnv, job: dict, i: int, ground_key: str) -> Sc
                  attrs=scene.attrs)
 
 
+def _flow_key(ground_key: str, params: dict) -> str:
+    """The flow output's key: the ground output, the estimator and its options (when any: jobs
+    without options keep the keys they always had), the code version."""
+    opts = params.get("estimator_options")
+    if opts:
+        return digest(ground_key, "flow", params["estimator"], opts, CODE_VERSION)
+    return digest(ground_key, "flow", params["estimator"], CODE_VERSION)
+
+
 def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     est_name = job["params"]["estimator"]
-    key = digest(ctx["ground"], "flow", est_name, CODE_VERSION)
+    key = _flow_key(ctx["ground"], job["params"])
     if not ctx.get("reuse") and not _have(env, job, i, key):
         scene = _scene_with_ground(env, job, i, ctx["ground"])
         out: list[dict] = []
@@ -176,7 +185,8 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
             if ff.index + 1 < len(scene):
                 _check_live(env, job["id"])  # cancellation is honoured between frames
 
-        per_frame = [ff.seconds for ff in estimate_flows(scene, env.estimator(est_name), on_frame=on_frame)]
+        est = env.estimator(est_name, job["params"].get("estimator_options"))
+        per_frame = [ff.seconds for ff in estimate_flows(scene, est, on_frame=on_frame)]
         _arrays_blob(env, job, i, key, scene, out)
         ctx = {**ctx, "flow_per_frame_s": per_frame}
     return {**ctx, "flow": key}

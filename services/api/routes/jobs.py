@@ -27,7 +27,7 @@ from ...store import Store
 from ..deps import ANONYMOUS, Services, get_services, get_settings, get_store, owner, require_key
 from ..problems import Problem
 from ..schema import AUTOLABEL_LABEL_FNS, AUTOLABEL_PRESET_NAMES, RESULT, V1, job_response, problems, scene_body
-from ..sources import (AutoLabelPresetName, EstimatorName, LabelFnName, PresetName, TaskName, accept_upload,
+from ..sources import (OPTION_HELP, AutoLabelPresetName, EstimatorName, LabelFnName, PresetName, TaskName, accept_upload,
                        accepted, autolabel_only, autolabel_params, base_url, job_params, request_encoding,
                        response_encoding, result_response, submit_path)
 
@@ -73,6 +73,7 @@ async def submit_job(request: Request,
                      label_fn: Optional[LabelFnName] = Query(
                          None, description="task=autolabel: the label function "
                                            f"({', '.join(AUTOLABEL_LABEL_FNS)}); default: the preset's"),
+                     option: list[str] = Query([], max_length=200, description=OPTION_HELP),
                      svc: Services = Depends(get_services)):
     enc = request_encoding(request)
     body = await request.body()
@@ -84,10 +85,12 @@ async def submit_job(request: Request,
         if isinstance(doc, dict) and "source" in doc:
             return await submit_path(request, svc, doc)
     if task == TASK_AUTOLABEL:
-        params = autolabel_params(preset, label_fn, sensor_hz, {"estimator": estimator, "eval_preset": eval_preset})
+        params = autolabel_params(preset, label_fn, sensor_hz, {"estimator": estimator, "eval_preset": eval_preset,
+                                                                "option": option or None})
     else:
         autolabel_only(preset=preset, label_fn=label_fn)
-        params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics)
+        params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics,
+                            options=option)
     job, created = await accept_upload(request, svc, "batch", params, body, enc)
     return accepted(request, job, created)
 

@@ -21,7 +21,7 @@ from ...store import TERMINAL
 from ..deps import Services, get_services, require_key
 from ..problems import Problem
 from ..schema import RESULT, V1, job_response, problems, scene_body
-from ..sources import (EstimatorName, PresetName, accept_upload, accepted, job_params, request_encoding,
+from ..sources import (OPTION_HELP, EstimatorName, PresetName, accept_upload, accepted, job_params, request_encoding,
                        response_encoding, result_response)
 
 __all__ = ["build_router"]
@@ -50,11 +50,13 @@ def build_router(settings: Settings) -> APIRouter:
                         eval_preset: Optional[PresetName] = Query(None, description=f"metrics preset: {', '.join(PRESETS)}"),
                         metrics: bool = Query(True, description="compute CDE/MPE when the scene has ground truth"),
                         name: Optional[str] = Query(None, max_length=200, description="scene name (result file name)"),
+                        option: list[str] = Query([], max_length=200, description=OPTION_HELP),
                         svc: Services = Depends(get_services)):
         enc = request_encoding(request)
         if wait > svc.settings.wait_max_s:
             raise Problem(422, "Invalid parameter", f"wait must be ≤ {svc.settings.wait_max_s} s", field="wait")
-        params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics)
+        params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics,
+                            options=option)
         body = await request.body()
         job, created = await accept_upload(request, svc, "sync", params, body, enc)
         job = await _wait_done(svc, job["id"], wait)
