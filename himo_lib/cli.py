@@ -7,6 +7,7 @@ status 2; there are no tracebacks for bad input.
 from __future__ import annotations
 
 import functools
+import os
 import json
 import logging
 import sys
@@ -32,6 +33,12 @@ def _friendly(fn):
         except HimoError as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
+        except BrokenPipeError:  # `himo eval ... | head`: the reader left; not an error of ours
+            try:
+                sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (no flush error at exit)
+            except OSError:
+                pass
+            sys.exit(0)
         except (OSError, MemoryError) as exc:
             click.echo(f"error: {exc}", err=True)
             sys.exit(2)
@@ -258,8 +265,8 @@ def _echo_epe(epe: dict) -> None:
     if not epe.get("frames"):
         return
     r, w = epe["reference"], epe["weighted"]
-    fmt = lambda v: "-" if v is None else f"{100 * v:.2f}"  # noqa: E731
-    click.echo(f"\nthree-way EPE (cm), {epe['frames']} frames: mean {fmt(r['three_way'])}  "
+    fmt = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731  (metres, as in --json and RESULTS.md)
+    click.echo(f"\nthree-way EPE (m), {epe['frames']} frames: mean {fmt(r['three_way'])}  "
                f"FD {fmt(r['FD'])}  FS {fmt(r['FS'])}  BS {fmt(r['BS'])}   "
                f"(point-weighted: FD {fmt(w['FD'])} FS {fmt(w['FS'])} BS {fmt(w['BS'])})")
 

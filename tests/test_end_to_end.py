@@ -79,3 +79,20 @@ def test_table_output_is_the_papers_layout(tmp_path):
     out = run("eval", scene)
     assert "CDE (m)" in out and "MPE (m)" in out and "CAR" in out and "OTHERS" in out
     assert "ego-motion compensation only" in out and "three-way EPE" in out
+
+
+def test_eval_prints_epe_in_metres_and_ends_quietly_into_a_closed_pipe(tmp_path):
+    """The printed EPE uses the unit of --json and docs/RESULTS.md (metres), and `himo eval … | head`
+    does not end with a broken-pipe error (issue 14)."""
+    import subprocess
+    import sys
+
+    scene = tmp_path / "s.h5"
+    run("simulate", "-o", scene, "--frames", "2", "--seed", "5")
+    out = run("eval", scene)
+    assert "three-way EPE (m)" in out and "(cm)" not in out
+    code = "import sys; from himo_lib.cli import main; sys.argv = ['himo', 'eval', sys.argv[1]]; main()"
+    # `| true`: the reader is gone before the first write, so every write meets a closed pipe
+    p = subprocess.run(f"{sys.executable} -c \"{code}\" {scene} | true", shell=True, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0 and "Broken pipe" not in p.stderr and "Traceback" not in p.stderr, p.stderr
