@@ -397,5 +397,10 @@ def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None
     click.echo(f"wrote {output}/scene.h5, result.h5, report.json and {len(paths)} plots in {output}/plots")
 
 
+from .models.commands import register as _register_model_commands  # noqa: E402  (import-checkpoint, export-onnx, train)
+
+_register_model_commands(main)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()
