@@ -6,44 +6,21 @@ status 2; there are no tracebacks for bad input.
 
 from __future__ import annotations
 
-import functools
-import os
 import json
 import logging
-import sys
 from pathlib import Path
 from typing import Optional
 
 import click
 
 from . import __version__
-from .errors import HimoError
+from .cli_common import friendly
 from .estimators import DEFAULT_ESTIMATOR, DESCRIPTIONS
 
 log = logging.getLogger("himo")
 
 
-def _friendly(fn):
-    """Turn library errors (bad input, unknown names) into a one-line message and exit status 2."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except HimoError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(2)
-        except BrokenPipeError:  # `himo eval ... | head`: the reader left; not an error of ours
-            try:
-                sys.stdout = open(os.devnull, "w")  # noqa: SIM115  (no flush error at exit)
-            except OSError:
-                pass
-            sys.exit(0)
-        except (OSError, MemoryError) as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(2)
-
-    return wrapper
+_friendly = friendly  # the name the service CLI imports
 
 
 def _period(sensor_hz: Optional[float]) -> Optional[float]:
@@ -254,11 +231,9 @@ def eval_cmd(scene_path: Path, result_path: Optional[Path], as_json: bool, prese
 
 
 def _result_estimator(path: Path) -> str:
-    import h5py
+    from .io.h5 import result_estimator
 
-    with h5py.File(path, "r") as f:
-        v = f.attrs.get("himo_estimator", "?")
-    return v.decode() if isinstance(v, bytes) else str(v)
+    return result_estimator(path)
 
 
 def _echo_epe(epe: dict) -> None:
@@ -304,39 +279,6 @@ def export_zip(results: tuple[Path, ...], output: Path, scene_id: Optional[str],
         return
     write_submission_zip(scenes, output)
     click.echo(f"wrote {output}: {sum(len(s.frames) for s in scenes)} frames from {len(scenes)} scene(s)")
-
-
-@main.command()
-@click.argument("result_path", metavar="RESULT", type=click.Path(exists=True, dir_okay=False, path_type=Path))
-@click.option("-o", "--output", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="Folder for the PNGs (created).")
-@click.option("--frame", "frame_idx", type=int, multiple=True,
-              help="Frame index to plot (repeatable). Default: every frame.")
-@_friendly
-def plot(result_path: Path, output: Path, frame_idx: tuple[int, ...]) -> None:
-    """Bird's-eye before/after PNGs of the moving objects of RESULT, coloured by LiDAR id."""
-    from .plots import plot_result
-
-    scene, result = _load_result(result_path)
-    paths = plot_result(scene, result, output, frames=list(frame_idx) or None)
-    click.echo(f"wrote {len(paths)} plots to {output}")
-
-
-def _load_result(path: Path):
-    """The scene stored in a result file and its SceneResult."""
-    from .io.h5 import read_result_arrays, read_scene
-    from .types import FrameResult, SceneResult
-
-    scene = read_scene(path)
-    arrays = {n: read_result_arrays(path, n) for n in ("lidar_undistorted", "comp_dis", "flow_est")}
-    try:
-        dyn = read_result_arrays(path, "dynamic_est")
-    except HimoError:
-        dyn = {}
-    frames = tuple(FrameResult(key=f.key, points_undistorted=arrays["lidar_undistorted"][f.key],
-                               comp_dis=arrays["comp_dis"][f.key], flow_est=arrays["flow_est"][f.key],
-                               dynamic=dyn.get(f.key)) for f in scene.frames)
-    return scene, SceneResult(scene.scene_id, _result_estimator(path), scene.sensor_period_s, frames)
 
 
 def demo_report(scene, result, output: Path, *, label: str, extra: Optional[dict] = None) -> list:
@@ -398,8 +340,11 @@ def demo(output: Path, rig: str, frames: int, seed: int, estimator: str) -> None
 
 
 from .models.commands import register as _register_model_commands  # noqa: E402  (import-checkpoint, export-onnx, train)
+from .view_cli import COMMANDS as _VIEW_COMMANDS  # noqa: E402  (plot, view, export-ply)
 
 _register_model_commands(main)
+for _command in _VIEW_COMMANDS:
+    main.add_command(_command)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -40,10 +40,10 @@ from typing import Iterable, Optional
 import numpy as np
 
 from ..errors import FormatError, InputError
-from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, Scene, SceneResult
+from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, FrameResult, Scene, SceneResult
 
 __all__ = ["read_scene", "check_file", "MAX_EXPANSION", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
-           "RESULT_DATASETS"]
+           "RESULT_DATASETS", "result_estimator", "read_scene_result"]
 
 log = logging.getLogger(__name__)
 
@@ -434,3 +434,27 @@ def read_result_arrays(path: str | os.PathLike, name: str = "comp_dis") -> dict[
         raise InputError(f"{path}:{name}", "no frame has this dataset",
                          "pass a file written by 'himo undistort'")
     return out
+
+
+def result_estimator(path: str | os.PathLike) -> str:
+    """The estimator named in a result file (its ``himo_estimator`` attribute), ``"?"`` if none."""
+    h5py = _h5py()
+    with h5py.File(path, "r") as f:
+        v = f.attrs.get("himo_estimator", "?")
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def read_scene_result(path: str | os.PathLike) -> tuple[Scene, SceneResult]:
+    """The scene stored in a result file (of ``himo undistort``/the service) and its SceneResult."""
+    from ..errors import HimoError
+
+    scene = read_scene(path)
+    arrays = {n: read_result_arrays(path, n) for n in ("lidar_undistorted", "comp_dis", "flow_est")}
+    try:
+        dyn = read_result_arrays(path, "dynamic_est")
+    except HimoError:
+        dyn = {}
+    frames = tuple(FrameResult(key=f.key, points_undistorted=arrays["lidar_undistorted"][f.key],
+                               comp_dis=arrays["comp_dis"][f.key], flow_est=arrays["flow_est"][f.key],
+                               dynamic=dyn.get(f.key)) for f in scene.frames)
+    return scene, SceneResult(scene.scene_id, result_estimator(path), scene.sensor_period_s, frames)
