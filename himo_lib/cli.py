@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -15,6 +16,7 @@ import click
 
 from . import __version__
 from .cli_common import friendly
+from .errors import ConfigError
 from .estimators import DEFAULT_ESTIMATOR, DESCRIPTIONS
 
 log = logging.getLogger("himo")
@@ -90,6 +92,8 @@ def options_cmd(estimator: str) -> None:
         defaults = {f.name: f.default for f in fields(RigidConfig)}
     elif estimator == "nsfp":
         from .estimators.nsfp import DEFAULTS as defaults  # noqa: N811
+    elif estimator == "seflowpp":
+        from .estimators.seflowpp import OPTION_DEFAULTS as defaults  # noqa: N811
     if not types:
         click.echo(f"{estimator}: no options")
     for k in sorted(types):
@@ -98,8 +102,9 @@ def options_cmd(estimator: str) -> None:
 
 @main.command()
 @click.argument("scene_path", metavar="SCENE", type=click.Path(exists=True, path_type=Path))
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="Result file: a copy of the scene with lidar_undistorted, comp_dis and flow_est per frame.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True,
+              help="Result file: a copy of the scene with lidar_undistorted, comp_dis and flow_est per "
+                   "frame. When SCENE is a folder of scenes: the folder for one <scene>.h5 result each.")
 @click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
               help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items()))
 @_SENSOR_HZ
@@ -118,31 +123,132 @@ def options_cmd(estimator: str) -> None:
 @_friendly
 def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float],
               compensation: str, options: tuple[str, ...], flow_key: Optional[str], flow_kind: str) -> None:
-    """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording)."""
+    """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording).
+
+    SCENE may also be a folder of scenes (.h5 files, AV2 log folders — an AV2 split folder such as
+    val/ —, Ouster recordings): each is compensated into OUTPUT/<name>.h5 with its own progress bar
+    under an overall one, a failing scene is reported and the rest go on, and a summary table
+    (frames, s/frame, CDE/MPE before → after where the scene has ground truth) ends the run; exit
+    status 1 if any scene failed.
+
+    \b
+    Examples:
+      himo undistort scene.h5 -o result.h5
+      himo undistort av2/val -o results/ -e rigid
+    """
+    from .io import is_scene_folder, list_scenes
+
+    make = _estimator_factory(estimator, options, flow_key, flow_kind)  # bad names/options fail here
+    rotation_aware = compensation == "rotation-aware"
+    if is_scene_folder(scene_path):
+        scenes = list_scenes(scene_path)
+        if output.exists() and not output.is_dir():
+            raise ConfigError(f"--output {output}: is a file; with a folder of scenes it is the folder "
+                              "for the results (pass a folder path)")
+        failed = _undistort_folder(scenes, output, make, sensor_hz, rotation_aware)
+        if failed:
+            sys.exit(1)
+        return
+    if output.is_dir():
+        raise ConfigError(f"--output {output}: is a folder; for one scene pass the result file, e.g. "
+                          f"{output / (scene_path.stem + '.h5')}")
+    est = make(scene_path)  # fail before reading anything
+    result, _ = _undistort_one(scene_path, output, est, sensor_hz, rotation_aware, progress=True)
+    t = result.timings_s["per_frame"]
+    click.echo(f"wrote {output}: {len(result.frames)} frames, estimator {result.estimator}, "
+               f"median {sorted(t)[len(t) // 2] * 1e3:.1f} ms per frame")
+
+
+def _estimator_factory(estimator: str, options: tuple[str, ...], flow_key: Optional[str], flow_kind: str):
+    """scene path → estimator; options are parsed once (a bad option fails before any work). The
+    'file' estimator reads its flow from each scene's own file unless -O path= names one."""
     from .estimators import build_estimator
+    from .estimators.options import parse_options
+
+    name, _, spec_key = estimator.partition(":") if estimator.startswith("file:") else (estimator, "", "")
+    opts = parse_options(name, options)
+    if name != "file":
+        if flow_key:
+            raise ConfigError("--flow-key is for --estimator file (another model's flow in the scene file)")
+        est = build_estimator(name, **opts)
+        return lambda path: est
+    key = flow_key or spec_key or None
+
+    def make(path: Path):
+        return build_estimator(name, **{"path": str(path), "flow_kind": flow_kind,
+                                        **({"flow_key": key} if key else {}), **opts})
+    return make
+
+
+def _undistort_one(scene_path: Path, output: Path, est, sensor_hz: Optional[float], rotation_aware: bool,
+                   progress):
     from .io import load_scene, scene_kind
     from .io.h5 import write_result
     from .pipeline import undistort_scene
 
-    from .estimators.options import parse_options
-
-    from .errors import ConfigError
-
-    name, _, spec_key = estimator.partition(":") if estimator.startswith("file:") else (estimator, "", "")
-    opts = parse_options(name, options)
-    if name == "file":  # bring your own flow: from the scene file itself unless -O path=
-        key = flow_key or spec_key or None
-        opts = {"path": str(scene_path), "flow_kind": flow_kind, **({"flow_key": key} if key else {}), **opts}
-    elif flow_key:
-        raise ConfigError("--flow-key is for --estimator file (another model's flow in the scene file)")
-    est = build_estimator(name, **opts)  # fail before reading anything
     scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
-    result = undistort_scene(scene, est, progress=True, rotation_aware=compensation == "rotation-aware")
+    result = undistort_scene(scene, est, progress=progress, rotation_aware=rotation_aware)
     src = scene_path if scene_kind(scene_path) == "h5" else None
     write_result(result, output, scene=scene, source=src)
-    t = result.timings_s["per_frame"]
-    click.echo(f"wrote {output}: {len(result.frames)} frames, estimator {result.estimator}, "
-               f"median {sorted(t)[len(t) // 2] * 1e3:.1f} ms per frame")
+    return result, scene
+
+
+def _scene_scores(scene, result) -> Optional[tuple[float, float, float, float]]:
+    """(CDE before, after, MPE before, after) of the Total bucket, None without ground truth."""
+    from .metrics import evaluate_scene
+
+    if not any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
+        return None
+    comp = {f.key: f.comp_dis for f in result.frames}
+    resid = {f.key: f.flow_est for f in result.frames}
+    before = evaluate_scene(scene).reference["Total"]
+    after = evaluate_scene(scene, comp, resid).reference["Total"]
+    if before["cde"] is None or after["cde"] is None:
+        return None
+    return before["cde"], after["cde"], before["mpe"], after["mpe"]
+
+
+def _undistort_folder(scenes: list[Path], out_dir: Path, make, sensor_hz: Optional[float],
+                      rotation_aware: bool) -> list[tuple[str, str]]:
+    """Every scene of a folder into ``out_dir``; prints the summary; returns the failures."""
+    from tqdm import tqdm
+
+    from .errors import HimoError
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows, failed = [], []
+    names = [p.stem if p.is_file() else p.name for p in scenes]
+    if len(set(names)) < len(names):  # a.h5 beside a/ (an AV2 log): keep both results apart
+        names = [p.name for p in scenes]
+    overall = tqdm(total=len(scenes), desc="scenes", unit="scene", position=0)
+    try:
+        for path, name in zip(scenes, names):
+            target = out_dir / f"{name}.h5"
+            try:
+                result, scene = _undistort_one(path, target, make(path), sensor_hz, rotation_aware,
+                                               progress={"desc": name, "position": 1, "leave": False})
+                t = sorted(result.timings_s["per_frame"])
+                rows.append((name, len(result.frames), t[len(t) // 2], _scene_scores(scene, result)))
+            except Exception as exc:  # noqa: BLE001  report it and go on with the rest
+                msg = str(exc) if isinstance(exc, (HimoError, OSError)) else f"internal error: {exc!r}"
+                failed.append((name, msg))
+                tqdm.write(f"error: {name}: {msg}", file=sys.stderr)
+            overall.update(1)
+    finally:
+        overall.close()
+    click.echo(f"{'scene':32s} {'frames':>6} {'s/frame':>8} {'CDE before → after (m)':>24} "
+               f"{'MPE before → after (m)':>24}")
+    for name, n, spf, sc in rows:
+        cde = mpe = "no GT"
+        if sc is not None:
+            cde = f"{sc[0]:.3f} → {sc[1]:.3f} ({100 * (sc[1] / sc[0] - 1):+.0f} %)" if sc[0] else "-"
+            mpe = f"{sc[2]:.3f} → {sc[3]:.3f} ({100 * (sc[3] / sc[2] - 1):+.0f} %)" if sc[2] else "-"
+        click.echo(f"{name:32s} {n:6d} {spf:8.2f} {cde:>24} {mpe:>24}")
+    for name, err in failed:
+        click.echo(f"{name:32s} FAILED: {err}")
+    click.echo(f"wrote {len(rows)} of {len(scenes)} results to {out_dir}"
+               + (f"; {len(failed)} failed" if failed else ""))
+    return failed
 
 
 @main.command()

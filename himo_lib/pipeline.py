@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional, Sequence, Union
+from typing import Callable, Mapping, Optional, Sequence, Union
 
 from .compensation import compensate_points
-from .estimators import Estimator, build_estimator, window
+from .estimators import DEFAULT_ESTIMATOR, Estimator, build_estimator, window
 from .estimators.base import FlowEstimate
 from .types import Frame, FrameResult, Scene, SceneResult
 
@@ -85,11 +85,15 @@ def undistort_frame(scene: Scene, index: int, estimator: Estimator, *,
                             rotation_aware=rotation_aware)
 
 
-def undistort_scene(scene: Scene, estimator: Union[str, Estimator] = "none", *,
-                    progress: bool = False, rotation_aware: bool = ROTATION_AWARE) -> SceneResult:
-    """Compensate every frame of ``scene`` (first and last included).
+def undistort_scene(scene: Scene, estimator: Union[str, Estimator] = DEFAULT_ESTIMATOR, *,
+                    progress: Union[bool, Mapping] = False,
+                    rotation_aware: bool = ROTATION_AWARE) -> SceneResult:
+    """Compensate every frame of ``scene`` (first and last included) with ``estimator`` (default:
+    the project's default estimator, as ``himo undistort``; ``"none"`` = ego-motion only).
 
-    Raises InputError for a scene of fewer than two frames: scene flow needs a neighbour.
+    ``progress``: a tqdm bar on stderr; a mapping gives the bar's options (``position``, ``leave``,
+    ``desc``) for callers that stack bars. Raises InputError for a scene of fewer than two
+    frames: scene flow needs a neighbour.
     """
     scene.require_frames(2, "scene-flow-based undistortion")
     est = build_estimator(estimator) if isinstance(estimator, str) else estimator
@@ -97,7 +101,8 @@ def undistort_scene(scene: Scene, estimator: Union[str, Estimator] = "none", *,
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(scene), desc=f"undistort ({est.name})", unit="frame")
+        opts = {"desc": f"undistort ({est.name})", **(progress if isinstance(progress, Mapping) else {})}
+        bar = tqdm(total=len(scene), unit="frame", **opts)
     frames, per_frame = [], []
 
     def on_frame(ff: FrameFlow) -> None:  # compensate each frame as soon as its flow exists

@@ -17,7 +17,10 @@ from typing import Optional
 from ..errors import InputError
 from ..types import Scene
 
-__all__ = ["load_scene", "scene_kind", "ouster_siblings"]
+__all__ = ["load_scene", "scene_kind", "ouster_siblings", "is_scene_folder", "list_scenes"]
+
+#: File suffixes read as OpenSceneFlow HDF5 scenes when a folder is listed.
+H5_SUFFIXES = (".h5", ".hdf5")
 
 
 def ouster_siblings(path: Path) -> tuple[Optional[Path], Optional[Path]]:
@@ -41,10 +44,40 @@ def scene_kind(path: str | os.PathLike) -> str:
         if (p / "sensors" / "lidar").is_dir():
             return "av2"
         raise InputError(str(p), "is a folder but not an Argoverse 2 log (no sensors/lidar inside)",
-                         "pass an OpenSceneFlow .h5 file, an AV2 log folder or an Ouster .pcap/.osf")
+                         "pass an OpenSceneFlow .h5 file, an AV2 log folder or an Ouster .pcap/.osf "
+                         "(`himo undistort FOLDER -o OUT_DIR` compensates a folder of scenes)")
     if p.suffix.lower() in (".pcap", ".osf"):
         return "ouster"
     return "h5"
+
+
+def is_scene_folder(path: str | os.PathLike) -> bool:
+    """True for a folder of scenes (h5 files, AV2 logs, Ouster recordings), e.g. an AV2 split
+    folder such as ``val/``, as opposed to one AV2 log folder."""
+    p = Path(path)
+    return p.is_dir() and not (p / "sensors" / "lidar").is_dir()
+
+
+def list_scenes(folder: str | os.PathLike) -> list[Path]:
+    """The scenes directly inside ``folder``, sorted by name: OpenSceneFlow ``.h5``/``.hdf5`` files,
+    AV2 log folders (a split folder such as ``val/`` holds those) and Ouster ``.pcap``/``.osf``
+    recordings. Hidden entries are skipped. An empty folder is an error naming what it may hold."""
+    p = Path(folder)
+    if not p.is_dir():
+        raise InputError(str(p), "is not a folder", "pass a folder of scenes or one scene")
+    out = []
+    for child in sorted(p.iterdir()):
+        if child.name.startswith("."):
+            continue
+        if child.is_dir() and (child / "sensors" / "lidar").is_dir():
+            out.append(child)
+        elif child.is_file() and child.suffix.lower() in (*H5_SUFFIXES, ".pcap", ".osf"):
+            out.append(child)
+    if not out:
+        raise InputError(str(p), "holds no scenes (no .h5/.hdf5 files, AV2 log folders with "
+                         "sensors/lidar, or .pcap/.osf recordings)",
+                         "pass a folder of OpenSceneFlow .h5 scenes or an AV2 split folder (e.g. val/)")
+    return out
 
 
 def load_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = None) -> Scene:
