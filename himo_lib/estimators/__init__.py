@@ -23,6 +23,7 @@ REGISTRY: dict[str, str] = {
     "rigid-da": ".rigid:build_da",
     "nsfp": ".nsfp:build",
     "file": ".fileflow:build",
+    "seflowpp": ".seflowpp:build",
 }
 
 #: The estimator used when none is named (chosen by benchmarks/estimators.py; see docs/RESULTS.md).
@@ -42,6 +43,9 @@ DESCRIPTIONS: dict[str, str] = {
     "nsfp": ("Neural Scene Flow Prior, optimised per frame (needs torch; no weights). On CPU it "
              "trains on a random subset of max_points=30000 points per cloud and is slow: "
              "3-8 min per simulated truck frame on 2 cores"),
+    "seflowpp": ("SeFlow++ (DeFlow++ network, self-supervised): one forward pass per frame of a trained "
+                 "model file (-O model=PATH or HIMO_MODEL; default the shipped compact model), ONNX Runtime "
+                 "or torch (-O backend=onnx|torch); needs the torch extra"),
 }
 
 

@@ -39,6 +39,10 @@ def option_types(name: str) -> dict[str, type]:
         return {k: (type(v) if v is not None else int) for k, v in DEFAULTS.items()}
     if name == "file":
         return {"path": str, "flow_key": str, "flow_kind": str}
+    if name == "seflowpp":
+        from .seflowpp import OPTION_TYPES
+
+        return dict(OPTION_TYPES)
     return {}  # none, gt: no options
 
 
@@ -125,4 +129,8 @@ def parse_options(name: str, options: Union[Iterable[str], Mapping[str, Any], No
         from .nsfp import _check_cfg
 
         _check_cfg(out)
+    elif name == "seflowpp":
+        from .seflowpp import check_options
+
+        check_options(out)
     return out
