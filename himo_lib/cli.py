@@ -25,6 +25,18 @@ log = logging.getLogger("himo")
 _friendly = friendly  # the name the service CLI imports
 
 
+def _load(scene_path: Path, sensor_hz: Optional[float], meta: Optional[Path] = None,
+          poses: Optional[Path] = None):
+    """load_scene for the commands: a reader's warning (e.g. an Ouster recording without poses)
+    goes to stderr; it is also in the scene's attrs, so results carry it."""
+    from .io import load_scene
+
+    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz), meta=meta, poses=poses)
+    if scene.attrs.get("himo_warning"):
+        click.echo(f"warning: {scene_path}: {scene.attrs['himo_warning']}", err=True)
+    return scene
+
+
 def _period(sensor_hz: Optional[float]) -> Optional[float]:
     if sensor_hz is None:
         return None
@@ -36,6 +48,16 @@ def _period(sensor_hz: Optional[float]) -> Optional[float]:
 _SENSOR_HZ = click.option("--sensor-hz", type=float, default=None,
                           help="LiDAR rotation rate in Hz (T = 1/rate). Default: from the file "
                                "(its 'sensor_period_s' attribute or the spacing of its ns frame keys).")
+
+
+def _RAW(fn):
+    """--meta and --poses, for raw Ouster recordings (every command that reads scenes)."""
+    fn = click.option("--poses", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                      help="Ouster only: ego poses, KITTI (one per scan), TUM or CSV (timestamped on the "
+                           "sensor clock). Default: <stem>_poses_kitti.txt beside the recording; without "
+                           "poses the sensor is taken as static (warned).")(fn)
+    return click.option("--meta", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+                        help="Ouster .pcap only: the sensor metadata JSON. Default: the JSON beside it.")(fn)
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
@@ -108,6 +130,7 @@ def options_cmd(estimator: str) -> None:
 @click.option("--estimator", "-e", default=DEFAULT_ESTIMATOR, show_default=True,
               help="Scene-flow estimator: " + "; ".join(f"'{k}' = {v}" for k, v in DESCRIPTIONS.items()))
 @_SENSOR_HZ
+@_RAW
 @click.option("--compensation", type=click.Choice(["rotation-aware", "linear"]), default="linear",
               show_default=True,
               help="rotation-aware: each object's rigid motion interpolated to the point's time (where the "
@@ -122,7 +145,7 @@ def options_cmd(estimator: str) -> None:
               help="With --estimator file: full = ego motion included (the OpenSceneFlow convention).")
 @_friendly
 def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optional[float],
-              compensation: str, options: tuple[str, ...], flow_key: Optional[str], flow_kind: str) -> None:
+              meta: Optional[Path], poses: Optional[Path], compensation: str, options: tuple[str, ...], flow_key: Optional[str], flow_kind: str) -> None:
     """Compensate every frame of SCENE (an .h5 scene, an AV2 log folder or an Ouster recording).
 
     SCENE may also be a folder of scenes (.h5 files, AV2 log folders — an AV2 split folder such as
@@ -141,6 +164,9 @@ def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optiona
     make = _estimator_factory(estimator, options, flow_key, flow_kind)  # bad names/options fail here
     rotation_aware = compensation == "rotation-aware"
     if is_scene_folder(scene_path):
+        if meta is not None or poses is not None:
+            raise ConfigError("--meta/--poses belong to one Ouster recording; with a folder of scenes "
+                              "run each recording on its own (or put <stem>_poses_kitti.txt beside it)")
         scenes = list_scenes(scene_path)
         if output.exists() and not output.is_dir():
             raise ConfigError(f"--output {output}: is a file; with a folder of scenes it is the folder "
@@ -153,7 +179,8 @@ def undistort(scene_path: Path, output: Path, estimator: str, sensor_hz: Optiona
         raise ConfigError(f"--output {output}: is a folder; for one scene pass the result file, e.g. "
                           f"{output / (scene_path.stem + '.h5')}")
     est = make(scene_path)  # fail before reading anything
-    result, _ = _undistort_one(scene_path, output, est, sensor_hz, rotation_aware, progress=True)
+    result, _ = _undistort_one(scene_path, output, est, sensor_hz, rotation_aware, progress=True,
+                               meta=meta, poses=poses)
     t = result.timings_s["per_frame"]
     click.echo(f"wrote {output}: {len(result.frames)} frames, estimator {result.estimator}, "
                f"median {sorted(t)[len(t) // 2] * 1e3:.1f} ms per frame")
@@ -181,12 +208,12 @@ def _estimator_factory(estimator: str, options: tuple[str, ...], flow_key: Optio
 
 
 def _undistort_one(scene_path: Path, output: Path, est, sensor_hz: Optional[float], rotation_aware: bool,
-                   progress):
-    from .io import load_scene, scene_kind
+                   progress, meta: Optional[Path] = None, poses: Optional[Path] = None):
+    from .io import scene_kind
     from .io.h5 import write_result
     from .pipeline import undistort_scene
 
-    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    scene = _load(scene_path, sensor_hz, meta, poses)
     result = undistort_scene(scene, est, progress=progress, rotation_aware=rotation_aware)
     src = scene_path if scene_kind(scene_path) == "h5" else None
     write_result(result, output, scene=scene, source=src)
@@ -262,17 +289,18 @@ def _undistort_folder(scenes: list[Path], out_dir: Path, make, sensor_hz: Option
 @click.option("--window", type=click.IntRange(1, 100_000), default=None,
               help="DUFOMap sliding window in frames (default 160: a whole AV2 log in one map).")
 @_SENSOR_HZ
+@_RAW
 @_friendly
 def autolabel(scene_path: Path, output: Path, preset: Optional[str], label_fn: Optional[str],
-              window: Optional[int], sensor_hz: Optional[float]) -> None:
+              window: Optional[int], sensor_hz: Optional[float], meta: Optional[Path],
+              poses: Optional[Path]) -> None:
     """SeFlow++ auto-labels (DUFOMap, HDBSCAN, NND) for every frame of SCENE (an .h5 scene, an AV2
     log folder or an Ouster recording), for self-supervised training."""
     from .autolabel import autolabel_scene, get_autolabel_preset, write_labeled_scene
-    from .io import load_scene
 
     if preset is not None:
         get_autolabel_preset(preset)  # fail on a bad name before reading anything
-    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    scene = _load(scene_path, sensor_hz, meta, poses)
     cfg = get_autolabel_preset(preset, scene).with_(label_fn=label_fn, window_frames=window)
     labels = autolabel_scene(scene, cfg, progress=True)
     write_labeled_scene(scene, labels, output)
@@ -308,16 +336,16 @@ def autolabel(scene_path: Path, output: Path, preset: Optional[str], label_fn: O
 @click.option("--min-points", type=int, default=None, help="Minimum points of an evaluated object (default 10).")
 @click.option("--instances", is_flag=True, help="With --json, also list every evaluated instance.")
 @_SENSOR_HZ
+@_RAW
 @_friendly
 def eval_cmd(scene_path: Path, result_path: Optional[Path], as_json: bool, preset: Optional[str],
              min_speed: Optional[float], max_range: Optional[float], min_points: Optional[int],
-             instances: bool, sensor_hz: Optional[float]) -> None:
+             instances: bool, sensor_hz: Optional[float], meta: Optional[Path], poses: Optional[Path]) -> None:
     """Print the paper's CDE / MPE table (CAR, OTHERS, Total) for SCENE, before or after HiMo."""
-    from .io import load_scene
     from .io.h5 import read_result_arrays
     from .metrics import evaluate_scene, format_table, get_preset
 
-    scene = load_scene(scene_path, sensor_period_s=_period(sensor_hz))
+    scene = _load(scene_path, sensor_hz, meta, poses)
     cfg = get_preset(preset, scene).with_(min_speed_mps=min_speed, max_range_m=max_range,
                                           min_points=min_points)
     comp = resid = None

@@ -80,12 +80,22 @@ def list_scenes(folder: str | os.PathLike) -> list[Path]:
     return out
 
 
-def load_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = None) -> Scene:
-    """Read a scene from any supported input (see :func:`scene_kind`)."""
+def load_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = None,
+               meta: str | os.PathLike | None = None, poses: str | os.PathLike | None = None) -> Scene:
+    """Read a scene from any supported input (see :func:`scene_kind`).
+
+    ``meta`` (sensor metadata JSON, .pcap only) and ``poses`` (KITTI/TUM/CSV, see
+    :func:`himo_lib.io.raw.read_poses`) are for raw Ouster recordings; when not given, the files
+    beside the recording are used (:func:`ouster_siblings`). For other inputs they are an error.
+    """
     p = Path(path)
     if not p.exists():
         raise InputError(str(p), "does not exist", "check the path")
     kind = scene_kind(p)
+    if kind != "ouster" and (meta is not None or poses is not None):
+        flag = "--meta" if meta is not None else "--poses"
+        raise InputError(flag, f"is for raw Ouster recordings (.pcap/.osf), not a {kind} input",
+                         f"drop {flag}: {'AV2 logs and h5 scenes carry their own poses' if poses else 'only pcap needs it'}")
     if kind == "av2":
         from .av2 import read_av2_log
 
@@ -93,8 +103,12 @@ def load_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
     if kind == "ouster":
         from .raw import read_ouster
 
-        meta, poses = ouster_siblings(p)
-        return read_ouster(p, meta_path=meta, poses_path=poses, sensor_period_s=sensor_period_s)
+        sib_meta, sib_poses = ouster_siblings(p)
+        if p.suffix.lower() == ".osf":
+            sib_meta = None  # an OSF file embeds its metadata (ouster-sdk refuses 'meta' for it)
+        return read_ouster(p, meta_path=meta if meta is not None else sib_meta,
+                           poses_path=poses if poses is not None else sib_poses,
+                           sensor_period_s=sensor_period_s)
     from .h5 import read_scene
 
     return read_scene(p, sensor_period_s=sensor_period_s)

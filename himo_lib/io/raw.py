@@ -36,7 +36,7 @@ from ..errors import ConfigError, FormatError, InputError
 from ..geometry import interpolate_poses, inv_se3
 from ..types import Frame, Scene
 
-__all__ = ["deskew_sweep", "reskew_sweep", "frame_from_raw_sweep", "read_kitti_poses",
+__all__ = ["deskew_sweep", "reskew_sweep", "frame_from_raw_sweep", "read_kitti_poses", "read_poses",
            "read_ouster"]
 
 log = logging.getLogger(__name__)
@@ -239,6 +239,106 @@ def read_kitti_poses(path: str | os.PathLike) -> np.ndarray:
     return poses
 
 
+_POSE_FORMATS = ("kitti", "tum", "csv")
+_CSV_COLUMNS = ("timestamp_ns", "x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+def _pose_format(path: Path) -> str:
+    """``kitti`` (12 numbers per line), ``tum`` (8 numbers: time in s, xyz, qx qy qz qw) or ``csv``
+    (a header naming the columns), from the first non-comment line."""
+    with open(path, "r", encoding="utf-8", errors="replace") as f:
+        for line in f:
+            line = line.strip()
+            if not line or line.startswith("#"):
+                continue
+            if "," in line:
+                return "csv"
+            n = len(line.split())
+            if n == 12:
+                return "kitti"
+            if n == 8:
+                return "tum"
+            raise FormatError(str(path), f"first pose line has {n} numbers",
+                              "use KITTI (12 numbers: the 3x4 matrix row by row), TUM (8: t[s] x y z "
+                              "qx qy qz qw) or a CSV with header " + ",".join(_CSV_COLUMNS))
+    raise FormatError(str(path), "holds no poses", "one pose per line (KITTI, TUM or CSV)")
+
+
+def read_poses(path: str | os.PathLike, fmt: str = "auto") -> tuple[Optional[np.ndarray], np.ndarray]:
+    """Read a pose file: KITTI, TUM or CSV → (times_ns or None, (K, 4, 4) float64 world_T_ego).
+
+    * KITTI odometry: one 3×4 row-major pose per line, **one per scan**, no times (→ None).
+    * TUM RGB-D: ``t x y z qx qy qz qw`` per line, t in seconds (``#`` comments allowed).
+    * CSV: a header with ``timestamp_ns`` (or ``timestamp_s``), ``x, y, z, qx, qy, qz, qw``
+      (any order, other columns ignored).
+
+    Timestamped poses are interpolated at each point's time, so they must be on the recording's
+    clock (for Ouster: the sensor's column timestamps, ns).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(str(path), "pose file does not exist", "check the --poses path")
+    if fmt == "auto":
+        fmt = _pose_format(path)
+    if fmt not in _POSE_FORMATS:
+        raise ConfigError(f"pose format {fmt!r}; expected one of auto, {', '.join(_POSE_FORMATS)}")
+    if fmt == "kitti":
+        return None, read_kitti_poses(path)
+    if fmt == "tum":
+        try:
+            rows = np.loadtxt(path, dtype=np.float64, ndmin=2, comments="#")
+        except ValueError as exc:
+            raise FormatError(str(path), f"is not a TUM pose file ({exc})",
+                              "one pose per line: t[s] x y z qx qy qz qw") from exc
+        if rows.shape[1] != 8:
+            raise FormatError(str(path), f"has {rows.shape[1]} numbers per line; expected 8",
+                              "one pose per line: t[s] x y z qx qy qz qw")
+        times = np.round(rows[:, 0] * 1e9).astype(np.int64)
+        xyz, q = rows[:, 1:4], rows[:, 4:8]
+    else:
+        import csv
+
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            cols = [c.strip() for c in (reader.fieldnames or [])]
+            tcol = "timestamp_ns" if "timestamp_ns" in cols else ("timestamp_s" if "timestamp_s" in cols else None)
+            missing = [c for c in _CSV_COLUMNS[1:] if c not in cols] + ([] if tcol else ["timestamp_ns"])
+            if missing:
+                raise FormatError(str(path), f"CSV header lacks {', '.join(missing)}",
+                                  "header: " + ",".join(_CSV_COLUMNS) + " (or timestamp_s)")
+            tlist, rows = [], []
+            try:
+                for row in reader:
+                    r = {k.strip(): v for k, v in row.items() if k is not None}
+                    # ns since an epoch exceed float64's 53 bits: parse them as integers
+                    tlist.append(int(r[tcol]) if tcol == "timestamp_ns" else round(float(r[tcol]) * 1e9))
+                    rows.append([float(r[c]) for c in _CSV_COLUMNS[1:]])
+            except (TypeError, ValueError, AttributeError) as exc:
+                raise FormatError(str(path), f"row {len(rows) + 2} has a value that is not a number ({exc})",
+                                  "every row: numbers in every column of the header "
+                                  "(timestamp_ns an integer)") from exc
+        if not rows:
+            raise FormatError(str(path), "holds no poses", "one pose per row after the header")
+        a = np.asarray(rows, dtype=np.float64)
+        times = np.asarray(tlist, dtype=np.int64)
+        xyz, q = a[:, 0:3], a[:, 3:7]
+    if not (np.isfinite(xyz).all() and np.isfinite(q).all()):
+        raise FormatError(str(path), "has a NaN or infinite pose value", "drop or fix that pose")
+    norm = np.linalg.norm(q, axis=1)
+    if (np.abs(norm - 1.0) > 1e-3).any():
+        raise FormatError(str(path), f"pose {int(np.argmax(np.abs(norm - 1)))} has a quaternion of norm "
+                          f"{norm[np.argmax(np.abs(norm - 1))]:.4f}", "quaternions must be unit (qx qy qz qw)")
+    if (np.diff(times) <= 0).any():
+        raise FormatError(str(path), "pose times are not strictly increasing",
+                          "sort the poses by time and drop duplicates")
+    from scipy.spatial.transform import Rotation
+
+    poses = np.tile(np.eye(4), (len(times), 1, 1))
+    poses[:, :3, :3] = Rotation.from_quat(q / norm[:, None]).as_matrix()  # scalar-last (x, y, z, w)
+    poses[:, :3, 3] = xyz
+    return times, poses
+
+
 # --------------------------------------------------------------------------------------------
 # Ouster (ouster-sdk 1.0.x)
 # --------------------------------------------------------------------------------------------
@@ -299,9 +399,10 @@ def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike 
         source_path: ``.pcap`` or ``.osf`` file (anything ``ouster.sdk.open_source`` opens).
         meta_path: sensor metadata JSON (needed for pcap unless it sits next to it under the
             name ouster-sdk looks for).
-        poses_path: KITTI pose file with one ``world_T_ego`` pose per scan (e.g. KISS-ICP
-            output). Without it the sensor is assumed **static**: identity poses, no de-skew
-            (``scene.attrs["poses"]`` says so).
+        poses_path: a pose file (:func:`read_poses`): KITTI with one ``world_T_ego`` pose per
+            scan (e.g. KISS-ICP output), or TUM/CSV poses timestamped on the sensor's clock.
+            Without it the sensor is assumed **static**: identity poses, no de-skew; a warning is
+            logged and stored in ``scene.attrs["himo_warning"]`` (``attrs["poses"]`` says so too).
         pose_time: where in scan k pose k sits: ``"mid"`` (default; KISS-ICP and ouster-sdk's
             tests: (first + last valid column time) / 2), ``"start"`` or ``"end"``. Poses are
             interpolated between and extrapolated beyond these times.
@@ -327,16 +428,20 @@ def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike 
     if not source_path.is_file():
         raise InputError(str(source_path), "file does not exist")
     kwargs = {}
+    is_osf = source_path.suffix.lower() == ".osf"
     if meta_path is not None:
         meta_path = Path(meta_path)
         if not meta_path.is_file():
-            raise InputError(str(meta_path), "metadata file does not exist")
+            raise InputError(str(meta_path), "metadata file does not exist", "check the --meta path")
+        if is_osf:  # ouster-sdk's OSF source takes no 'meta': the file embeds the sensor info
+            raise InputError(str(meta_path), "an OSF recording carries its own sensor metadata",
+                             "drop --meta for .osf files (it is for .pcap)")
         kwargs["meta"] = [str(meta_path)]
     try:
         source = osdk.open_source(str(source_path), **kwargs)
     except Exception as exc:
-        fix = ("pass meta_path=<sensor metadata .json>" if source_path.suffix.lower() == ".pcap"
-               else "check the file is a complete Ouster pcap/OSF recording")
+        fix = ("pass the sensor metadata with --meta FILE.json (library: meta_path=)" if not is_osf
+               else "check the file is a complete Ouster OSF recording")
         raise FormatError(str(source_path), f"cannot be opened by ouster-sdk ({exc})", fix) from exc
 
     try:
@@ -395,18 +500,33 @@ def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike 
         scan_pose_t = ends
 
     pose_note = "none: static sensor assumed, scans are not de-skewed"
+    warning = None
     pose_t = poses = None
     if poses_path is not None:
-        poses = read_kitti_poses(poses_path)
-        if poses.shape[0] != len(scans):
-            raise InputError(str(poses_path), f"has {poses.shape[0]} poses for {len(scans)} scans",
-                             "give one pose per scan, in scan order")
-        pose_t = scan_pose_t
-        pose_note = f"{Path(poses_path).name} (one per scan, at the scan {pose_time})"
-        if len(scans) == 1:
+        pose_times, poses = read_poses(poses_path)
+        if pose_times is None:  # KITTI: one pose per scan, placed at pose_time within the scan
+            if poses.shape[0] != len(scans):
+                raise InputError(str(poses_path), f"has {poses.shape[0]} poses for {len(scans)} scans",
+                                 "give one pose per scan, in scan order")
+            pose_t = scan_pose_t
+            pose_note = f"{Path(poses_path).name} (one per scan, at the scan {pose_time})"
+        else:  # timestamped: must be on the recording's clock and cover its scans
+            lo, hi = int(pose_times[0]), int(pose_times[-1])
+            slack = 1_000_000_000  # 1 s of extrapolation at most
+            if starts.min() < lo - slack or ends.max() > hi + slack:
+                raise InputError(str(poses_path),
+                                 f"pose times {lo}..{hi} ns do not cover the scans' times "
+                                 f"{int(starts.min())}..{int(ends.max())} ns",
+                                 "give poses on the sensor's clock (its column timestamps, ns) "
+                                 "spanning the recording")
+            pose_t = pose_times
+            pose_note = f"{Path(poses_path).name} ({len(pose_times)} timestamped poses, interpolated)"
+        if poses.shape[0] == 1:
             pose_note += "; a single pose gives no motion: not de-skewed"
     else:
-        log.info("%s: no poses given; assuming a static sensor (no de-skew)", source_path)
+        warning = ("no poses given: a static sensor is assumed, scans are not de-skewed and the "
+                   "ego's own motion will look like object motion; pass --poses FILE (KITTI, TUM or CSV)")
+        log.info("%s: %s", source_path, warning)  # the command line prints attrs["himo_warning"]
 
     frames = []
     for i, (col_t, col_valid, valid, xyz, inten, fid) in enumerate(scans):
@@ -439,6 +559,7 @@ def read_ouster(source_path: str | os.PathLike, *, meta_path: str | os.PathLike 
         "lidar_mode": str(getattr(getattr(info, "config", None), "lidar_mode", "")),
         "frame_ids": [int(s[-1]) for s in scans],
         "poses": pose_note,
+        "himo_warning": warning,
         "sensor_period_source": period_src,
         "reference_time": "sweep start (first valid column time, sensor clock)",
         "ego_frame": "ouster body frame (sensor_to_body)" if use_extrinsics else "ouster sensor frame",
