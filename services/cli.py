@@ -21,13 +21,19 @@ from services.config import WORKER_QUEUES
 __all__ = ["main"]
 
 
-def _settings_or_exit(command: str, **overrides):
-    """The validated settings, or one line naming the bad variable and exit status 2."""
+def _settings_or_exit(command: str, check_model: bool = False, **overrides):
+    """The validated settings, or one line naming the bad variable and exit status 2; with
+    ``check_model`` the served model file must load too (``HIMO_MODEL``; services.models)."""
     from himo_lib.errors import ConfigError
     from services.config import Settings
 
     try:
-        return Settings.from_env(**overrides)
+        settings = Settings.from_env(**overrides)
+        if check_model:
+            from services.models import check_served
+
+            check_served(settings)
+        return settings
     except ConfigError as exc:
         click.echo(f"himo {command}: configuration error: {exc}", err=True)
         sys.exit(2)
@@ -65,7 +71,7 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
     from services.config import Settings
 
     logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = _settings_or_exit("serve", redis_url=redis_url, estimator=estimator)
+    settings = _settings_or_exit("serve", check_model=True, redis_url=redis_url, estimator=estimator)
     mode = f"Celery workers on {_redact(redis_url)}" if redis_url else "embedded (in-process jobs; no Redis)"
     click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
     app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)
@@ -121,7 +127,8 @@ def worker(redis_url: str, queues: str, concurrency: int, estimator: Optional[st
            log_level: str) -> None:
     """Run a Celery worker (prefork pool; the estimator is loaded in each child), supervised:
     restarted with backoff if it exits on its own (e.g. Redis out of memory)."""
-    _settings_or_exit("worker", redis_url=redis_url, estimator=estimator)  # before any child starts
+    # before any child starts: a bad setting or a model file that does not load is one line, status 2
+    _settings_or_exit("worker", check_model=True, redis_url=redis_url, estimator=estimator)
     from services.worker.celery_app import run_worker
 
     sys.exit(run_worker(redis_url, queues=queues, concurrency=concurrency, node=name, log_level=log_level,

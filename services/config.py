@@ -11,6 +11,8 @@ HIMO_DATA_ROOTS                (unset)         colon-separated dirs batch jobs m
 HIMO_BLOB_TTL_S                3600            inputs and intermediate arrays in Redis
 HIMO_RESULT_TTL_S              86400           results and job records
 HIMO_ESTIMATOR                 rigid           default estimator (loaded by every worker at start)
+HIMO_MODEL                     (shipped)       the seflowpp model file served (.onnx or .pt); default the shipped compact model if present
+HIMO_MODEL_BACKEND             auto            auto|onnx|torch: how workers run that model (auto: ONNX Runtime for .onnx)
 HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
 HIMO_TASK_TIME_LIMIT_S         3600            hard limit per stage task (soft limit 30 s earlier)
 HIMO_AUTOLABEL_TIME_LIMIT_S    (unset)         hard limit of an autolabel task (one whole scene); unset = the above
@@ -37,18 +39,29 @@ HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
 =============================  ==============  ==================================================
 
 :meth:`Settings.validate` checks every value (sizes and limits positive, the visibility timeout above
-every task time limit, a known estimator; the gRPC server checks its TLS files itself) and raises
+every task time limit, a known estimator, a model file that exists and a known model backend; the gRPC
+server checks its TLS files itself) and raises
 :class:`~himo_lib.errors.ConfigError` naming the variable and the fix; ``himo serve`` and
 ``himo worker`` print that one line and exit 2 instead of starting a service that would misbehave.
+Whether the model file *loads* (a corrupt file) is checked at start by :func:`services.models.check_served`
+(``himo serve``/``himo worker``: the same one line and exit 2), not here: that needs ONNX Runtime or torch.
 """
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 from typing import Optional
 
 from himo_lib.errors import ConfigError
+
+#: the compact SeFlow++ model shipped with the package (the default of HIMO_MODEL when present);
+#: the same path as :data:`himo_lib.estimators.seflowpp.SHIPPED_MODEL` (spelled here: this module must not
+#: import the estimator's dependencies)
+SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "himo_lib" / "models" / "weights" / "seflowpp-compact.onnx"
+#: HIMO_MODEL_BACKEND's values
+MODEL_BACKENDS = ("auto", "onnx", "torch")
 
 QUEUE_CPU = "himo.cpu"
 QUEUE_FLOW = "himo.flow"
@@ -121,6 +134,10 @@ class Settings:
     grpc_reflection: bool = False
     allow_short_visibility: bool = False
     fuse_stages: bool = True
+    #: HIMO_MODEL: the seflowpp model file the deployment serves; None = the shipped compact model
+    #: (himo_lib/models/weights/seflowpp-compact.onnx) when it is there
+    model: Optional[str] = None
+    model_backend: str = "auto"  #: HIMO_MODEL_BACKEND
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -156,7 +173,9 @@ class Settings:
                 grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
                 grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection),
                 allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility),
-                fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages))
+                fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages),
+                model=os.environ.get("HIMO_MODEL") or None,
+                model_backend=(os.environ.get("HIMO_MODEL_BACKEND") or cls.model_backend).strip().lower())
         return replace(s, **{k: v for k, v in overrides.items() if v is not None}).validate()
 
     def validate(self) -> "Settings":
@@ -181,7 +200,29 @@ class Settings:
         if self.estimator not in REGISTRY:
             raise ConfigError(f"HIMO_ESTIMATOR={self.estimator!r} is not an estimator; choose one of "
                               f"{', '.join(sorted(REGISTRY))}")
+        if self.model_backend not in MODEL_BACKENDS:
+            raise ConfigError(f"HIMO_MODEL_BACKEND={self.model_backend!r} is not a backend; choose one of "
+                              f"{', '.join(MODEL_BACKENDS)} (auto: ONNX Runtime for an .onnx file, torch for a .pt)")
+        if self.model is not None and not os.path.isfile(self.model):
+            raise ConfigError(f"HIMO_MODEL={self.model!r}: no model file there; set HIMO_MODEL to a .onnx or .pt "
+                              f"model file (himo export-onnx writes one), or unset it for the shipped model")
+        if self.estimator == "seflowpp" and self.model_path() is None:
+            raise ConfigError(f"HIMO_ESTIMATOR=seflowpp: no model file at {SHIPPED_MODEL}; set HIMO_MODEL to "
+                              f"the model file to serve (.onnx or .pt)")
         return self
+
+    def model_path(self) -> Optional[str]:
+        """The seflowpp model file this deployment serves: HIMO_MODEL, else the shipped compact model
+        when it is installed, else None (no model served)."""
+        if self.model is not None:
+            return self.model
+        return str(SHIPPED_MODEL) if SHIPPED_MODEL.is_file() else None
+
+    def serves_model_strictly(self) -> bool:
+        """Whether the deployment is configured to serve seflowpp (HIMO_ESTIMATOR=seflowpp or HIMO_MODEL
+        set): then a model that does not load stops the start (exit 2). A shipped model that is merely
+        present is served when it loads and skipped with a warning when it does not."""
+        return self.estimator == "seflowpp" or self.model is not None
 
     def time_limit_s(self, stage: str) -> int:
         """The hard time limit of one task of ``stage`` (an autolabel task labels a whole scene)."""

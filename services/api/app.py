@@ -17,7 +17,10 @@ Routes (OpenAPI at ``/docs``):
   default: the library's choice for the scene) and ``label_fn`` labels the scene instead
   (:mod:`himo_lib.autolabel`); its result is the labelled scene as HDF5, the file ``himo autolabel
   SCENE -o OUT.h5`` writes. The job view shows per-frame progress and the labelling's timings.
-* ``GET /healthz`` (process only), ``GET /readyz`` (store, workers, estimator), ``GET /metrics``.
+* ``GET /v1/models`` — the trained models the deployment serves (``HIMO_MODEL``, estimator
+  ``seflowpp``): name, version (sha256 of the file), preset, parameters, trained_on, backend, file
+  basename. A request may not name a model file (``option=model=...`` is 422).
+* ``GET /healthz`` (process only), ``GET /readyz`` (store, workers, estimator, served model), ``GET /metrics``.
 
 Errors are RFC 9457 ``application/problem+json`` with ``field`` and ``fix``; 413 over the body
 limit, 401/403 when API keys are configured, 422 for invalid input, 503 + ``Retry-After`` when the
@@ -76,7 +79,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
         decoder = DecodeSandbox(max(2, settings.embedded_workers), timeout_s=settings.decode_timeout_s,
                                 memory_bytes=settings.decode_memory_bytes)
         st.store, st.dispatcher, st.decoder, st.ready_cache = store, dispatcher, decoder, (0.0, None)
-        st.metrics = ApiMetrics(store, dispatcher.queue_depth, settings.estimator, __version__)
+        st.metrics = ApiMetrics(store, dispatcher.queue_depth, settings.estimator, __version__,
+                                model=getattr(dispatcher, "model", None))
         grpc_handle = None
         if grpc_port is not None:
             from ..grpc.server import start_grpc_server

@@ -8,7 +8,7 @@ unbounded labels (job ids go to logs, never to labels).
 from __future__ import annotations
 
 import re
-from typing import Callable
+from typing import Any, Callable
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
@@ -20,7 +20,8 @@ SIZE_BUCKETS = tuple(float(1 << k) for k in range(10, 31, 2))  # 1 KiB .. 1 GiB
 
 
 class ApiMetrics:
-    def __init__(self, store: Store, queue_depth: Callable[[], dict], estimator: str, version: str) -> None:
+    def __init__(self, store: Store, queue_depth: Callable[[], dict], estimator: str, version: str,
+                 model: Any = None) -> None:
         self.registry = CollectorRegistry()
         r = self.registry
         self.requests = Counter("himo_http_requests_total", "HTTP requests", ["route", "method", "code"],
@@ -32,9 +33,16 @@ class ApiMetrics:
                                  buckets=SIZE_BUCKETS, registry=r)
         self.validation = Counter("himo_validation_failures_total", "rejected inputs", ["reason"], registry=r)
         self.shed = Counter("himo_shed_total", "requests refused for capacity", ["reason"], registry=r)
-        info = Gauge("himo_model_info", "default estimator and code version", ["estimator", "version"],
+        info = Gauge("himo_build_info", "default estimator and code version", ["estimator", "version"],
                      registry=r)
         info.labels(estimator, version).set(1)
+        # the served trained model (services.models.ServedModel; none: no series): name, version =
+        # sha256 of the file, backend, preset. One series per deployment: a bounded label set
+        minfo = Gauge("himo_model_info", "the trained model this deployment serves",
+                      ["name", "version", "backend", "preset"], registry=r)
+        if model is not None:
+            d = model.public()
+            minfo.labels(str(d.get("name")), str(d.get("version")), str(d.get("backend")), str(d.get("preset"))).set(1)
         r.register(_StoreCollector(store, queue_depth))
 
 

@@ -23,8 +23,13 @@ class EmbeddedDispatcher:
 
     def __init__(self, settings: Settings, store: Store) -> None:
         self.settings = settings
-        self.env = WorkerEnv(settings, store)
-        self.env.estimator(settings.estimator)  # loaded before we report ready
+        self.env = WorkerEnv(settings, store)  # loads the served model (HIMO_MODEL), once
+        try:
+            self.env.estimator(settings.estimator)  # loaded before we report ready
+        except Exception:  # e.g. seflowpp without a loadable model: not ready, with the reason
+            if self.env.model_error is None:
+                raise
+            log.error("default estimator %s not loaded: %s", settings.estimator, self.env.model_error)
         self._pool = ThreadPoolExecutor(max_workers=max(1, settings.embedded_workers),
                                         thread_name_prefix="himo-job")
         self._pending = 0
@@ -68,10 +73,22 @@ class EmbeddedDispatcher:
         for loop, fut in ws:
             loop.call_soon_threadsafe(lambda f=fut: f.done() or f.set_result(None))
 
+    @property
+    def model(self):
+        """The served model (:class:`services.models.ServedModel`) of this process, or None."""
+        return self.env.model
+
     def ready(self) -> dict:
-        return {"workers": {"ok": True, "detail": f"embedded, {self.settings.embedded_workers} threads"},
-                "estimator": {"ok": self.settings.estimator in self.env.loaded_estimators,
-                              "detail": self.env.loaded_estimators}}
+        out = {"workers": {"ok": True, "detail": f"embedded, {self.settings.embedded_workers} threads"},
+               "estimator": {"ok": self.settings.estimator in self.env.loaded_estimators,
+                             "detail": self.env.loaded_estimators}}
+        if self.env.model is not None:
+            m = self.env.model
+            out["model"] = {"ok": True, "detail": f"{m.estimator} {m.public()['file']} sha256 {m.version[:12]} "
+                                                  f"({m.backend}) loaded"}
+        elif self.env.model_error is not None or self.settings.serves_model_strictly():
+            out["model"] = {"ok": False, "detail": f"served model not loaded: {self.env.model_error or 'loading'}"}
+        return out
 
     def submit(self, job: dict) -> None:
         for i in range(len(job["items"])):

@@ -1,8 +1,15 @@
-"""What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
+"""What a worker process (a Celery child, or the embedded runner) keeps between tasks.
+
+The served model (``HIMO_MODEL``, estimator ``seflowpp``) is loaded once, when the environment is
+made — in a Celery pool child that is ``worker_process_init``, before it takes its first task; in
+embedded mode the API's start — and every request naming ``seflowpp`` without options runs it
+(:func:`services.models.served_options`).
+"""
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import threading
@@ -11,15 +18,18 @@ from pathlib import Path
 from typing import Any, Optional
 
 from himo_lib import wire
-from himo_lib.errors import InputError
+from himo_lib.errors import ConfigError, InputError
 from himo_lib.estimators import build_estimator
 from himo_lib.types import Scene
 
 from ..config import Settings
+from ..models import ServedModel, load_served, served_options
 from ..store import Store
 from .model import TASK_UNDISTORT, task_of
 
 __all__ = ["WorkerEnv"]
+
+log = logging.getLogger("himo.jobs")
 
 
 class WorkerEnv:
@@ -36,6 +46,16 @@ class WorkerEnv:
         self._blobs: "OrderedDict[str, Any]" = OrderedDict()
         self._lock = threading.Lock()
         self.worker_id = f"{socket.gethostname()}:{os.getpid()}"
+        #: the served model, loaded now (None: none served, or it did not load: ``model_error`` says why;
+        #: ``himo serve``/``himo worker`` refuse to start on that, this keeps a test's or embedding
+        #: process alive and not ready instead)
+        self.model: Optional[ServedModel] = None
+        self.model_error: Optional[str] = None
+        try:
+            self.model = load_served(settings)
+        except ConfigError as exc:
+            self.model_error = str(exc)
+            log.error("served model not loaded: %s", exc)
 
     def estimator(self, name: str, options: Optional[dict] = None):
         """This thread's instance of estimator ``name`` with ``options`` (one per distinct options)."""
@@ -45,7 +65,7 @@ class WorkerEnv:
         key = (name, json.dumps(options or {}, sort_keys=True))
         est = ests.get(key)
         if est is None:
-            est = ests[key] = build_estimator(name, **(options or {}))
+            est = ests[key] = build_estimator(name, **served_options(self.settings, name, options))
             with self._lock:
                 self._loaded.add(name)
         return est

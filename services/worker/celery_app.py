@@ -19,7 +19,11 @@ restarts it when it exits (``himo worker``). The Redis transport is kombu's with
 delivery bookkeeping (``Transport``).
 
 The estimator is built in ``worker_process_init`` — in each child, after the fork, never in the
-parent (CUDA and ONNX Runtime do not survive a fork). Queues: ``himo.cpu`` (ground, compensate,
+parent (CUDA and ONNX Runtime do not survive a fork). The served model (``HIMO_MODEL``, estimator
+``seflowpp``) is loaded there too, once per child, before the child takes a task (the pool waits up
+to ``worker_proc_alive_timeout`` for it); the child's heartbeat names it (estimator, sha256, backend),
+and its ready file is touched only once it is loaded. The supervisor (``main``/``himo worker``)
+loads it once first: a missing or corrupt file is one line and exit status 2, before any child. Queues: ``himo.cpu`` (ground, compensate,
 metrics), ``himo.flow`` (scene flow: the GPU queue when the estimator uses one) and
 ``himo.autolabel`` (the one-stage autolabel jobs: a whole scene per task, so a backlog of them never
 sits in front of the short CPU stages; kombu's Redis consumer alternates between the queues a
@@ -94,6 +98,9 @@ def configure(settings: Settings) -> Celery:
         worker_max_tasks_per_child=200,
         worker_send_task_events=False,
         worker_hijack_root_logger=False,
+        # a pool child loads its estimator and the served model in worker_process_init before it
+        # reports up; Celery's default of 4 s kills a child that imports torch on a busy machine
+        worker_proc_alive_timeout=180.0,
         broker_heartbeat=0,
         include=["services.worker.tasks"],  # the stage tasks, registered when a worker starts
     )
@@ -123,11 +130,13 @@ def _child_start(**_):
     """Each pool child: open its own Redis connections, load the estimator, start heartbeats."""
     global _env
     _env = None
-    e = env()
+    e = env()  # loads the served model (services.models.load_served), once per child
     try:
         e.estimator(e.settings.estimator)
     except Exception:  # a broken estimator must show as not-ready, not crash-loop silently
         log.exception("could not load estimator %s", e.settings.estimator)
+    models = [e.model.heartbeat()] if e.model is not None else []
+    model_ok = e.model is not None or not e.settings.serves_model_strictly()
     queues = [q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(WORKER_QUEUES)).split(",") if q]
     wid = f"{socket.gethostname()}:{os.getpid()}"
     ready_file = Path(e.settings.worker_ready_file)
@@ -136,8 +145,8 @@ def _child_start(**_):
         while True:
             try:
                 e.store.heartbeat(wid, {"id": wid, "pid": os.getpid(), "queues": queues,
-                                        "estimators": e.loaded_estimators})
-                if e.settings.estimator in e.loaded_estimators:
+                                        "estimators": e.loaded_estimators, "models": models})
+                if e.settings.estimator in e.loaded_estimators and model_ok:
                     ready_file.touch()
             except Exception as exc:  # Redis down: keep trying, the probe goes stale meanwhile
                 log.warning("heartbeat failed: %s: %s", type(exc).__name__, exc)
@@ -257,8 +266,10 @@ def main(argv: Optional[list[str]] = None) -> None:
     a = ap.parse_args(argv)
     from himo_lib.errors import ConfigError
 
-    try:  # a bad setting is one line and status 2, not a child that crash-loops
-        Settings.from_env(redis_url=a.redis_url, estimator=a.estimator)
+    try:  # a bad setting or model file is one line and status 2, not a child that crash-loops
+        from ..models import check_served
+
+        check_served(Settings.from_env(redis_url=a.redis_url, estimator=a.estimator))
     except ConfigError as exc:
         print(f"himo worker: configuration error: {exc}", file=sys.stderr)
         sys.exit(2)

@@ -23,6 +23,16 @@ class CeleryDispatcher:
         self.settings = settings
         self.store = store
         self.app = configure(settings)
+        # the API's own copy of the served model: GET /v1/models, the options check and readiness
+        # (the workers' copies are in their memory; their heartbeats name the version they loaded)
+        from ..models import load_served
+        from himo_lib.errors import ConfigError
+
+        self.model, self.model_error = None, None
+        try:
+            self.model = load_served(settings)
+        except ConfigError as exc:
+            self.model_error = str(exc)
 
     def queue_depth(self) -> dict[str, int]:
         from ..config import WORKER_QUEUES
@@ -40,7 +50,18 @@ class CeleryDispatcher:
         per_q = {q: [w for w in ws if q in w.get("queues", [])] for q in QUEUES}
         est = [w for w in per_q[QUEUE_FLOW] if self.settings.estimator in w.get("estimators", [])]
         n_auto = sum(1 for w in ws if QUEUE_AUTOLABEL in w.get("queues", []))
-        return {"workers": {"ok": all(per_q.values()),
+        out = {}
+        if self.model is not None:
+            v = self.model.version
+            serving = [w for w in per_q[QUEUE_FLOW] if any(m.get("version") == v for m in w.get("models", []))]
+            # required when configured (HIMO_ESTIMATOR=seflowpp or HIMO_MODEL); the shipped model
+            # merely present: reported only (undistortion with other estimators works without it)
+            out["model"] = {"ok": bool(serving), "required": self.settings.serves_model_strictly(),
+                            "detail": f"{len(serving)} flow workers have loaded "
+                                      f"{self.model.public()['file']} sha256 {v[:12]}"}
+        elif self.model_error is not None or self.settings.serves_model_strictly():
+            out["model"] = {"ok": False, "detail": f"served model not loaded: {self.model_error or 'loading'}"}
+        return {**out, "workers": {"ok": all(per_q.values()),
                             "detail": {q: len(v) for q, v in per_q.items()}},
                 "estimator": {"ok": bool(est), "detail": f"{len(est)} flow workers have "
                                                          f"'{self.settings.estimator}' loaded"},

@@ -3,6 +3,7 @@
 * :mod:`.health`: ``/healthz``, ``/readyz``, ``/metrics`` (and the key-protected docs);
 * :mod:`.jobs`: ``POST /v1/jobs``, ``GET``/``DELETE /v1/jobs/{id}``, ``GET /v1/jobs/{id}/result``,
   ``GET /v1/estimators``;
+* :mod:`.models`: ``GET /v1/models`` (the trained models the deployment serves);
 * :mod:`.undistort`: ``POST /v1/undistort``.
 
 :func:`routers` gives them in the order the app includes them (that order is the order of the
@@ -14,11 +15,11 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from ...config import Settings
-from . import health, jobs, undistort
+from . import health, jobs, models, undistort
 
 __all__ = ["routers"]
 
 
 def routers(settings: Settings) -> list[APIRouter]:
     """The routers of an app with ``settings`` (the health and undistort routes depend on them)."""
-    return [health.build_router(settings), jobs.router, undistort.build_router(settings)]
+    return [health.build_router(settings), jobs.router, models.router, undistort.build_router(settings)]

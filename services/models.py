@@ -1,0 +1,140 @@
+"""The model a deployment serves: the SeFlow++ file behind estimator ``seflowpp`` (issue 12).
+
+Which file: ``HIMO_MODEL``, else the shipped compact model when it is installed
+(:meth:`services.config.Settings.model_path`); how it runs: ``HIMO_MODEL_BACKEND`` (auto|onnx|torch).
+
+* :func:`load_served` loads it once per process through the estimator's own per-process cache
+  (:func:`himo_lib.estimators.seflowpp.load_cached`), so the worker environment, the API's
+  ``/v1/models`` and the gRPC sessions of one process share one loaded network. A Celery pool child
+  calls it from ``worker_process_init`` (before it takes a task); the embedded runner when the API
+  starts.
+* :func:`check_served` is the start-up check of ``himo serve`` / ``himo worker``: when the deployment
+  is configured to serve seflowpp (``HIMO_ESTIMATOR=seflowpp`` or ``HIMO_MODEL`` set) a missing or
+  corrupt file is a :class:`~himo_lib.errors.ConfigError` (one line, exit status 2), not a worker
+  that crash-loops with tracebacks. A shipped model that is merely present and does not load is
+  skipped with a warning (the deployment then serves no model; seflowpp requests get 422).
+* :meth:`ServedModel.public` is what ``GET /v1/models`` shows: never the server's full path.
+
+torch / ONNX Runtime are imported only when a model is loaded (by :mod:`himo_lib.models`), never by
+importing this module.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Optional
+
+from himo_lib.errors import ConfigError
+
+from .config import Settings
+
+__all__ = ["SEFLOWPP", "ServedModel", "load_served", "check_served", "served_options"]
+
+log = logging.getLogger("himo.models")
+
+#: the estimator that runs the served model
+SEFLOWPP = "seflowpp"
+
+_lock = threading.Lock()
+#: (path, backend) -> the ServedModel of this process (None: tried and skipped)
+_served: dict[tuple[str, str], Optional["ServedModel"]] = {}
+
+
+@dataclass(frozen=True, eq=False)
+class ServedModel:
+    """A loaded model file and the estimator options that select it.
+
+    Attributes:
+        estimator: the estimator that runs it (``seflowpp``).
+        flow_model: the loaded :class:`himo_lib.models.infer.FlowModel`.
+        options: ``{"model": path, "backend": ...}``: what a worker passes to the estimator so that
+            requests naming ``seflowpp`` without options run this model.
+    """
+
+    estimator: str
+    flow_model: Any
+    options: dict
+
+    @property
+    def backend(self) -> str:
+        """The backend it runs on (``onnx`` or ``torch``; ``auto`` resolved)."""
+        return str(self.flow_model.info.backend)
+
+    @property
+    def version(self) -> str:
+        """The sha256 of the model file."""
+        return str(self.flow_model.info.version)
+
+    def public(self) -> dict:
+        """Name, version (sha256 of the file), preset, parameters, trained_on, backend, device and the
+        file's basename: what ``GET /v1/models`` lists (no server paths)."""
+        d = dict(self.flow_model.info.to_dict())
+        path = d.pop("path", None)
+        d["file"] = Path(str(path)).name if path else None
+        d["estimator"] = self.estimator
+        return d
+
+    def heartbeat(self) -> dict:
+        """What a worker reports in its heartbeat: enough to tell which model it serves."""
+        return {"estimator": self.estimator, "name": str(self.flow_model.info.name), "version": self.version,
+                "backend": self.backend}
+
+
+def load_served(settings: Settings, strict: Optional[bool] = None) -> Optional[ServedModel]:
+    """The model this deployment serves, loaded once per process; None when it serves none.
+
+    ``strict`` (default :meth:`Settings.serves_model_strictly`): a file that does not load raises
+    :class:`ConfigError` naming it; otherwise it is logged and skipped (None)."""
+    path = settings.model_path()
+    if path is None:
+        return None
+    strict = settings.serves_model_strictly() if strict is None else strict
+    key = (str(Path(path).resolve()), settings.model_backend)
+    with _lock:
+        if key in _served and (_served[key] is not None or not strict):
+            return _served[key]
+    from himo_lib.estimators.seflowpp import load_cached
+
+    try:
+        fm = load_cached(path, backend=settings.model_backend)
+    except ConfigError as exc:
+        if strict:
+            raise ConfigError(f"HIMO_MODEL={path}: {exc}") from exc
+        log.warning("the shipped model %s does not load (%s): serving no seflowpp model", path, exc)
+        served = None
+    except ImportError as exc:  # the torch extra is not installed
+        msg = (f"HIMO_MODEL={path}: serving a model needs the torch extra ({exc.name} is missing); "
+               f"pip install 'himo[all]'")
+        if strict:
+            raise ConfigError(msg) from exc
+        log.warning("%s: serving no seflowpp model", msg)
+        served = None
+    else:
+        served = ServedModel(SEFLOWPP, fm, {"model": path, "backend": settings.model_backend})
+        log.info("serving model %s (%s, %s backend, sha256 %s)", Path(path).name, fm.info.preset,
+                 fm.info.backend, str(fm.info.version)[:12])
+    with _lock:
+        _served[key] = served
+    return served
+
+
+def check_served(settings: Settings) -> Optional[ServedModel]:
+    """The start-up check of ``himo serve`` / ``himo worker``: load the served model (see
+    :func:`load_served`); :class:`ConfigError` when the deployment is configured to serve seflowpp
+    and its file is missing or does not load."""
+    return load_served(settings)
+
+
+def served_options(settings: Settings, name: str, options: Optional[dict] = None) -> dict:
+    """The options to build estimator ``name`` with in a process of ``settings``: for ``seflowpp``
+    the served model's file and backend under the request's own options, else ``options``."""
+    options = dict(options or {})
+    if name != SEFLOWPP:
+        return options
+    served = load_served(settings)
+    if served is None:
+        return options
+    return {**served.options, **options}
