@@ -10,13 +10,20 @@ Presets
     E2 6 blocks 64→128, E3 6 blocks 128→256, decoder as §5.1, a 2-iteration GRU head;
     exactly 10,264,771 parameters (tested).
 ``compact``
-    Small enough to train and run on a 2-core CPU. 0.4 m pillars over the same ±51.2 m (a 256²
-    grid: 4× fewer cells), 16 pillar features, encoder 16→32, 32→64, 64→128 with 2/2/2 blocks,
-    the same 2-iteration GRU head. Measured on the 2-core development CPU (benchmarks/models.py,
-    a 3-frame window with ~120k points per frame): see the docstring of :data:`PRESETS` and the
-    benchmark table in the report; the file is well under 10 MB (≈ 0.9 M parameters, ≈ 3.5 MB).
-    The range stays ±51.2 m so that the same ground-removed input works for both presets, and
-    HiMo evaluates within 35 m only, so the coarser grid costs accuracy only where it matters less.
+    Small enough to train and run on a 2-core CPU: 0.4 × 0.4 × 6 m pillars over the same ±51.2 m
+    (a 256² grid: 4× fewer cells), 8 pillar features, encoder E1 2 blocks 8→24, E2 2 blocks
+    24→48, E3 2 blocks 48→96, the same decoder layout and 2-iteration GRU head: 976,675
+    parameters, a ≈ 4 MB file.
+
+    Why these numbers (measured, ONNX Runtime CPU, one thread, CPU seconds of one forward of a
+    3-frame window of ~111k points per frame from a simulated AV2-rig urban scene): the
+    per-point GRU head, not the UNet, dominates at this grid. Its cost grows with the point count
+    and with (3·F)², so F is the lever: F=16 with encoder 32/64/128 took 1.10 s, F=16 with
+    16/32/64 0.97 s, F=8 with 32/64/128 0.63 s, F=8 with 24/48/96 (this preset) 0.56 s,
+    F=8 with 16/32/64 0.50 s. Two cores halve it (≈ 0.3 s per window, the aim); the encoder is
+    kept 3× wider than F (as the reference's 32→64 is 2×) because the UNet is cheap at 256².
+    The range stays ±51.2 m so that the same ground-removed input works for both presets; HiMo
+    evaluates within 35 m only, so the coarser grid costs accuracy only where it matters less.
 
 Decoder channels are not free settings: as in the reference they follow from the encoder
 (3 frames concatenated per scale), see :attr:`ModelConfig.decoder_channels`.
@@ -185,8 +192,8 @@ PRESETS: dict[str, ModelConfig] = {
     "compact": ModelConfig(
         voxel_size=(0.4, 0.4, 6.0),
         point_cloud_range=(-51.2, -51.2, -3.0, 51.2, 51.2, 3.0),
-        feat_channels=16,
-        encoder_channels=(32, 64, 128),
+        feat_channels=8,
+        encoder_channels=(24, 48, 96),
         encoder_blocks=(2, 2, 2),
         num_iters=2,
         preset="compact",

@@ -147,16 +147,37 @@ class ConvGRU(nn.Module):
 
     def __init__(self, input_dim: int, hidden_dim: int) -> None:
         super().__init__()
+        self.hidden_dim = hidden_dim
         self.convz = nn.Linear(hidden_dim + input_dim, hidden_dim)
         self.convr = nn.Linear(hidden_dim + input_dim, hidden_dim)
         self.convq = nn.Linear(hidden_dim + input_dim, hidden_dim)
 
     def forward(self, h: Tensor, x: Tensor) -> Tensor:
+        """One step (the reference's form, with concatenations)."""
         hx = torch.cat([h, x], dim=1)
         z = torch.sigmoid(self.convz(hx))
         r = torch.sigmoid(self.convr(hx))
         q = torch.tanh(self.convq(torch.cat([r * h, x], dim=1)))
         return (1 - z) * h + z * q
+
+    def iterate(self, h: Tensor, x: Tensor, num_iters: int) -> Tensor:
+        """``num_iters`` steps, the same maths as :meth:`forward` but cheaper per point: W·[h, x]
+        = W_h·h + (W_x·x + b), the x part is computed once for all steps, and the z and r gates
+        share one matrix product (no per-step concatenation of (N, 3P) rows)."""
+        hd = self.hidden_dim
+        wz, wr, wq = self.convz.weight, self.convr.weight, self.convq.weight
+        w_zr_h = torch.cat([wz[:, :hd], wr[:, :hd]], dim=0)                 # (2H, H)
+        w_zrq_x = torch.cat([wz[:, hd:], wr[:, hd:], wq[:, hd:]], dim=0)    # (3H, X)
+        b_zrq = torch.cat([self.convz.bias, self.convr.bias, self.convq.bias])
+        cx = F.linear(x, w_zrq_x, b_zrq)
+        cx_zr, cx_q = cx[:, :2 * hd], cx[:, 2 * hd:]
+        w_q_h = wq[:, :hd]
+        for _ in range(num_iters):
+            zr = torch.sigmoid(F.linear(h, w_zr_h) + cx_zr)
+            z, r = zr[:, :hd], zr[:, hd:]
+            q = torch.tanh(F.linear(r * h, w_q_h) + cx_q)
+            h = h + z * (q - h)
+        return h
 
 
 class ConvGRUDecoder(nn.Module):
@@ -174,9 +195,7 @@ class ConvGRUDecoder(nn.Module):
 
     def forward(self, hidden: Tensor, offsets: Tensor) -> Tensor:
         x = self.offset_encoder(offsets)
-        h = hidden
-        for _ in range(self.num_iters):
-            h = self.gru(h, x)
+        h = self.gru.iterate(hidden, x, self.num_iters)
         return self.decoder(torch.cat([h, x], dim=1))
 
 
@@ -264,10 +283,12 @@ class DeFlowPP(nn.Module):
         g = cfg.grid_x * cfg.grid_y * n_samples
         safe, flat, valid, offset = self._voxelise(pts, batch)
         w = valid.to(safe.dtype).unsqueeze(1)
-        count = self._scatter_sum(w, flat, g).clamp(min=1.0)
-        mean_xyz = self._scatter_sum(safe * w, flat, g) / count
+        # one scatter for the point count and the xyz sum (safe is 0 on invalid rows)
+        sums = self._scatter_sum(torch.cat([safe, w], dim=1), flat, g)
+        count = sums[:, 3:4].clamp(min=1.0)
+        mean_xyz = sums[:, :3] / count
         cluster = safe - mean_xyz[flat]
-        feat = torch.cat([safe, cluster, offset], dim=1) * w
+        feat = torch.cat([safe, cluster, offset], dim=1)
         point_feats = self.embedder.feature_net(feat, valid)
         pillars = self._scatter_sum(point_feats * w, flat, g) / count
         image = pillars.reshape(n_samples, cfg.grid_y, cfg.grid_x, -1).permute(0, 3, 1, 2)

@@ -25,7 +25,7 @@ from .files import file_sha256, load_model
 from .infer import (ONNX_INPUTS, ONNX_META_CONFIG, ONNX_META_FORMAT, ONNX_META_META,
                     ONNX_META_PARAMETERS, ONNX_OUTPUT)
 
-__all__ = ["ParityReport", "SampleParity", "export_onnx", "export_module", "sim_windows",
+__all__ = ["ParityReport", "SampleParity", "export_onnx", "export_module", "sim_windows", "scene_windows",
            "check_scatter_reductions"]
 
 ONNX_FORMAT = "himo-seflowpp-onnx/1"
@@ -67,32 +67,39 @@ class ParityReport:
         return "\n".join(rows)
 
 
-def sim_windows(n: int = 2, *, seed: int = 0, rig: str = "av2", scenario: str = "highway",
-                max_points: int | None = None) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """``n`` 3-frame windows from a small simulated scene, as the network wants them.
+def scene_windows(scene, indices: Sequence[int] | None = None, *, max_points: int | None = None,
+                  seed: int = 0) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """3-frame windows (pch1 = i−1, pc0 = i, pc1 = i+1) of a :class:`~himo_lib.types.Scene`, as
+    the network wants them: ground removed (the frames' ``ground_mask``, kept as is when a frame
+    has none), pc0 and pch1 moved into pc1's ego frame with ``ego_next_T_ego``.
 
-    Returns [(name, pc0, pc1, pch1)], float32 (N, 3): ground removed (the simulator's ground
-    mask), pc0 and pch1 moved into pc1's ego frame with the simulated ego motion. ``max_points``
-    keeps a seeded random subset of each frame (small test windows).
+    indices: the pc0 frames (default: every frame with both neighbours). ``max_points`` keeps a
+    seeded random subset of each frame (small test windows). Returns [(name, pc0, pc1, pch1)],
+    float32 (N, 3) metres.
     """
-    from ..sim import simulate
-
-    scene = simulate(rig, frames=n + 2, seed=seed, scenario=scenario)
-    rng = np.random.default_rng(seed)
     frames = scene.frames
+    if len(frames) < 3:
+        raise InputError("scene.frames", f"{len(frames)} frames; a window needs 3",
+                         "pass a scene with at least 3 frames")
+    if indices is None:
+        indices = range(1, len(frames) - 1)
+    rng = np.random.default_rng(seed)
 
     def ground_free(k: int) -> np.ndarray:
         f = frames[k]
         pts = f.points[~f.ground_mask] if f.ground_mask is not None else f.points
         if max_points is not None and len(pts) > max_points:
             pts = pts[np.sort(rng.choice(len(pts), max_points, replace=False))]
-        return pts.astype(np.float64)
+        return np.asarray(pts, np.float64)
 
     def move(pts: np.ndarray, t: np.ndarray) -> np.ndarray:
         return (pts @ t[:3, :3].T + t[:3, 3]).astype(np.float32)
 
     out = []
-    for i in range(1, n + 1):
+    for i in indices:
+        if not 1 <= i <= len(frames) - 2:
+            raise InputError("indices", f"frame {i} has no previous and next frame",
+                             f"use 1 … {len(frames) - 2}")
         t10 = np.asarray(frames[i].ego_next_T_ego, np.float64)        # T(1 ← 0)
         t0h = np.asarray(frames[i - 1].ego_next_T_ego, np.float64)    # T(0 ← h)
         pc0 = move(ground_free(i), t10)
@@ -100,6 +107,15 @@ def sim_windows(n: int = 2, *, seed: int = 0, rig: str = "av2", scenario: str = 
         pch1 = move(ground_free(i - 1), t10 @ t0h)
         out.append((f"{scene.scene_id}/{i}", pc0, pc1, pch1))
     return out
+
+
+def sim_windows(n: int = 2, *, seed: int = 0, rig: str = "av2", scenario: str = "highway",
+                max_points: int | None = None) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """``n`` windows of a small simulated scene (``n + 2`` frames), see :func:`scene_windows`."""
+    from ..sim import simulate
+
+    scene = simulate(rig, frames=n + 2, seed=seed, scenario=scenario)
+    return scene_windows(scene, max_points=max_points, seed=seed)
 
 
 def check_scatter_reductions(model_proto) -> None:
