@@ -31,7 +31,7 @@ from himo_lib.errors import ConfigError
 
 from .config import Settings
 
-__all__ = ["SEFLOWPP", "ServedModel", "load_served", "check_served", "served_options"]
+__all__ = ["SEFLOWPP", "ServedModel", "load_served", "check_served", "served_options", "build_served"]
 
 log = logging.getLogger("himo.models")
 
@@ -138,3 +138,14 @@ def served_options(settings: Settings, name: str, options: Optional[dict] = None
     if served is None:
         return options
     return {**served.options, **options}
+
+
+def build_served(name: str, settings: Optional[Settings] = None):
+    """``build_estimator(name)``; for ``seflowpp`` with the served model of ``settings`` (default:
+    the environment's, HIMO_MODEL / HIMO_MODEL_BACKEND), so the gRPC sessions of a process run the
+    copy its workers loaded. ConfigError for an unknown name or a model that is not there."""
+    from himo_lib.estimators import build_estimator
+
+    if name != SEFLOWPP:
+        return build_estimator(name)
+    return build_estimator(name, **served_options(settings or Settings.from_env(), name))

@@ -26,9 +26,9 @@ from typing import Callable, Coroutine, Optional
 import grpc
 
 from himo_lib.errors import ConfigError, InputError
-from himo_lib.estimators import build_estimator
 from himo_lib.types import SWEEP_TOLERANCE, Frame
 
+from ..models import build_served
 from . import wire
 from .errors import Abort, input_abort
 from .limits import Limits
@@ -75,7 +75,7 @@ class Session:
         self.sid = sid
         self.mode = pb.MODE_CAUSAL if mode == pb.MODE_CAUSAL else pb.MODE_CENTRED
         self.estimator_name = estimator_name
-        self.estimator = build_estimator(estimator_name)  # ConfigError for unknown names
+        self.estimator = build_served(estimator_name)  # ConfigError for unknown names; seflowpp: HIMO_MODEL
         self.period = period
         self.rig = rig
         self.credit = credit
