@@ -25,10 +25,11 @@ import numpy as np
 
 from .categories import CATEGORIES
 from .compensation import correction_vectors
+from .ground import ensure_ground_mask
 from .metrics import chamfer_distance
 from .motion import next_T_cur, residual_from_full_flow
 from .types import Scene, SceneResult
-from .views import dynamic_est, lidar_hex, lidar_names, select_frames
+from .views import dynamic_est, lidar_hex, lidar_names, scene_label, select_frames
 
 __all__ = ["moving_objects", "object_summaries", "ObjectSummary", "plot_result"]
 
@@ -44,7 +45,7 @@ def moving_objects(scene: Scene, index: int, dynamic: Optional[np.ndarray] = Non
     """Point indices (int arrays) of each moving object of frame ``index``, fastest (GT) or
     largest (estimate) first; ground points and points beyond ``max_range_m`` (xy) are left out."""
     f = scene.frames[index]
-    ground = f.ground_mask if f.ground_mask is not None else np.zeros(f.num_points, bool)
+    ground = ensure_ground_mask(f)  # fitted when the file has none (raw Ouster scans)
     near = (np.hypot(f.points[:, 0], f.points[:, 1]) <= max_range_m) & ~ground
     objs: list[tuple[float, np.ndarray]] = []
     if f.gt is not None and f.gt.flow is not None:
@@ -188,12 +189,12 @@ def plot_result(scene: Scene, result: SceneResult, out_dir: str | Path, *,
         objs = moving_objects(scene, i, dynamic_est(result, i))[:max_objects]
         info = object_summaries(scene, result, i, objs)
         has_gt = f.gt is not None and f.gt.flow is not None
-        ground = f.ground_mask if f.ground_mask is not None else np.zeros(f.num_points, bool)
+        ground = ensure_ground_mask(f)
         near = np.hypot(f.points[:, 0], f.points[:, 1]) <= BEV_RANGE_M
         bg = np.nonzero(near & ~ground)[0][::3]
         moving = np.concatenate(objs) if objs else np.zeros(0, np.int64)
         after = r.points_undistorted
-        stamp = f"{scene.scene_id} · frame {i} (key {f.key}) · {result.estimator}"
+        stamp = f"{scene_label(scene)} · frame {i} (key {f.key}) · {result.estimator}"
 
         # ---- overview: both panels share limits that contain both clouds
         fig, axes = plt.subplots(1, 2, figsize=(13, 6.8), sharex=True, sharey=True, layout="constrained")
@@ -225,7 +226,11 @@ def plot_result(scene: Scene, result: SceneResult, out_dir: str | Path, *,
             continue
         # ---- zoomed objects: one column per object, before above after, limits contain both clouds
         n = len(objs)
-        fig, axes = plt.subplots(2, n, figsize=(max(3.1 * n, 6.0), 7.0), squeeze=False, layout="constrained")
+        # fixed margins, not the constrained layout: with equal-aspect panels it let the top row's
+        # tick labels run into the bottom row's titles
+        fig, axes = plt.subplots(2, n, figsize=(max(3.0 * n, 6.0), 7.4), squeeze=False)
+        fig.subplots_adjust(left=0.7 / max(3.0 * n, 6.0), right=0.99, top=0.85, bottom=0.13,
+                            wspace=0.3, hspace=0.42)
         for k, s in enumerate(info):
             sel = s.points
             xlim, ylim = _limits(f.points[sel], after[sel], margin=0.7, min_half=2.5)
@@ -236,7 +241,7 @@ def plot_result(scene: Scene, result: SceneResult, out_dir: str | Path, *,
                 _scatter(ax, pts[sel], f.lidar_id[sel], names, size=3.0)
                 ax.set_xlim(*xlim)
                 ax.set_ylim(*ylim)
-                ax.set_aspect("equal")
+                ax.set_aspect("equal")  # square limits in a near-square cell
                 ax.tick_params(labelsize=7)
                 ax.grid(alpha=0.2)
                 if row == 1:
@@ -249,7 +254,7 @@ def plot_result(scene: Scene, result: SceneResult, out_dir: str | Path, *,
         head = ("fastest GT moving objects" if has_gt else "largest estimated dynamic clusters (no GT)")
         tail = "; CDE = Chamfer distance to the GT-undistorted object" if has_gt else ""
         fig.suptitle(f"{stamp}\n{head}: before (top) / after HiMo (bottom){tail}", fontsize=9)
-        _lidar_legend(fig, np.unique(f.lidar_id[moving]), names, loc="outside lower center")
+        _lidar_legend(fig, np.unique(f.lidar_id[moving]), names, loc="lower center")
         p = out / f"{f.key}_objects.png"
         fig.savefig(p, dpi=100)
         plt.close(fig)

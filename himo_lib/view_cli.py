@@ -62,7 +62,7 @@ def plot(result_path: Path, output: Path, frames_spec: Optional[str], frame_idx:
               help="Write the recording to this .rrd file (open it later with `rerun FILE.rrd`). "
                    "Default when no viewer can be opened: RESULT with the suffix .rrd.")
 @click.option("--spawn", is_flag=True, help="Open a native Rerun viewer (needs a display).")
-@click.option("--max-arrows", type=click.IntRange(0, 1_000_000), default=2000, show_default=True,
+@click.option("--max-arrows", type=click.IntRange(0, 1_000_000), default=500, show_default=True,
               help="Flow arrows per frame (subsampled dynamic points).")
 @_friendly
 def view(result_path: Path, frames_spec: Optional[str], save: Optional[Path], spawn: bool,

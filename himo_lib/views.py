@@ -37,8 +37,8 @@ import numpy as np
 from .errors import ConfigError, InputError
 from .types import Frame, FrameResult, Scene, SceneResult
 
-__all__ = ["select_frames", "lidar_names", "lidar_colours", "gt_dynamic", "dynamic_est",
-           "ply_arrays", "export_ply", "log_rerun", "write_rrd", "can_spawn_viewer",
+__all__ = ["select_frames", "lidar_names", "scene_label", "lidar_colours", "gt_dynamic", "dynamic_est",
+           "ply_arrays", "export_ply", "log_rerun", "blueprint", "write_rrd", "can_spawn_viewer",
            "spawn_viewer", "lidar_hex", "DYNAMIC_SPEED_MPS", "WHICH"]
 
 log = logging.getLogger(__name__)
@@ -139,6 +139,16 @@ def lidar_names(scene: Scene) -> dict[int, str]:
     for f in scene.frames:
         ids.update(int(i) for i in np.unique(f.lidar_id))
     return {i: names.get(i, f"LiDAR {i}") for i in sorted(ids)}
+
+
+def scene_label(scene: Scene) -> str:
+    """The scene's name for titles: the AV2 ``log_id``, else the id ``himo undistort`` recorded
+    (``himo_scene_id``), else the scene id (the file name)."""
+    for key in ("log_id", "himo_scene_id"):
+        v = (scene.attrs or {}).get(key)
+        if isinstance(v, str) and v.strip():
+            return v.strip()
+    return scene.scene_id
 
 
 def lidar_colours(lidar_id: np.ndarray) -> np.ndarray:
@@ -245,7 +255,7 @@ def export_ply(scene: Scene, result: SceneResult, out_dir: str | os.PathLike, *,
         f = scene.frames[i]
         for w in (("before", "after") if which == "both" else (which,)):
             el = PlyElement.describe(ply_arrays(scene, result, i, w), "vertex")
-            comments = [f"himo {w} HiMo: scene {scene.scene_id} frame {f.key} "
+            comments = [f"himo {w} HiMo: scene {scene_label(scene)} frame {f.key} "
                         f"timestamp_ns {f.timestamp_ns} estimator {result.estimator}",
                         "units metres, ego frame at the sweep reference time; after = before + comp_d*",
                         "lidar_id names " + json.dumps({str(k): v for k, v in names.items()})]
@@ -272,7 +282,7 @@ def _subsample(idx: np.ndarray, k: int) -> np.ndarray:
 
 
 def log_rerun(scene: Scene, result: SceneResult, rec, *, frames: Optional[Sequence[int]] = None,
-              max_arrows: int = 2000, radius_m: float = 0.04) -> list[int]:
+              max_arrows: int = 500, radius_m: float = 0.04) -> list[int]:
     """Log the chosen frames of a result to the Rerun recording stream ``rec`` (see the module
     docstring for the entity paths); returns the frame indices logged.
 
@@ -316,15 +326,51 @@ def log_rerun(scene: Scene, result: SceneResult, rec, *, frames: Optional[Sequen
     return idxs
 
 
+def blueprint(*, has_gt: bool = True, eye_m: Optional[Sequence[float]] = None,
+              look_at_m: Optional[Sequence[float]] = None, collapse_panels: bool = False):
+    """The default layout sent with a recording: 3D views side by side — *before* (with the
+    estimated flow arrows), *after HiMo*, and the *dynamic* points over the after cloud: the
+    estimate (yellow) and, with ``has_gt``, the GT below it (green; separate views because the two
+    masks mark the same points).
+
+    Args:
+        has_gt: the recording has ``world/ego/dynamic_gt``.
+        eye_m / look_at_m: camera position and target in the first shown frame's ego frame, metres
+            (default: behind and above the ego, looking ahead).
+        collapse_panels: hide the side and time panels (for screenshots).
+    """
+    _rerun()
+    import rerun.blueprint as rrb
+
+    eye = rrb.EyeControls3D(position=list(eye_m or (-30.0, -18.0, 26.0)),
+                            look_target=list(look_at_m or (8.0, 0.0, 0.0)), eye_up=[0.0, 0.0, 1.0])
+
+    def view3d(name: str, *entities: str):
+        return rrb.Spatial3DView(name=name, origin="/world", eye_controls=eye,
+                                 contents=["+ /world/ego", *(f"+ /world/ego/{e}" for e in entities)])
+
+    dyn = view3d("dynamic: estimate (yellow)", "after/**", "dynamic_est")
+    if has_gt:
+        dyn = rrb.Vertical(dyn, view3d("dynamic: GT (green)", "after/**", "dynamic_gt"))
+    panels = [rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+              rrb.TimePanel(state="collapsed")] if collapse_panels else []
+    return rrb.Blueprint(rrb.Horizontal(view3d("before (input) + estimated flow", "before/**", "flow_est"),
+                                        view3d("after HiMo", "after/**"), dyn),
+                         *panels, collapse_panels=collapse_panels)
+
+
 def write_rrd(scene: Scene, result: SceneResult, path: str | os.PathLike, *,
-              frames: Optional[Sequence[int]] = None, max_arrows: int = 2000) -> Path:
+              frames: Optional[Sequence[int]] = None, max_arrows: int = 500,
+              layout=None) -> Path:
     """Write the Rerun recording of a result to the ``.rrd`` file ``path`` (open it with
-    ``rerun path``); returns the path."""
+    ``rerun path``), with :func:`blueprint`'s layout (or ``layout``, a ``rerun.blueprint.Blueprint``);
+    returns the path."""
     rr = _rerun()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream("himo", recording_id=f"{scene.scene_id}:{result.estimator}")
-    rec.save(str(path))
+    has_gt = any(f.gt is not None and f.gt.flow is not None for f in scene.frames)
+    rec.save(str(path), default_blueprint=layout if layout is not None else blueprint(has_gt=has_gt))
     try:
         log_rerun(scene, result, rec, frames=frames, max_arrows=max_arrows)
     finally:
@@ -348,11 +394,12 @@ def can_spawn_viewer() -> bool:
 
 
 def spawn_viewer(scene: Scene, result: SceneResult, *, frames: Optional[Sequence[int]] = None,
-                 max_arrows: int = 2000) -> None:
+                 max_arrows: int = 500) -> None:
     """Open a native Rerun viewer and stream the recording to it."""
     rr = _rerun()
     rec = rr.RecordingStream("himo", recording_id=f"{scene.scene_id}:{result.estimator}")
-    rec.spawn()
+    has_gt = any(f.gt is not None and f.gt.flow is not None for f in scene.frames)
+    rec.spawn(default_blueprint=blueprint(has_gt=has_gt))
     try:
         log_rerun(scene, result, rec, frames=frames, max_arrows=max_arrows)
     finally:

@@ -79,6 +79,8 @@ def test_lidar_names_from_the_scene_attrs(files):
     assert views.lidar_names(av2) == {1: "up", 2: "down"}
     other = Scene(frames=scene.frames[:1], sensor_period_s=0.1, attrs={"rig": "no-such-rig"})
     assert views.lidar_names(other) == {1: "LiDAR 1", 2: "LiDAR 2"}
+    assert views.scene_label(av2.__class__(frames=av2.frames, sensor_period_s=0.1,
+                                           attrs={"log_id": "7fab2350"})) == "7fab2350"
 
 
 # ------------------------------------------------------------------------------------------ PLY
@@ -150,6 +152,7 @@ def test_view_save_rrd_reads_back(files, tmp_path):
     assert positions["/world/ego/after/down"] == [int((f.lidar_id == 2).sum()) for f in (f0, f1)]
     assert positions["/world/ego/dynamic_est"] == [int(result.frames[i].dynamic.sum()) for i in (0, 1)]
     assert all(0 < n <= 300 for n in positions["/world/ego/flow_est"])
+    assert RrdReader(rrd).blueprints(), "the default layout (before | after | dynamic) is sent along"
 
 
 def test_view_without_display_saves_beside_the_result(files, tmp_path, monkeypatch):
