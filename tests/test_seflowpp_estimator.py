@@ -52,9 +52,20 @@ def make_model_files(d: Path, seed: int = 0) -> tuple[Path, Path]:
     return pt, onnx
 
 
+def session_model_files(tmp_path_factory, seed: int = 0) -> tuple[Path, Path]:
+    """:func:`make_model_files` once per test session and seed (the export takes ~15 s on a busy
+    2-core machine; tests/test_service_models.py uses the same files)."""
+    d = tmp_path_factory.getbasetemp() / f"seflowpp-model-seed{seed}"
+    pt, onnx = d / "seflowpp-test.pt", d / "seflowpp-test.onnx"
+    if not (pt.is_file() and onnx.is_file()):
+        d.mkdir(exist_ok=True)
+        make_model_files(d, seed)
+    return pt, onnx
+
+
 @pytest.fixture(scope="module")
 def model_files(tmp_path_factory):
-    return make_model_files(tmp_path_factory.mktemp("seflowpp-model"))
+    return session_model_files(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")

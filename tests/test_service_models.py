@@ -4,7 +4,9 @@ HIMO_MODEL (one line, exit status 2), and a real Redis + Celery worker whose res
 ``himo undistort --estimator seflowpp`` with the same model file.
 
 The model is a real network with seeded random weights (tests/test_seflowpp_estimator.py's
-:func:`make_model_files`), not a mock."""
+:func:`make_model_files`), not a mock. The two tests on a real Redis + Celery worker are marked
+``slow`` (a redis-server, ``himo serve`` and a worker start: ~40 s on a busy 2-core machine), like
+tests/test_service_cluster.py."""
 
 from __future__ import annotations
 
@@ -33,14 +35,14 @@ from services.api.app import create_app  # noqa: E402
 from services.config import Settings, env_help  # noqa: E402
 from services.devcluster import HIMO, REDIS, Cluster, until  # noqa: E402
 
-from .test_seflowpp_estimator import make_model_files  # noqa: E402
+from .test_seflowpp_estimator import session_model_files  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def model_files(tmp_path_factory):
-    return make_model_files(tmp_path_factory.mktemp("served-model"), seed=1)
+    return session_model_files(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -174,10 +176,10 @@ def test_worker_and_serve_refuse_to_start_on_a_corrupt_model(corrupt, tmp_path):
     env = {**os.environ, "HIMO_MODEL": str(corrupt), "HIMO_ESTIMATOR": "seflowpp", "PYTHONUNBUFFERED": "1"}
     env.pop("HIMO_REDIS_URL", None)
     url = "redis://127.0.0.1:6379/14"  # never reached: the check comes first
-    err = _one_line_exit_2([sys.executable, "-m", "services.worker.celery_app", "--redis-url", url], env)
-    assert err.startswith("himo worker: configuration error: HIMO_MODEL=") and "broken.onnx" in err
+    # (python -m services.worker.celery_app, what devcluster runs: the slow test below)
     err = _one_line_exit_2([HIMO, "worker", "--redis-url", url], env)
-    assert "himo worker: configuration error" in err and "not a readable ONNX model" in err
+    assert err.startswith("himo worker: configuration error: HIMO_MODEL=") and "broken.onnx" in err
+    assert "not a readable ONNX model" in err
     err = _one_line_exit_2([HIMO, "serve", "--port", "0", "--grpc-port", "-1"],
                            {**env, "HIMO_MODEL": str(tmp_path / "missing.onnx")})
     assert err.startswith("himo serve: configuration error: HIMO_MODEL=") and "missing.onnx" in err
