@@ -44,6 +44,7 @@ def plot(result_path: Path, output: Path, frames_spec: Optional[str], frame_idx:
     fastest objects zoomed, before above after, each with its id, class, speed and, when the file
     has ground truth, its CDE before -> after).
 
+    \b
     Example: himo plot result.h5 -o plots --frames 0,2,4
     """
     from .plots import plot_result
@@ -74,6 +75,7 @@ def view(result_path: Path, frames_spec: Optional[str], save: Optional[Path], sp
     Without --save or --spawn a viewer is opened when one can be (a display and the `rerun`
     executable), else the recording is saved beside RESULT.
 
+    \b
     Example: himo view result.h5 --frames 0-2 --save result.rrd && rerun result.rrd
     """
     from .errors import ConfigError
@@ -112,6 +114,7 @@ def export_ply_cmd(result_path: Path, output: Path, frames_spec: Optional[str], 
     (GT files), comp_dx/comp_dy/comp_dz (the correction, metres), intensity (when present) and
     red/green/blue (the LiDAR's colour). Opens in CloudCompare, MeshLab, Open3D.
 
+    \b
     Example: himo export-ply result.h5 -o ply --frames middle --which after
     """
     from .views import export_ply, select_frames

@@ -234,3 +234,15 @@ def test_bad_input_is_one_error_line(files, tmp_path, command):
         assert code == 2, (cmd, path, out)
         assert len(lines) == 1 and lines[0].startswith("error: ") and what in lines[0], out
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_panel_limits_hold_both_clouds():
+    """The Ouster plot lost 'after' points off its panel: limits now come from both clouds."""
+    from himo_lib.plots import _limits
+
+    before = np.array([[10.0, 5.0], [11.0, 5.5]])
+    after = np.array([[14.0, 4.0], [15.0, 9.0]])        # moved far, outside the before box
+    (x0, x1), (y0, y1) = _limits(before, after, margin=0.5, min_half=2.5)
+    for p in np.concatenate([before, after]):
+        assert x0 < p[0] < x1 and y0 < p[1] < y1
+    assert x1 - x0 == pytest.approx(y1 - y0)            # square: equal aspect without clipping
