@@ -133,12 +133,15 @@ def test_a_deployment_without_a_model(monkeypatch, scene, tmp_path):
         assert r.status_code == 422 and "serves no seflowpp model" in r.json()["detail"], r.text
 
 
-def test_readyz_is_503_with_the_reason_while_the_model_is_not_loaded(corrupt):
+def test_readyz_is_503_with_the_reason_while_the_model_is_not_loaded(corrupt, scene):
     with TestClient(create_app(Settings(estimator="seflowpp", model=str(corrupt)), grpc_port=None)) as c:
         r = c.get("/readyz")
         assert r.status_code == 503
         chk = r.json()["checks"]["model"]
         assert not chk["ok"] and "broken.onnx" in chk["detail"] and "not a readable ONNX model" in chk["detail"]
+        r = c.post("/v1/undistort", content=wire.encode_scene(scene, wire.ARRAYS), headers={"content-type": wire.ARRAYS})
+        assert r.status_code == 422 and "did not load" in r.json()["detail"], r.text
+        assert c.get("/v1/models").json() == {"models": []}
 
 
 def test_settings_check_the_model(monkeypatch, model_files, tmp_path):

@@ -137,11 +137,11 @@ def _check_model_options(settings: Settings, opts: dict, field: str) -> None:
                           "locally: himo undistort SCENE.h5 -o OUT.h5 -e seflowpp -O model=PATH",
                       code="invalid_parameter")
     try:
-        served = load_served(settings)
-    except ConfigError:
-        served = None
+        served, why = load_served(settings), "this deployment serves no seflowpp model"
+    except ConfigError:  # configured but not loadable (himo serve refuses to start on it; /readyz names it)
+        served, why = None, "this deployment's seflowpp model did not load (GET /readyz says why)"
     if served is None:
-        raise Problem(422, "Invalid parameter", "this deployment serves no seflowpp model", field="estimator",
+        raise Problem(422, "Invalid parameter", why, field="estimator",
                       fix="use another estimator (GET /v1/estimators), or ask the operator to set HIMO_MODEL",
                       code="invalid_parameter")
     device = str(served.flow_model.info.device).lower()  # a torch device or an ORT execution provider
