@@ -69,20 +69,21 @@ class ParityReport:
 
 def scene_windows(scene, indices: Sequence[int] | None = None, *, max_points: int | None = None,
                   seed: int = 0) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
-    """3-frame windows (pch1 = i−1, pc0 = i, pc1 = i+1) of a :class:`~himo_lib.types.Scene`, as
+    """3-frame windows (pch1 = i−1, pc0 = i, pc1 = i+1; at i = 0 pch1 is a copy of pc0, as the
+    reference's loader clamps it) of a :class:`~himo_lib.types.Scene`, as
     the network wants them: ground removed (the frames' ``ground_mask``, kept as is when a frame
     has none), pc0 and pch1 moved into pc1's ego frame with ``ego_next_T_ego``.
 
-    indices: the pc0 frames (default: every frame with both neighbours). ``max_points`` keeps a
+    indices: the pc0 frames (default: every frame with both neighbours; [0] for a 2-frame scene). ``max_points`` keeps a
     seeded random subset of each frame (small test windows). Returns [(name, pc0, pc1, pch1)],
     float32 (N, 3) metres.
     """
     frames = scene.frames
-    if len(frames) < 3:
-        raise InputError("scene.frames", f"{len(frames)} frames; a window needs 3",
-                         "pass a scene with at least 3 frames")
+    if len(frames) < 2:
+        raise InputError("scene.frames", f"{len(frames)} frame(s); a window needs pc0 and pc1",
+                         "pass a scene with at least 2 frames")
     if indices is None:
-        indices = range(1, len(frames) - 1)
+        indices = range(1, len(frames) - 1) if len(frames) >= 3 else [0]
     rng = np.random.default_rng(seed)
 
     def ground_free(k: int) -> np.ndarray:
@@ -97,14 +98,16 @@ def scene_windows(scene, indices: Sequence[int] | None = None, *, max_points: in
 
     out = []
     for i in indices:
-        if not 1 <= i <= len(frames) - 2:
-            raise InputError("indices", f"frame {i} has no previous and next frame",
-                             f"use 1 … {len(frames) - 2}")
+        if not 0 <= i <= len(frames) - 2:
+            raise InputError("indices", f"frame {i} has no next frame", f"use 0 … {len(frames) - 2}")
         t10 = np.asarray(frames[i].ego_next_T_ego, np.float64)        # T(1 ← 0)
-        t0h = np.asarray(frames[i - 1].ego_next_T_ego, np.float64)    # T(0 ← h)
         pc0 = move(ground_free(i), t10)
         pc1 = ground_free(i + 1).astype(np.float32)
-        pch1 = move(ground_free(i - 1), t10 @ t0h)
+        if i == 0:  # the reference clamps the past index at a scene's start: pch1 = pc0
+            pch1 = pc0.copy()
+        else:
+            t0h = np.asarray(frames[i - 1].ego_next_T_ego, np.float64)    # T(0 ← h)
+            pch1 = move(ground_free(i - 1), t10 @ t0h)
         out.append((f"{scene.scene_id}/{i}", pc0, pc1, pch1))
     return out
 
