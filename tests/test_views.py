@@ -246,3 +246,19 @@ def test_panel_limits_hold_both_clouds():
     for p in np.concatenate([before, after]):
         assert x0 < p[0] < x1 and y0 < p[1] < y1
     assert x1 - x0 == pytest.approx(y1 - y0)            # square: equal aspect without clipping
+
+
+def test_a_result_file_missing_a_frame_s_result_is_an_input_error(files, tmp_path):
+    import shutil
+
+    import h5py
+
+    _, _, result_path = files
+    partial = tmp_path / "partial.h5"
+    shutil.copyfile(result_path, partial)
+    with h5py.File(partial, "r+") as f:
+        del f[sorted(f.keys())[-1]]["comp_dis"]
+    with pytest.raises(InputError, match="has no 'comp_dis'"):
+        read_scene_result(partial)
+    code, out = _run("export-ply", partial, "-o", tmp_path / "ply")
+    assert code == 2 and "comp_dis" in out

@@ -454,6 +454,12 @@ def read_scene_result(path: str | os.PathLike) -> tuple[Scene, SceneResult]:
         dyn = read_result_arrays(path, "dynamic_est")
     except HimoError:
         dyn = {}
+    for name, per_frame in arrays.items():
+        missing = [f.key for f in scene.frames if f.key not in per_frame]
+        if missing:
+            raise InputError(str(path), f"frame {missing[0]} has no {name!r} ({len(missing)} of "
+                             f"{len(scene)} frames lack it)",
+                             "pass a complete result file of `himo undistort` (or the service)")
     frames = tuple(FrameResult(key=f.key, points_undistorted=arrays["lidar_undistorted"][f.key],
                                comp_dis=arrays["comp_dis"][f.key], flow_est=arrays["flow_est"][f.key],
                                dynamic=dyn.get(f.key)) for f in scene.frames)
