@@ -80,7 +80,7 @@ def test_index_maps_and_ground(sim3):
                             (ni.indexh, sim3.frames[0], ni.pch1)):
         assert idx.dtype == np.int64 and np.all(np.diff(idx) > 0)  # point order kept
         assert not frame.ground_mask[idx].any()
-        assert np.array_equal(np.sort(idx), np.flatnonzero(~frame.ground_mask)) or pts.shape[0] < idx.size + 1
+        np.testing.assert_array_equal(idx, np.flatnonzero(~frame.ground_mask))  # no crop: every non-ground point
         assert pts.dtype == np.float32 and pts.shape == (idx.size, 3)
     # without a stored mask the grid fit is used; an explicit mask is honoured
     g = np.zeros(sim3.frames[1].num_points, bool)
@@ -212,7 +212,7 @@ def _tiny_run(labeled, run_dir, epochs, *, resume=False, val=()):
 
     s = TrainSettings(epochs=epochs, batch_size=2, lr=1e-3, step_size=1, gamma=0.5)
     return train([labeled], run_dir, s, resume=resume, device="cpu", threads=2, progress=False,
-                 model_config=tiny_config(), val=val)
+                 model_config=tiny_config(), val=val, plot=False)
 
 
 def test_same_seed_same_weights_and_resume_equals_uninterrupted(labeled, tmp_path):

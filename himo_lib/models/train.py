@@ -328,7 +328,7 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
           resume: bool = False, device: str = "auto", threads: Optional[int] = None,
           progress: bool = True, command: str = "",
           on_iteration: Optional[Callable[[int, float], None]] = None,
-          model_config: Optional[ModelConfig] = None) -> TrainResult:
+          model_config: Optional[ModelConfig] = None, plot: bool = True) -> TrainResult:
     """Train (or, with ``resume``, continue) a SeFlow++ run in ``run_dir`` (module doc).
 
     Args:
@@ -345,6 +345,7 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
         on_iteration: called as ``on_iteration(iteration, loss)`` after each step (tests).
         model_config: a network configuration instead of ``settings.preset``'s (small test
             networks); recorded in the model file, and a resumed run keeps its own.
+        plot: write ``loss.png`` after each epoch (~1 s).
     Raises:
         InputError: no or unlabelled scenes, a scene without poses, a run folder holding another
             run, nothing to resume, scenes that differ from the resumed run's.
@@ -355,167 +356,174 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
     settings = settings or TrainSettings()
     _check_run_dir(run_dir, resume)
     dev = _device(device)
+    prev = (torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled(),
+            torch.get_num_threads())
     _deterministic(dev, threads)
-
-    state = None
-    meta_prev: dict = {}
-    if resume:
-        state = torch.load(run_dir / "last.state.pt", map_location="cpu", weights_only=True) \
-            if (run_dir / "last.state.pt").is_file() else None
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            raise InputError(str(run_dir / "last.state.pt"), "is missing or not a himo training state",
-                             "start a new run in another -o RUN_DIR")
-        saved = TrainSettings.from_dict(json.loads(state["settings"]))
-        step = saved.scheduler_step
-        settings = replace(saved, epochs=settings.epochs, step_size=step)
-        if settings.epochs < int(state["epochs_done"]):
-            raise InputError("epochs", f"is {settings.epochs}, but the run already did {int(state['epochs_done'])}",
-                             "pass --epochs at least the epochs done to extend the run")
-        run_scenes = json.loads(state["scenes"])
-        given = _load_scenes(scenes, "training")
-        if given and [r["sha256"] for r in _scene_records(given)] != [r["sha256"] for r in run_scenes]:
-            raise InputError("scenes", "differ from the resumed run's "
-                             f"({', '.join(r['name'] for r in run_scenes)})",
-                             "pass the run's own scenes (or none) with --resume, or start a new run")
-        if not given:
-            base = [Path(p) for p in json.loads(state["scene_paths"])]
-            given = _load_scenes(base, "training")
-        paths = given
-    else:
-        paths = _load_scenes(scenes, "training")
-        if not paths:
-            raise InputError("scenes", "no training scenes given", "pass at least one auto-labelled .h5 scene")
-    val_paths = _load_scenes(val, "validation")
-
-    config = model_config if model_config is not None else get_preset(settings.preset)
-    if resume:
-        loaded, meta_prev = load_model(run_dir / "last.pt", map_location="cpu")
-        config = loaded.config
-    records = _scene_records(paths)
-    dataset = WindowDataset(paths, config, max_windows=settings.max_windows, seed=settings.seed,
-                            augment=settings.augment, progress=progress)
-    val_scenes = _val_scenes(val_paths)
-    run_dir.mkdir(parents=True, exist_ok=True)
-
-    torch.manual_seed(settings.seed)
-    model = DeFlowPP(config).to(dev)
-    optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=settings.scheduler_step, gamma=settings.gamma)
-    loss_fn = SeFlowPPLoss()
-    start_epoch, iteration, wall_before = 0, 0, 0.0
-    best = {"metric": None, "value": None, "epoch": None}
-    rows = []
-    if resume and state is not None:
-        if int(meta_prev.get("epochs_done", -1)) != int(state["epochs_done"]):
-            raise InputError(str(run_dir), f"last.pt ({meta_prev.get('epochs_done')} epochs) and last.state.pt "
-                             f"({state['epochs_done']} epochs) disagree", "start a new run in another -o RUN_DIR")
-        model.load_state_dict(loaded.state_dict())
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        torch.set_rng_state(state["torch_rng"])
-        start_epoch, iteration = int(state["epochs_done"]), int(state["iteration"])
-        wall_before = float(state["wall_time_s"])
-        best = json.loads(state["best"])
-        rows = [r for r in _read_log(run_dir / "log.csv") if int(r["epoch"]) <= start_epoch]
-    log_path = run_dir / "log.csv"
-    _write_log(log_path, rows)
-
-    none_cde, none_mpe = validate_none(val_scenes) if val_scenes else (None, None)
-    bar = None
-    n_iter_epoch = math.ceil(len(dataset) / settings.batch_size)
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n_iter_epoch * (settings.epochs - start_epoch), unit="it", desc="train",
-                   dynamic_ncols=True)
-    epochs_out: list[dict] = []
-    iter_times: list[float] = []
     try:
-        for epoch in range(start_epoch, settings.epochs):
-            model.train()
-            order = dataset.epoch_order(epoch)
-            sums = {k: [] for k in ("loss", *TERMS)}
-            t_epoch = time.perf_counter()
-            for b0 in range(0, len(order), settings.batch_size):
-                t_it = time.perf_counter()
-                batch = [dataset.item(int(i), epoch) for i in order[b0:b0 + settings.batch_size]]
-                samples, inputs = _samples(batch, dev)
-                flows = model.forward_batch(inputs)
-                total, values = loss_fn(samples, flows)
-                optimizer.zero_grad(set_to_none=True)
-                total.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
-                optimizer.step()
-                iteration += 1
-                dt = time.perf_counter() - t_it
-                iter_times.append(dt)
-                loss_v = float(total.detach())
-                if not math.isfinite(loss_v):
-                    raise InputError("loss", f"is {loss_v} at iteration {iteration}",
-                                     "lower --lr, or check the scenes' labels and poses")
-                sums["loss"].append(loss_v)
-                for k in TERMS:
-                    sums[k].append(values[k])
-                row = {"kind": "train", "epoch": epoch + 1, "iteration": iteration, "loss": _fmt(loss_v),
-                       **{k: _fmt(values[k]) for k in TERMS}, "lr": _fmt(optimizer.param_groups[0]["lr"]),
-                       "windows_per_s": _fmt(len(batch) / dt), "seconds": _fmt(dt)}
-                rows.append(row)
-                _append_log(log_path, row)
-                if bar is not None:
-                    bar.update(1)
-                    bar.set_postfix(epoch=epoch + 1, loss=f"{loss_v:.4f}", win_s=f"{len(batch) / dt:.2f}")
-                if on_iteration is not None:
-                    on_iteration(iteration, loss_v)
-            lr_epoch = optimizer.param_groups[0]["lr"]
-            scheduler.step()
-            t_train = time.perf_counter() - t_epoch
-            cde, mpe = validate(model, val_scenes) if val_scenes else (None, None)
-            means = {k: (float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")) for k, v in sums.items()}
-            ep_row = {"kind": "epoch", "epoch": epoch + 1, "iteration": iteration,
-                      **{k: _fmt(means[k]) for k in ("loss", *TERMS)}, "lr": _fmt(lr_epoch),
-                      "windows_per_s": _fmt(len(order) / t_train), "seconds": _fmt(t_train),
-                      "val_cde": _fmt(cde), "val_mpe": _fmt(mpe), "val_cde_none": _fmt(none_cde),
-                      "val_mpe_none": _fmt(none_mpe)}
-            rows.append(ep_row)
-            _append_log(log_path, ep_row)
-            epochs_out.append(ep_row)
-            metric, value = ("val_mpe", mpe) if val_scenes else ("train_loss", means["loss"])
-            improved = value is not None and math.isfinite(value) and (best["value"] is None or value < best["value"])
-            if improved:
-                best = {"metric": metric, "value": value, "epoch": epoch + 1}
-            wall = wall_before + time.perf_counter() - t_start
-            history = list(meta_prev.get("history", [])) + [
-                {"epoch": epoch + 1, "loss": means["loss"] if math.isfinite(means["loss"]) else None,
-                 "val_cde": cde, "val_mpe": mpe}]
-            meta_prev = {**meta_prev, "history": history}
-            meta = {"preset": config.preset, "seed": settings.seed, "command": command,
-                    "training_scenes": records, "validation_scenes": _scene_records(val_paths),
-                    "epochs_done": epoch + 1, "iterations": iteration, "wall_time_s": wall,
-                    "settings": settings.to_dict(), "history": history,
-                    "val_none": {"cde": none_cde, "mpe": none_mpe}, "best": best,
-                    "machine": f"{platform.machine()} {os.cpu_count()} cores, torch {torch.__version__}, {dev.type}"}
-            state_out = {"format": STATE_FORMAT, "epochs_done": epoch + 1, "iteration": iteration,
-                         "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                         "torch_rng": torch.get_rng_state(), "wall_time_s": wall,
-                         "settings": json.dumps(settings.to_dict()), "scenes": json.dumps(records),
-                         "scene_paths": json.dumps([str(p.resolve()) for p in paths]),
-                         "best": json.dumps(best)}
-            tmp = run_dir / "last.state.pt.tmp"
-            torch.save(state_out, tmp)
-            os.replace(tmp, run_dir / "last.state.pt")
-            save_model(run_dir / "last.pt", model, meta=meta)
-            if improved:
-                save_model(run_dir / "best.pt", model, meta=meta)
-            try:
-                plot_log(log_path, run_dir / "loss.png")
-            except Exception as exc:  # noqa: BLE001  (a plot must never end a training run)
-                log.warning("loss.png not written: %s", exc)
-            log.info("epoch %d: loss %.4f val CDE %s MPE %s (none: %s / %s)", epoch + 1, means["loss"], cde, mpe,
-                     none_cde, none_mpe)
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = wall_before + time.perf_counter() - t_start
-    return TrainResult(run_dir=run_dir, epochs_done=settings.epochs, iterations=iteration, wall_time_s=wall,
-                       epochs=epochs_out, best_epoch=best.get("epoch"), best_metric=best.get("metric"),
-                       seconds_per_iteration=float(np.median(iter_times)) if iter_times else None)
+
+        state = None
+        meta_prev: dict = {}
+        if resume:
+            state = torch.load(run_dir / "last.state.pt", map_location="cpu", weights_only=True) \
+                if (run_dir / "last.state.pt").is_file() else None
+            if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+                raise InputError(str(run_dir / "last.state.pt"), "is missing or not a himo training state",
+                                 "start a new run in another -o RUN_DIR")
+            saved = TrainSettings.from_dict(json.loads(state["settings"]))
+            step = saved.scheduler_step
+            settings = replace(saved, epochs=settings.epochs, step_size=step)
+            if settings.epochs < int(state["epochs_done"]):
+                raise InputError("epochs", f"is {settings.epochs}, but the run already did {int(state['epochs_done'])}",
+                                 "pass --epochs at least the epochs done to extend the run")
+            run_scenes = json.loads(state["scenes"])
+            given = _load_scenes(scenes, "training")
+            if given and [r["sha256"] for r in _scene_records(given)] != [r["sha256"] for r in run_scenes]:
+                raise InputError("scenes", "differ from the resumed run's "
+                                 f"({', '.join(r['name'] for r in run_scenes)})",
+                                 "pass the run's own scenes (or none) with --resume, or start a new run")
+            if not given:
+                base = [Path(p) for p in json.loads(state["scene_paths"])]
+                given = _load_scenes(base, "training")
+            paths = given
+        else:
+            paths = _load_scenes(scenes, "training")
+            if not paths:
+                raise InputError("scenes", "no training scenes given", "pass at least one auto-labelled .h5 scene")
+        val_paths = _load_scenes(val, "validation")
+
+        config = model_config if model_config is not None else get_preset(settings.preset)
+        if resume:
+            loaded, meta_prev = load_model(run_dir / "last.pt", map_location="cpu")
+            config = loaded.config
+        records = _scene_records(paths)
+        dataset = WindowDataset(paths, config, max_windows=settings.max_windows, seed=settings.seed,
+                                augment=settings.augment, progress=progress)
+        val_scenes = _val_scenes(val_paths)
+        run_dir.mkdir(parents=True, exist_ok=True)
+
+        torch.manual_seed(settings.seed)
+        model = DeFlowPP(config).to(dev)
+        optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr)
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=settings.scheduler_step, gamma=settings.gamma)
+        loss_fn = SeFlowPPLoss()
+        start_epoch, iteration, wall_before = 0, 0, 0.0
+        best = {"metric": None, "value": None, "epoch": None}
+        rows = []
+        if resume and state is not None:
+            if int(meta_prev.get("epochs_done", -1)) != int(state["epochs_done"]):
+                raise InputError(str(run_dir), f"last.pt ({meta_prev.get('epochs_done')} epochs) and last.state.pt "
+                                 f"({state['epochs_done']} epochs) disagree", "start a new run in another -o RUN_DIR")
+            model.load_state_dict(loaded.state_dict())
+            optimizer.load_state_dict(state["optimizer"])
+            scheduler.load_state_dict(state["scheduler"])
+            torch.set_rng_state(state["torch_rng"])
+            start_epoch, iteration = int(state["epochs_done"]), int(state["iteration"])
+            wall_before = float(state["wall_time_s"])
+            best = json.loads(state["best"])
+            rows = [r for r in _read_log(run_dir / "log.csv") if int(r["epoch"]) <= start_epoch]
+        log_path = run_dir / "log.csv"
+        _write_log(log_path, rows)
+
+        none_cde, none_mpe = validate_none(val_scenes) if val_scenes else (None, None)
+        bar = None
+        n_iter_epoch = math.ceil(len(dataset) / settings.batch_size)
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=n_iter_epoch * (settings.epochs - start_epoch), unit="it", desc="train",
+                       dynamic_ncols=True)
+        epochs_out: list[dict] = []
+        iter_times: list[float] = []
+        try:
+            for epoch in range(start_epoch, settings.epochs):
+                model.train()
+                order = dataset.epoch_order(epoch)
+                sums = {k: [] for k in ("loss", *TERMS)}
+                t_epoch = time.perf_counter()
+                for b0 in range(0, len(order), settings.batch_size):
+                    t_it = time.perf_counter()
+                    batch = [dataset.item(int(i), epoch) for i in order[b0:b0 + settings.batch_size]]
+                    samples, inputs = _samples(batch, dev)
+                    flows = model.forward_batch(inputs)
+                    total, values = loss_fn(samples, flows)
+                    optimizer.zero_grad(set_to_none=True)
+                    total.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), settings.grad_clip)
+                    optimizer.step()
+                    iteration += 1
+                    dt = time.perf_counter() - t_it
+                    iter_times.append(dt)
+                    loss_v = float(total.detach())
+                    if not math.isfinite(loss_v):
+                        raise InputError("loss", f"is {loss_v} at iteration {iteration}",
+                                         "lower --lr, or check the scenes' labels and poses")
+                    sums["loss"].append(loss_v)
+                    for k in TERMS:
+                        sums[k].append(values[k])
+                    row = {"kind": "train", "epoch": epoch + 1, "iteration": iteration, "loss": _fmt(loss_v),
+                           **{k: _fmt(values[k]) for k in TERMS}, "lr": _fmt(optimizer.param_groups[0]["lr"]),
+                           "windows_per_s": _fmt(len(batch) / dt), "seconds": _fmt(dt)}
+                    rows.append(row)
+                    _append_log(log_path, row)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(epoch=epoch + 1, loss=f"{loss_v:.4f}", win_s=f"{len(batch) / dt:.2f}")
+                    if on_iteration is not None:
+                        on_iteration(iteration, loss_v)
+                lr_epoch = optimizer.param_groups[0]["lr"]
+                scheduler.step()
+                t_train = time.perf_counter() - t_epoch
+                cde, mpe = validate(model, val_scenes) if val_scenes else (None, None)
+                means = {k: (float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")) for k, v in sums.items()}
+                ep_row = {"kind": "epoch", "epoch": epoch + 1, "iteration": iteration,
+                          **{k: _fmt(means[k]) for k in ("loss", *TERMS)}, "lr": _fmt(lr_epoch),
+                          "windows_per_s": _fmt(len(order) / t_train), "seconds": _fmt(t_train),
+                          "val_cde": _fmt(cde), "val_mpe": _fmt(mpe), "val_cde_none": _fmt(none_cde),
+                          "val_mpe_none": _fmt(none_mpe)}
+                rows.append(ep_row)
+                _append_log(log_path, ep_row)
+                epochs_out.append(ep_row)
+                metric, value = ("val_mpe", mpe) if val_scenes else ("train_loss", means["loss"])
+                improved = value is not None and math.isfinite(value) and (best["value"] is None or value < best["value"])
+                if improved:
+                    best = {"metric": metric, "value": value, "epoch": epoch + 1}
+                wall = wall_before + time.perf_counter() - t_start
+                history = list(meta_prev.get("history", [])) + [
+                    {"epoch": epoch + 1, "loss": means["loss"] if math.isfinite(means["loss"]) else None,
+                     "val_cde": cde, "val_mpe": mpe}]
+                meta_prev = {**meta_prev, "history": history}
+                meta = {"preset": config.preset, "seed": settings.seed, "command": command,
+                        "training_scenes": records, "validation_scenes": _scene_records(val_paths),
+                        "epochs_done": epoch + 1, "iterations": iteration, "wall_time_s": wall,
+                        "settings": settings.to_dict(), "history": history,
+                        "val_none": {"cde": none_cde, "mpe": none_mpe}, "best": best,
+                        "machine": f"{platform.machine()} {os.cpu_count()} cores, torch {torch.__version__}, {dev.type}"}
+                state_out = {"format": STATE_FORMAT, "epochs_done": epoch + 1, "iteration": iteration,
+                             "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                             "torch_rng": torch.get_rng_state(), "wall_time_s": wall,
+                             "settings": json.dumps(settings.to_dict()), "scenes": json.dumps(records),
+                             "scene_paths": json.dumps([str(p.resolve()) for p in paths]),
+                             "best": json.dumps(best)}
+                tmp = run_dir / "last.state.pt.tmp"
+                torch.save(state_out, tmp)
+                os.replace(tmp, run_dir / "last.state.pt")
+                save_model(run_dir / "last.pt", model, meta=meta)
+                if improved:
+                    save_model(run_dir / "best.pt", model, meta=meta)
+                try:
+                    if plot:
+                        plot_log(log_path, run_dir / "loss.png")
+                except Exception as exc:  # noqa: BLE001  (a plot must never end a training run)
+                    log.warning("loss.png not written: %s", exc)
+                log.info("epoch %d: loss %.4f val CDE %s MPE %s (none: %s / %s)", epoch + 1, means["loss"], cde, mpe,
+                         none_cde, none_mpe)
+        finally:
+            if bar is not None:
+                bar.close()
+        wall = wall_before + time.perf_counter() - t_start
+        return TrainResult(run_dir=run_dir, epochs_done=settings.epochs, iterations=iteration, wall_time_s=wall,
+                           epochs=epochs_out, best_epoch=best.get("epoch"), best_metric=best.get("metric"),
+                           seconds_per_iteration=float(np.median(iter_times)) if iter_times else None)
+    finally:  # the process's torch settings as they were (tests and library callers share them)
+        torch.use_deterministic_algorithms(prev[0], warn_only=prev[1])
+        torch.set_num_threads(prev[2])
