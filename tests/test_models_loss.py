@@ -181,6 +181,18 @@ def test_kdtree_and_brute_force_agree():
     torch.testing.assert_close(res["kdtree"][2], res["brute"][2], rtol=1e-5, atol=1e-7)
 
 
+def test_bounded_search_marks_far_points():
+    rng = np.random.default_rng(4)
+    a = t(rng.uniform(-20, 20, (300, 3)))
+    b = t(rng.uniform(-20, 20, (250, 3)))
+    true = torch.cdist(a.double(), b.double()).min(dim=1).values.numpy()
+    assert (true > 2.0).any() and (true < 2.0).any()
+    for m in ("kdtree", "brute"):
+        idx = nearest_index(a, b, method=m, max_dist=2.0).numpy()
+        np.testing.assert_array_equal(idx < 0, true >= 2.0)
+        np.testing.assert_array_equal(idx[idx >= 0], nearest_index(a, b, method=m).numpy()[idx >= 0])
+
+
 def test_chamfer_gradient_is_the_analytic_one():
     rng = np.random.default_rng(5)
     a = torch.as_tensor(rng.uniform(-1, 1, (30, 3)), dtype=torch.float64).requires_grad_(True)

@@ -268,6 +268,8 @@ def test_cli_errors(labeled, tmp_path, sim3):
     assert res.exit_code == 2 and "pose" in res.output
     res = runner.invoke(main, ["train", str(labeled), "-o", str(tmp_path / "r3"), "--resume", "--no-progress"])
     assert res.exit_code == 2 and "no run to resume" in res.output
+    res = runner.invoke(main, ["train", str(labeled), "-o", str(tmp_path / "r6"), "--lr", "-1", "--no-progress"])
+    assert res.exit_code == 2 and "lr" in res.output
     res = runner.invoke(main, ["train", str(tmp_path / "missing.h5"), "-o", str(tmp_path / "r4"), "--no-progress"])
     assert res.exit_code == 2 and "missing.h5" in res.output
     no_gt = write_scene(type(sim3)(frames=tuple(f.with_(gt=None) for f in sim3.frames),
