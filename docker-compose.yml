@@ -117,6 +117,7 @@ services:
       context: .
       dockerfile: deploy/Dockerfile.worker
       args:
+        HIMO_EXTRAS: "service,torch"
         TORCH_INDEX_URL: ""
     image: himo-worker-gpu:0.2.0
     command: ["himo", "worker", "--queues", "himo.flow", "--concurrency", "1"]

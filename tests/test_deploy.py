@@ -1020,7 +1020,7 @@ def test_docker_compose_config():
 # --------------------------------------------------------------------------- Dockerfiles
 
 @pytest.mark.parametrize("name,extras", [("Dockerfile.api", ["service"]),
-                                         ("Dockerfile.worker", ["service", "torch"])])
+                                         ("Dockerfile.worker", ["service"])])
 def test_dockerfile(name, extras):
     df = _dockerfile(name)
     args = dict(a.split("=", 1) for a in _instr(df, "ARG") if "=" in a)
@@ -1037,10 +1037,17 @@ def test_dockerfile(name, extras):
     assert last_user_idx > max(runs), "USER must come after the last RUN"
 
     spec = f".[{','.join(extras)}]"
-    pip = [r for r in _instr(df, "RUN") if f"'{spec}'" in r]
+    if "HIMO_EXTRAS" in args:  # the extras are a build argument; its default is the image's
+        assert args["HIMO_EXTRAS"] == ",".join(extras)
+        pip = [r for r in _instr(df, "RUN") if '".[${HIMO_EXTRAS}]"' in r]
+    else:
+        pip = [r for r in _instr(df, "RUN") if f"'{spec}'" in r]
     assert pip and "pip install --no-cache-dir" in pip[0], f"no pip install --no-cache-dir '{spec}'"
     optional = _pyproject()["project"]["optional-dependencies"]
     assert set(extras) <= set(optional), "the Dockerfile names an extra pyproject.toml lacks"
+    # the default images carry no torch: ONNX Runtime (in 'service') serves the SeFlow++ model
+    assert "torch" not in extras and any(d.startswith("himo[infer]") for d in optional["service"])
+    assert any(d.startswith("onnxruntime") for d in optional["infer"])
 
     cmd = json.loads(_instr(df, "CMD")[-1])
     assert cmd[0] == "himo"
@@ -1060,6 +1067,7 @@ def test_dockerfile(name, extras):
         assert pinned and f"torch=={pinned.group(1)}" == torch_pin, \
             f"the CPU torch install ({pinned and pinned.group(0)}) drifted from pyproject ({torch_pin})"
         assert "TORCH_INDEX_URL" in args, "the GPU variant is selected with --build-arg TORCH_INDEX_URL="
+        assert "*,torch,*)" in " ".join(_instr(df, "RUN")), "torch is installed only when HIMO_EXTRAS names it"
 
 
 def test_dockerignore_keeps_what_the_build_needs():

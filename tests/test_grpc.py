@@ -456,6 +456,15 @@ def test_stream_cli_writes_result(tmp_path, target, scene):
     got = read_result_arrays(out, "lidar_undistorted")
     for ref in _causal_reference(short, "gt"):
         np.testing.assert_array_equal(got[ref.key], ref.points_undistorted)
+    from himo_lib.estimators import REGISTRY
+    from himo_lib.io.h5 import result_estimator
+
+    assert result_estimator(out) == "gt"
+    # no --estimator: the result names the estimator the server ran (its default), not a placeholder
+    out2 = tmp_path / "out2.h5"
+    r = CliRunner().invoke(stream, [str(src), "-o", str(out2), "--target", target, "--mode", "causal"])
+    assert r.exit_code == 0, r.output
+    assert result_estimator(out2) in REGISTRY
     for args in ([str(tmp_path / "missing.h5"), "-o", str(out), "--target", target],
                  [str(src), "-o", str(out), "--target", _free_port_target(), "--connect-timeout", "0.2",
                   "--reconnects", "0"]):

@@ -186,6 +186,7 @@ def test_idempotency_key_returns_the_same_job_and_409_on_a_different_body(client
     [t.start() for t in ts]
     [t.join() for t in ts]
     assert len({i for _, i in ids}) == 1 and sorted(s for s, _ in ids) == [200, 200, 200, 200, 202]
+    assert client.get(f"/v1/jobs/{ids[0][1]}").json()["kind"] == "upload"  # one uploaded scene, not a batch
     other = wire.encode_scene(type(scene)(frames=scene.frames[:2], sensor_period_s=scene.sensor_period_s), wire.ARRAYS)
     r = client.post("/v1/jobs", content=other, headers={"content-type": wire.ARRAYS, "idempotency-key": "k-1"})
     assert r.status_code == 409 and r.json()["field"] == "Idempotency-Key"
@@ -222,6 +223,7 @@ def test_batch_job_over_a_directory(tmp_path, scene):
         r = c.post("/v1/jobs", json={"source": f"file://{tmp_path}", "estimator": "rigid"})
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
+        assert c.get(f"/v1/jobs/{jid}").json()["kind"] == "batch"
         for _ in range(600):
             j = c.get(f"/v1/jobs/{jid}").json()
             if j["state"] in ("succeeded", "failed"):

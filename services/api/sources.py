@@ -37,7 +37,8 @@ from himo_lib.metrics import PRESETS
 
 from ..config import QUEUE_AUTOLABEL, Settings
 from ..decode import DecodeFailure
-from ..jobs.model import TASK_AUTOLABEL, TASK_UNDISTORT, TASKS, ItemView, digest, job_view, new_job, task_of
+from ..jobs.model import (KIND_BATCH, TASK_AUTOLABEL, TASK_UNDISTORT, TASKS, ItemView, digest, job_view, new_job,
+                          task_of)
 from ..store import TERMINAL, BlobBudgetExceeded, IdempotencyConflict
 from .deps import ANONYMOUS, Dispatcher, Services, owner
 from .metrics import ApiMetrics
@@ -363,7 +364,7 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
     await run_in_threadpool(shed_if_full, svc.settings, svc.dispatcher, svc.metrics)
     await run_in_threadpool(require_consumers, svc.dispatcher, svc.metrics, task)
     fingerprint = digest([it["digest"] for it in items], params)
-    job, created = await run_in_threadpool(create_job, svc, "batch", items, params, fingerprint,
+    job, created = await run_in_threadpool(create_job, svc, KIND_BATCH, items, params, fingerprint,
                                            idempotency_key(request), owner(request))
     return accepted(request, job, created)
 

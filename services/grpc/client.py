@@ -60,6 +60,8 @@ class StreamedFrame:
         compute_s / queue_s / server_s: server timings (library compute, queue wait, receive→send).
         prev_seq / next_seq: neighbours used by the server's window (-1 = none).
         attempt: 0 for the first connection, +1 per reconnect.
+        estimator: the session's estimator as the server names it (its default resolved), "" from
+            a server older than the field.
     """
 
     seq: int
@@ -73,6 +75,7 @@ class StreamedFrame:
     prev_seq: int
     next_seq: int
     attempt: int
+    estimator: str = ""
 
 
 def tls_credentials(ca: Optional[str] = None, cert: Optional[str] = None,
@@ -303,6 +306,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                 if kind == "credit":
                     c = resp.credit
                     sender.set_grant(c.credit_until_seq)
+                    state["estimator"] = c.estimator or state.get("estimator", "")
                     if thread is None:
                         state["confirmed"] = True
                         thread = threading.Thread(target=send_frames, args=(c.next_expected_seq,),
@@ -321,7 +325,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                         capture_latency_s=(now - due(r.seq)) if realtime else float("nan"),
                         compute_s=r.timings.compute_s, queue_s=r.timings.queue_s,
                         server_s=r.timings.server_s, prev_seq=r.prev_seq, next_seq=r.next_seq,
-                        attempt=attempt)
+                        attempt=attempt, estimator=state.get("estimator", ""))
                     state["last"] = r.seq
                     first_send.pop(r.seq - 1, None)
                     yield item

@@ -116,7 +116,8 @@ class Session:
         return pb.StreamResponse(credit=pb.Credit(
             session_id=self.sid, highest_received_seq=self.highest_received,
             next_expected_seq=self.highest_received + 1, acked_result_seq=self.acked,
-            credit_until_seq=self.credit_until, credit_window=self.credit, resumed=resumed))
+            credit_until_seq=self.credit_until, credit_window=self.credit, resumed=resumed,
+            estimator=self.estimator_name))
 
     def check_owner(self, att: Attachment) -> None:
         if self.attachment is not att:

@@ -90,7 +90,8 @@ def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: boo
                                tls_server_name=tls_server_name):
             items.append(it)
         wall = time.perf_counter() - t0
-        result = SceneResult(scene_id=scene.scene_id, estimator=estimator or "server-default",
+        named = next((i.estimator for i in items if i.estimator), "")  # the server's own name for it
+        result = SceneResult(scene_id=scene.scene_id, estimator=named or estimator or "server-default",
                              sensor_period_s=scene.sensor_period_s,
                              frames=tuple(i.result for i in items),
                              timings_s={"per_frame": [i.compute_s for i in items],

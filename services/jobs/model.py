@@ -28,6 +28,10 @@ from himo_lib.errors import ConfigError, InputError
 from ..config import QUEUE_AUTOLABEL, QUEUE_CPU, QUEUE_FLOW
 
 TASK_UNDISTORT, TASK_AUTOLABEL = "undistort", "autolabel"
+#: how a job was submitted (its public ``kind``): POST /v1/undistort (answered in the request when
+#: it finishes in time), one uploaded scene to POST /v1/jobs, or server-side paths (``source``)
+KIND_SYNC, KIND_UPLOAD, KIND_BATCH = "sync", "upload", "batch"
+KINDS = (KIND_SYNC, KIND_UPLOAD, KIND_BATCH)
 TASKS = (TASK_UNDISTORT, TASK_AUTOLABEL)
 STAGES = ("ground", "flow", "compensate", "metrics")  # the undistort pipeline
 TASK_STAGES = {TASK_UNDISTORT: STAGES, TASK_AUTOLABEL: ("autolabel",)}

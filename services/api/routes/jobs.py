@@ -22,7 +22,7 @@ from himo_lib import wire
 from himo_lib.estimators import DESCRIPTIONS, REGISTRY
 
 from ...config import Settings
-from ...jobs.model import TASK_AUTOLABEL, TASK_UNDISTORT, job_view
+from ...jobs.model import KIND_UPLOAD, TASK_AUTOLABEL, TASK_UNDISTORT, job_view
 from ...store import Store
 from ..deps import ANONYMOUS, Services, get_services, get_settings, get_store, owner, require_key
 from ..problems import Problem
@@ -91,7 +91,7 @@ async def submit_job(request: Request,
         autolabel_only(preset=preset, label_fn=label_fn)
         params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics,
                             options=option)
-    job, created = await accept_upload(request, svc, "batch", params, body, enc)
+    job, created = await accept_upload(request, svc, KIND_UPLOAD, params, body, enc)
     return accepted(request, job, created)
 
 

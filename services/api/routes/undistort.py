@@ -17,6 +17,7 @@ from himo_lib.estimators import REGISTRY
 from himo_lib.metrics import PRESETS
 
 from ...config import Settings
+from ...jobs.model import KIND_SYNC
 from ...store import TERMINAL
 from ..deps import Services, get_services, require_key
 from ..problems import Problem
@@ -58,7 +59,7 @@ def build_router(settings: Settings) -> APIRouter:
         params = job_params(svc.settings, estimator, sensor_hz, eval_preset, response_encoding(request, enc), metrics,
                             options=option)
         body = await request.body()
-        job, created = await accept_upload(request, svc, "sync", params, body, enc)
+        job, created = await accept_upload(request, svc, KIND_SYNC, params, body, enc)
         job = await _wait_done(svc, job["id"], wait)
         if job is not None and job["state"] in TERMINAL:
             return await result_response(svc, job, 0)

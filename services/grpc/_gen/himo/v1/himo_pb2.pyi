@@ -160,7 +160,7 @@ class StreamRequest(_message.Message):
     def __init__(self, header: _Optional[_Union[StreamHeader, _Mapping]] = ..., chunk: _Optional[_Union[FrameChunk, _Mapping]] = ..., ack: _Optional[_Union[ResultAck, _Mapping]] = ..., end: _Optional[_Union[EndOfInput, _Mapping]] = ...) -> None: ...
 
 class Credit(_message.Message):
-    __slots__ = ("session_id", "highest_received_seq", "next_expected_seq", "acked_result_seq", "credit_until_seq", "credit_window", "resumed")
+    __slots__ = ("session_id", "highest_received_seq", "next_expected_seq", "acked_result_seq", "credit_until_seq", "credit_window", "resumed", "estimator")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     HIGHEST_RECEIVED_SEQ_FIELD_NUMBER: _ClassVar[int]
     NEXT_EXPECTED_SEQ_FIELD_NUMBER: _ClassVar[int]
@@ -168,6 +168,7 @@ class Credit(_message.Message):
     CREDIT_UNTIL_SEQ_FIELD_NUMBER: _ClassVar[int]
     CREDIT_WINDOW_FIELD_NUMBER: _ClassVar[int]
     RESUMED_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATOR_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     highest_received_seq: int
     next_expected_seq: int
@@ -175,7 +176,8 @@ class Credit(_message.Message):
     credit_until_seq: int
     credit_window: int
     resumed: bool
-    def __init__(self, session_id: _Optional[str] = ..., highest_received_seq: _Optional[int] = ..., next_expected_seq: _Optional[int] = ..., acked_result_seq: _Optional[int] = ..., credit_until_seq: _Optional[int] = ..., credit_window: _Optional[int] = ..., resumed: _Optional[bool] = ...) -> None: ...
+    estimator: str
+    def __init__(self, session_id: _Optional[str] = ..., highest_received_seq: _Optional[int] = ..., next_expected_seq: _Optional[int] = ..., acked_result_seq: _Optional[int] = ..., credit_until_seq: _Optional[int] = ..., credit_window: _Optional[int] = ..., resumed: _Optional[bool] = ..., estimator: _Optional[str] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("queue_s", "compute_s", "server_s")
