@@ -173,7 +173,7 @@ def test_kdtree_and_brute_force_agree():
         s = LossSample(pc0, pc1, pch1, t(l0, torch.int64), t(l1, torch.int64), t(lh, torch.int64))
         total, values = SeFlowPPLoss(method=m)([s], [flow])
         total.backward()
-        res[m] = (float(total), values, flow.grad.clone())
+        res[m] = (float(total.detach()), values, flow.grad.clone())
     assert res["kdtree"][1]["dynamic_chamfer_dis"] > 0 and res["kdtree"][1]["cluster_based_pc0pc1"] > 0
     assert res["kdtree"][0] == pytest.approx(res["brute"][0], rel=1e-6)
     for k in TERMS:

@@ -39,14 +39,19 @@ OpenMP queries would buy little on the 2-core target), on CUDA tensors by chunke
 (``torch.cdist`` + argmin, at most ``BRUTE_CHUNK_ELEMENTS`` distances per chunk). The distances are
 then computed in torch on the gathered neighbours, so both paths give the same values and
 gradients (up to exact ties) and the gradient is the exact one of the squared distance (as the
-reference's CUDA kernel's).
+reference's CUDA kernel's). The Chamfer searches stop at the cut (a point with no neighbour within
+2 m is out of the truncated mean anyway), which changes no value and halves the KD-tree time; only
+the cluster term's raw search is unbounded (its targets may be farther).
+
+Cost on the 2-core development VM (load ~6 from other jobs): 1.8 CPU s for a window of 87k / 88k /
+87k points (9 searches), about as much as the compact network's forward and backward pass.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Optional, Sequence
+from typing import Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -269,14 +274,15 @@ def seflowpp_sample_loss(pc0: torch.Tensor, pc1: torch.Tensor, pch1: torch.Tenso
 
 @dataclass(frozen=True, eq=False)
 class LossSample:
-    """One sample's tensors for :class:`SeFlowPPLoss` (shapes as :func:`seflowpp_sample_loss`)."""
+    """One sample's tensors for :class:`SeFlowPPLoss` (shapes as :func:`seflowpp_sample_loss`; the
+    labels may be tensors or NumPy arrays, they are only read on the CPU)."""
 
     pc0: torch.Tensor
     pc1: torch.Tensor
     pch1: torch.Tensor
-    label0: torch.Tensor
-    label1: torch.Tensor
-    labelh: torch.Tensor
+    label0: Union[torch.Tensor, np.ndarray]
+    label1: Union[torch.Tensor, np.ndarray]
+    labelh: Union[torch.Tensor, np.ndarray]
 
 
 @dataclass
