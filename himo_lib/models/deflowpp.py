@@ -1,6 +1,8 @@
 """The 3-frame DeFlow++ network in plain tensor ops (CPU, CUDA and ONNX exportable).
 
-Layer layout and names follow reference-method.md §5.1 so that the reference's Lightning
+The paper describes the network only as "a three-frame DeFlow backbone" (Sec. V) with no layer
+details, so there is nothing to disagree with: the layout follows reference-method.md §5.1 (the
+reference code). Layer layout and names follow it so that the reference's Lightning
 checkpoint maps onto it with a ``model.`` prefix strip and a GRU Conv1d → Linear squeeze
 (:mod:`himo_lib.models.checkpoint`). The two CUDA-only mmcv ops are replaced as in §5.3:
 

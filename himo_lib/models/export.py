@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -60,8 +61,9 @@ class ParityReport:
 
     def table(self) -> str:
         """Plain-text table: sample, points, max |Δ| m."""
-        rows = [f"{'sample':<24} {'points':>8} {'max |Δ| m':>12}"]
-        rows += [f"{s.name:<24} {s.points:>8d} {s.max_abs_m:>12.3e}" for s in self.samples]
+        w = max([len("sample")] + [len(s.name) for s in self.samples])
+        rows = [f"{'sample':<{w}} {'points':>8} {'max |Δ| m':>12}"]
+        rows += [f"{s.name:<{w}} {s.points:>8d} {s.max_abs_m:>12.3e}" for s in self.samples]
         verdict = "OK" if self.ok else "FAIL"
         rows.append(f"max {self.max_abs_m:.3e} m, tolerance {self.tolerance_m:.1e} m: {verdict}")
         return "\n".join(rows)
@@ -158,7 +160,10 @@ def export_module(model: DeFlowPP, output: str | os.PathLike, *, opset: int = 17
     fd, tmp = tempfile.mkstemp(prefix=f".{output.name}.", suffix=".tmp", dir=output.parent)
     os.close(fd)
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():
+            # the TorchScript exporter's deprecation notices are not actionable for users
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", FutureWarning)
             torch.onnx.export(model, _dummy_inputs(model), tmp, input_names=list(ONNX_INPUTS),
                               output_names=[ONNX_OUTPUT], dynamic_axes=dyn, opset_version=opset,
                               do_constant_folding=True, dynamo=False)
