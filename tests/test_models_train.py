@@ -201,6 +201,7 @@ def test_cli_compact_run(labeled, tmp_path):
     _, meta = _state(run)
     assert meta["preset"] == "compact" and meta["seed"] == 42069 and meta["epochs_done"] == 2
     assert meta["training_scenes"][0]["name"] == labeled.name and len(meta["training_scenes"][0]["sha256"]) == 64
+    assert meta["name"] == "seflowpp-compact" and labeled.name in meta["trained_on"]
     assert meta["command"].startswith("himo train ") and "--epochs 2" in meta["command"] and meta["wall_time_s"] > 0
     # a second run into the same folder without --resume is refused
     res = CliRunner().invoke(main, ["train", str(labeled), "-o", str(run), "--no-progress"])

@@ -492,7 +492,11 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
                     {"epoch": epoch + 1, "loss": means["loss"] if math.isfinite(means["loss"]) else None,
                      "val_cde": cde, "val_mpe": mpe}]
                 meta_prev = {**meta_prev, "history": history}
-                meta = {"preset": config.preset, "seed": settings.seed, "command": command,
+                names = ", ".join(r["name"] for r in records[:4]) + (f" … ({len(records)} scenes)" if len(records) > 4 else "")
+                meta = {"name": f"seflowpp-{config.preset}",
+                        "trained_on": f"SeFlow++ self-supervised on {len(dataset)} windows of {names}; "
+                                      f"{epoch + 1} epochs, seed {settings.seed}",
+                        "preset": config.preset, "seed": settings.seed, "command": command,
                         "training_scenes": records, "validation_scenes": _scene_records(val_paths),
                         "epochs_done": epoch + 1, "iterations": iteration, "wall_time_s": wall,
                         "settings": settings.to_dict(), "history": history,
