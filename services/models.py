@@ -31,7 +31,8 @@ from himo_lib.errors import ConfigError
 
 from .config import Settings
 
-__all__ = ["SEFLOWPP", "ServedModel", "load_served", "check_served", "served_options", "build_served"]
+__all__ = ["SEFLOWPP", "ServedModel", "load_served", "check_served", "served_options", "build_served",
+           "OptionRefused", "check_request_options", "request_options"]
 
 log = logging.getLogger("himo.models")
 
@@ -140,12 +141,70 @@ def served_options(settings: Settings, name: str, options: Optional[dict] = None
     return {**served.options, **options}
 
 
-def build_served(name: str, settings: Optional[Settings] = None):
-    """``build_estimator(name)``; for ``seflowpp`` with the served model of ``settings`` (default:
-    the environment's, HIMO_MODEL / HIMO_MODEL_BACKEND), so the gRPC sessions of a process run the
-    copy its workers loaded. ConfigError for an unknown name or a model that is not there."""
+class OptionRefused(ConfigError):
+    """A request's estimator option (or estimator) this server will not run: ``key`` is the option
+    (None: the estimator itself), ``problem`` and ``fix`` what the transports show."""
+
+    def __init__(self, key: Optional[str], problem: str, fix: str) -> None:
+        self.key, self.problem, self.fix = key, problem, fix
+        super().__init__(f"{problem} (fix: {fix})")
+
+
+def check_request_options(settings: Settings, name: str, opts: dict) -> None:
+    """What a request may not choose (REST and gRPC alike): ``file`` (it reads server files), and
+    for ``seflowpp`` the option ``model`` (the server runs the model it serves, ``GET /v1/models``),
+    a ``backend``/``device`` other than the served model's (workers load one model once), and any
+    request when no model is served. Raises :class:`OptionRefused`."""
+    if name == "file":
+        raise OptionRefused(None, "estimator 'file' (another model's flow read from the scene file) is not "
+                            "served over the API yet", "run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY")
+    if name != SEFLOWPP:
+        return
+    if "model" in opts:
+        raise OptionRefused("model", "option 'model' of estimator 'seflowpp' is not accepted over the API: the "
+                            "server runs the model it serves, never a file a request names",
+                            "leave model out (GET /v1/models lists the served model), or run your own file "
+                            "locally: himo undistort SCENE.h5 -o OUT.h5 -e seflowpp -O model=PATH")
+    try:
+        served, why = load_served(settings), "this deployment serves no seflowpp model"
+    except ConfigError:  # configured but not loadable (himo serve refuses to start on it; /readyz names it)
+        served, why = None, "this deployment's seflowpp model did not load (GET /readyz says why)"
+    if served is None:
+        raise OptionRefused(None, why, "use another estimator (GET /v1/estimators), or ask the operator to "
+                                       "set HIMO_MODEL")
+    device = str(served.flow_model.info.device).lower()  # a torch device or an ORT execution provider
+    device = "cuda" if "cuda" in device else "cpu"
+    for key, loaded in (("backend", served.backend), ("device", device)):
+        v = opts.get(key)
+        if v is not None and v not in ("auto", loaded):
+            raise OptionRefused(key, f"option {key!r} of estimator 'seflowpp': {v!r} is not loaded on this "
+                                f"server (it runs its model with {key} {loaded!r})",
+                                f"leave {key} out, or use {key}={loaded}")
+
+
+def request_options(settings: Optional[Settings], name: str, options) -> dict:
+    """A request's estimator options (``KEY=VALUE`` texts, a mapping of texts, or typed JSON
+    values), typed and checked (:func:`himo_lib.estimators.options.parse_options`), then
+    :func:`check_request_options`. ConfigError / OptionRefused naming the option."""
+    from himo_lib.estimators import REGISTRY
+    from himo_lib.estimators.options import parse_options
+
+    if name not in REGISTRY:
+        raise ConfigError(f"unknown estimator {name!r}; choose one of: {', '.join(REGISTRY)}")
+    if isinstance(options, dict) and all(isinstance(v, str) for v in options.values()):
+        options = [f"{k}={v}" for k, v in sorted(options.items())]
+    opts = parse_options(name, options or None)
+    check_request_options(settings or Settings.from_env(), name, opts)
+    return opts
+
+
+def build_served(name: str, settings: Optional[Settings] = None, options: Optional[dict] = None):
+    """``build_estimator(name, **options)``; for ``seflowpp`` with the served model of ``settings``
+    (default: the environment's, HIMO_MODEL / HIMO_MODEL_BACKEND) under the request's options, so
+    the gRPC sessions of a process run the copy its workers loaded. ConfigError for an unknown name
+    or a model that is not there."""
     from himo_lib.estimators import build_estimator
 
     if name != SEFLOWPP:
-        return build_estimator(name)
-    return build_estimator(name, **served_options(settings or Settings.from_env(), name))
+        return build_estimator(name, **(options or {}))
+    return build_estimator(name, **served_options(settings or Settings.from_env(), name, options))

@@ -303,13 +303,20 @@ def _bad_frame_cases(scene: Scene, sid: str):
         "frame_before_header": ([*_chunks(0, f0)], grpc.StatusCode.FAILED_PRECONDITION, "header"),
         "bad_estimator": ([_header(sid, estimator="nope")], grpc.StatusCode.INVALID_ARGUMENT,
                           "header.estimator"),
+        "bad_option": ([_header(sid, estimator="rigid", options={"voxel_m": "big"})],
+                       grpc.StatusCode.INVALID_ARGUMENT, "header.options"),
+        "unknown_option": ([_header(sid, estimator="rigid", options={"nope": "1"})],
+                           grpc.StatusCode.INVALID_ARGUMENT, "header.options"),
+        "file_estimator": ([_header(sid, estimator="file", options={"path": "/etc/passwd"})],
+                           grpc.StatusCode.INVALID_ARGUMENT, "not served over the API"),
         "truncated_chunks": ([h, *_chunks(0, f0, 4096)[:-1], *_chunks(1, f1, 4096)],
                              grpc.StatusCode.INVALID_ARGUMENT, "chunk"),
     }
 
 
 @pytest.mark.parametrize("case", ["length_mismatch", "nan", "non_monotonic_time", "duplicate_seq",
-                                  "seq_gap", "frame_before_header", "bad_estimator", "truncated_chunks"])
+                                  "seq_gap", "frame_before_header", "bad_estimator", "bad_option",
+                                  "unknown_option", "file_estimator", "truncated_chunks"])
 def test_bad_stream_input_is_rejected_and_server_stays_up(target, scene, case):
     requests, code, needle = _bad_frame_cases(scene, f"bad-{case}")[case]
     _, err = _raw_stream(target, requests)
@@ -318,6 +325,27 @@ def test_bad_stream_input_is_rejected_and_server_stays_up(target, scene, case):
     # the next stream is served normally
     short = Scene(frames=scene.frames[:3], sensor_period_s=scene.sensor_period_s)
     assert [i.seq for i in client.stream_scene(short, target, estimator="none")] == [0, 1, 2]
+
+
+def test_estimator_options_reach_the_estimator_in_streams_and_unary_calls(target, scene):
+    """The header's options build the session's estimator: rigid with another voxel size gives the
+    library's result with that option, and differs from the default's."""
+    short = Scene(frames=scene.frames[:3], sensor_period_s=scene.sensor_period_s, scene_id="opts")
+    opts = {"max_speed_mps": 4.0, "axis_sweep": False}  # the scene's movers are faster: left static
+    ref = undistort_scene(short, build_estimator("rigid", **opts))
+    default = undistort_scene(short, "rigid")
+    assert any(not np.array_equal(a.comp_dis, b.comp_dis) for a, b in zip(ref.frames, default.frames)), \
+        "pick options that change this scene's result, or the test cannot see them ignored"
+    got = client.undistort(short, target, estimator="rigid", options=opts, timeout=120)
+    for a, b in zip(got.frames, ref.frames):
+        _assert_equal(a, b)
+    items = list(client.stream_scene(short, target, mode="centred", estimator="rigid", options=opts))
+    for it, b in zip(items, ref.frames):
+        _assert_equal(it.result, b)
+    assert items[0].estimator == "rigid"
+    with pytest.raises(grpc.RpcError) as ei:
+        client.undistort(short, target, estimator="rigid", options={"voxel_m": "-1"}, timeout=60)
+    assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "options" in ei.value.details()
 
 
 def test_client_ignoring_credit_gets_resource_exhausted(target, scene):

@@ -126,33 +126,14 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
 
 
 def _check_model_options(settings: Settings, opts: dict, field: str) -> None:
-    """422 for ``seflowpp`` options a client may not choose: ``model`` (the server would read a file
-    the client names; it serves its own, ``GET /v1/models``), and a ``backend`` or ``device`` other
-    than the served model's (workers load one model once, at start); and when no model is served."""
-    from ..models import load_served
+    """422 for ``seflowpp`` options a client may not choose (:func:`services.models.check_request_options`)."""
+    from ..models import OptionRefused, check_request_options
 
-    if "model" in opts:
-        raise Problem(422, "Invalid parameter", "option 'model' of estimator 'seflowpp' is not accepted over "
-                      "the API: the server runs the model it serves, never a file a request names", field=field,
-                      fix="leave model out (GET /v1/models lists the served model), or run your own file "
-                          "locally: himo undistort SCENE.h5 -o OUT.h5 -e seflowpp -O model=PATH",
-                      code="invalid_parameter")
     try:
-        served, why = load_served(settings), "this deployment serves no seflowpp model"
-    except ConfigError:  # configured but not loadable (himo serve refuses to start on it; /readyz names it)
-        served, why = None, "this deployment's seflowpp model did not load (GET /readyz says why)"
-    if served is None:
-        raise Problem(422, "Invalid parameter", why, field="estimator",
-                      fix="use another estimator (GET /v1/estimators), or ask the operator to set HIMO_MODEL",
-                      code="invalid_parameter")
-    device = str(served.flow_model.info.device).lower()  # a torch device or an ORT execution provider
-    device = "cuda" if "cuda" in device else "cpu"
-    for key, loaded in (("backend", served.backend), ("device", device)):
-        v = opts.get(key)
-        if v is not None and v not in ("auto", loaded):
-            raise Problem(422, "Invalid parameter", f"option {key!r} of estimator 'seflowpp': {v!r} is not loaded "
-                          f"on this server (it runs its model with {key} {loaded!r})", field=field,
-                          fix=f"leave {key} out, or use {key}={loaded}", code="invalid_parameter")
+        check_request_options(settings, "seflowpp", opts)
+    except OptionRefused as exc:
+        raise Problem(422, "Invalid parameter", exc.problem, field=field if exc.key else "estimator",
+                      fix=exc.fix, code="invalid_parameter") from None
 
 
 def autolabel_params(preset: Any, label_fn: Any, sensor_hz: Optional[float], unused: dict) -> dict:

@@ -21,7 +21,7 @@ import queue
 import threading
 import time
 import uuid
-from typing import Iterator, Optional, Sequence
+from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import grpc
 
@@ -128,14 +128,23 @@ def make_channel(target: str, options: Optional[Sequence[tuple[str, int]]] = Non
 
 
 # ------------------------------------------------------------------------------------ unary
+def _options(options: Optional[Mapping[str, Any]]) -> dict[str, str]:
+    """Estimator options as the proto's text map (JSON-style text for booleans)."""
+    out = {}
+    for k, v in (options or {}).items():
+        out[str(k)] = ("true" if v else "false") if isinstance(v, bool) else str(v)
+    return out
+
+
 def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[float] = 60.0, *,
-              send_gt: Optional[bool] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
+              options: Optional[Mapping[str, Any]] = None, send_gt: Optional[bool] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
               channel: Optional[grpc.Channel] = None, api_key: Optional[str] = None,
               credentials: Optional[grpc.ChannelCredentials] = None) -> SceneResult:
     """Undistort a whole scene with one ``Undistort`` call; equals ``undistort_scene`` on the server.
 
-    ``send_gt``: also send the ground-truth flow (None = only for the ``gt`` estimator).
-    ``api_key``: sent as ``x-api-key`` metadata. ``credentials``: TLS (:func:`tls_credentials`)
+    ``options``: estimator options (``{"voxel_m": 0.5}``; checked on the server like
+    ``himo undistort -O``). ``send_gt``: also send the ground-truth flow (None = only for the ``gt``
+    estimator). ``api_key``: sent as ``x-api-key`` metadata. ``credentials``: TLS (:func:`tls_credentials`)
     for the channel made here (ignored with ``channel``).
 
     Raises:
@@ -146,7 +155,8 @@ def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[
     gt = (estimator == "gt") if send_gt is None else send_gt
     req = pb.UndistortRequest(frames=[wire.frame_to_proto(f, with_gt=gt) for f in scene.frames],
                               estimator=estimator, sensor_hz=1.0 / scene.sensor_period_s,
-                              sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id)
+                              sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
+                              options=_options(options))
     size = req.ByteSize()
     if size > wire.MAX_MESSAGE_BYTES:
         raise InputError("frames", f"the request is {size / 2**20:.1f} MiB, over the "
@@ -213,7 +223,8 @@ class _Sender:
 
 
 def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: bool = False,
-                 session_id: Optional[str] = None, *, estimator: str = "", rig: str = "",
+                 session_id: Optional[str] = None, *, estimator: str = "",
+                 options: Optional[Mapping[str, Any]] = None, rig: str = "",
                  last_acked_seq: int = -1, resume: Optional[bool] = None,
                  chunk_bytes: int = wire.DEFAULT_CHUNK_BYTES, crc: bool = True, speed: float = 1.0,
                  max_reconnects: int = 5, reconnect_delay_s: float = 0.2,
@@ -233,6 +244,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         session_id: reuse to resume an earlier session (with ``resume=True`` and
             ``last_acked_seq``); default a new UUID.
         estimator: empty = the server's default.
+        options: estimator options (checked on the server like ``himo undistort -O``).
         last_acked_seq: the last result the caller already holds (resume only).
         resume: None = ``last_acked_seq >= 0``; True continues an existing session.
         chunk_bytes / crc: chunk size of serialized frames and their crc32 check.
@@ -272,7 +284,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         header = pb.StreamHeader(
             session_id=sid, rig=rig or str(scene.attrs.get("rig", "")),
             sensor_hz=1.0 / scene.sensor_period_s, sensor_period_s=scene.sensor_period_s,
-            estimator=estimator, encoding=pb.ENCODING_RAW_LE, mode=_MODES[mode],
+            estimator=estimator, options=_options(options), encoding=pb.ENCODING_RAW_LE, mode=_MODES[mode],
             resume=state["confirmed"], last_acked_seq=state["last"] if state["confirmed"] else -1)
         sender = _Sender(header)
         channel = make_channel(target, credentials=credentials, tls_server_name=tls_server_name)

@@ -24,11 +24,12 @@ from typing import Optional
 
 import grpc
 
-from himo_lib.errors import HimoError, InputError
+from himo_lib.errors import ConfigError, HimoError, InputError
+from himo_lib.estimators import REGISTRY
 from himo_lib.pipeline import compensate_frame, estimate_flows, undistort_frame
 from himo_lib.types import Scene
 
-from ..models import build_served
+from ..models import OptionRefused, build_served, request_options
 from . import wire
 from ._gen.himo.v1 import himo_pb2_grpc
 from .chunks import BufferBudget, FrameAssembler, decode_frame
@@ -105,7 +106,15 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             scene = Scene(frames=tuple(frames), sensor_period_s=period,
                           scene_id=request.scene_id or "scene")
             name = request.estimator or self.default_estimator
-            est = build_served(name)  # seflowpp: the process's served model (HIMO_MODEL)
+            try:
+                opts = request_options(None, name, dict(request.options))
+            except OptionRefused as exc:
+                raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"options: {exc}") from None
+            except ConfigError as exc:
+                if name not in REGISTRY:
+                    raise
+                raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"options: {exc}") from None
+            est = build_served(name, options=opts)  # seflowpp: the process's served model (HIMO_MODEL)
         except HimoError as exc:
             raise input_abort(exc) from None
         remaining = context.time_remaining()

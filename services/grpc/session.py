@@ -26,9 +26,10 @@ from typing import Callable, Coroutine, Optional
 import grpc
 
 from himo_lib.errors import ConfigError, InputError
+from himo_lib.estimators import REGISTRY
 from himo_lib.types import SWEEP_TOLERANCE, Frame
 
-from ..models import build_served
+from ..models import OptionRefused, build_served, request_options
 from . import wire
 from .errors import Abort, input_abort
 from .limits import Limits
@@ -71,11 +72,13 @@ class Session:
     """One stream session (see the module docstring); its id is the client's ``session_id``."""
 
     def __init__(self, sid: str, mode: int, estimator_name: str, period: float, rig: str,
-                 credit: int) -> None:
+                 credit: int, options: Optional[dict] = None) -> None:
         self.sid = sid
         self.mode = pb.MODE_CAUSAL if mode == pb.MODE_CAUSAL else pb.MODE_CENTRED
         self.estimator_name = estimator_name
-        self.estimator = build_served(estimator_name)  # ConfigError for unknown names; seflowpp: HIMO_MODEL
+        self.options = dict(options or {})
+        # ConfigError for unknown names; seflowpp: the served model (HIMO_MODEL)
+        self.estimator = build_served(estimator_name, options=self.options)
         self.period = period
         self.rig = rig
         self.credit = credit
@@ -248,6 +251,13 @@ class SessionStore:
             raise input_abort(exc) from None
         name = h.estimator or default_estimator
         mode = pb.MODE_CAUSAL if h.mode == pb.MODE_CAUSAL else pb.MODE_CENTRED
+        try:
+            options = request_options(None, name, dict(h.options))
+        except OptionRefused as exc:
+            raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"header.options: {exc}") from None
+        except ConfigError as exc:
+            field = "header.estimator" if name not in REGISTRY else "header.options"
+            raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"{field}: {exc}") from None
         s = self.sessions.get(sid)
         if h.resume:
             if s is None:
@@ -255,7 +265,8 @@ class SessionStore:
                             f"header.session_id: session {sid!r} is not held by this server (expired, "
                             "evicted, or opened on another server process); start a new session")
             for field, want, got in (("mode", wire.MODE_NAMES[s.mode], wire.MODE_NAMES[mode]),
-                                     ("estimator", s.estimator_name, name)):
+                                     ("estimator", s.estimator_name, name),
+                                     ("options", s.options, options)):
                 if want != got:
                     raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
                                 f"header.{field}: session {sid!r} was opened with {want!r}, resume sent {got!r}")
@@ -289,7 +300,7 @@ class SessionStore:
             if not self.evict_one():
                 raise Abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too many sessions; retry later")
         try:
-            s = Session(sid, mode, name, period, h.rig, self.limits.credit_window)
+            s = Session(sid, mode, name, period, h.rig, self.limits.credit_window, options)
         except ConfigError as exc:
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"header.estimator: {exc}") from None
         s.worker = asyncio.get_running_loop().create_task(run(s), name=f"himo-session-{sid}")

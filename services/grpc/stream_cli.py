@@ -33,6 +33,8 @@ def _pct(values: list[float], q: float) -> float:
 @click.option("--realtime/--no-realtime", default=False, show_default=True,
               help="Send frames at the sensor rate (by their timestamps) instead of as fast as credit allows.")
 @click.option("--estimator", default="", help="Estimator name (default: the server's default).")
+@click.option("--option", "-O", "options", multiple=True, metavar="KEY=VALUE",
+              help="An estimator option (repeatable), checked by the server like `himo undistort -O`.")
 @click.option("--session-id", default=None, help="Session id (default: a new UUID).")
 @click.option("--chunk-kib", type=click.IntRange(1, 65536), default=1024, show_default=True,
               help="Chunk size of serialized frames.")
@@ -57,7 +59,7 @@ def _pct(values: list[float], q: float) -> float:
 @click.option("--tls-server-name", default=None,
               help="Check the server certificate against this name instead of the target host.")
 def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: bool, estimator: str,
-           session_id: Optional[str], chunk_kib: int, sensor_hz: Optional[float],
+           options: tuple[str, ...], session_id: Optional[str], chunk_kib: int, sensor_hz: Optional[float],
            connect_timeout: float, reconnects: int, api_key: Optional[str], use_tls: bool,
            tls_ca: Optional[str], tls_cert: Optional[str], tls_key: Optional[str],
            tls_server_name: Optional[str]) -> None:
@@ -83,8 +85,14 @@ def stream(scene_path: Path, output: Path, target: str, mode: str, realtime: boo
         scene = load_scene(scene_path, sensor_period_s=None if sensor_hz is None else 1.0 / sensor_hz)
         t0 = time.perf_counter()
         items = []
+        opts = {}
+        for text in options:  # typed and checked by the server; here only split
+            key, eq, value = text.partition("=")
+            if not eq or not key.strip():
+                raise click.BadParameter(f"{text!r}: expected KEY=VALUE", param_hint="--option")
+            opts[key.strip()] = value.strip()
         for it in stream_scene(scene, target, mode=mode, realtime=realtime, session_id=session_id,
-                               estimator=estimator, chunk_bytes=chunk_kib * 1024,
+                               estimator=estimator, options=opts, chunk_bytes=chunk_kib * 1024,
                                connect_timeout_s=connect_timeout, max_reconnects=reconnects,
                                api_key=api_key or None, credentials=credentials,
                                tls_server_name=tls_server_name):

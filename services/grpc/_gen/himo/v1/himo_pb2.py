@@ -24,45 +24,53 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12himo/v1/himo.proto\x12\x07himo.v1\"\xd3\x01\n\x05\x46rame\x12\x14\n\x0ctimestamp_ns\x18\x01 \x01(\x03\x12\x0b\n\x03key\x18\x02 \x01(\t\x12\x0e\n\x06points\x18\x03 \x01(\x0c\x12\x10\n\x08lidar_dt\x18\x04 \x01(\x0c\x12\x10\n\x08lidar_id\x18\x05 \x01(\x0c\x12\x0c\n\x04pose\x18\x06 \x01(\x0c\x12\x12\n\nego_motion\x18\x07 \x01(\x0c\x12\x11\n\tintensity\x18\x08 \x01(\x0c\x12\x13\n\x0bground_mask\x18\t \x01(\x0c\x12\x0f\n\x07gt_flow\x18\n \x01(\x0c\x12\x18\n\x10gt_flow_is_valid\x18\x0b \x01(\x0c\"\xa8\x01\n\x0b\x46rameOutput\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12\x12\n\nnum_points\x18\x03 \x01(\r\x12\x1a\n\x12points_undistorted\x18\x04 \x01(\x0c\x12\x10\n\x08\x63omp_dis\x18\x05 \x01(\x0c\x12\x10\n\x08\x66low_est\x18\x06 \x01(\x0c\x12\x0f\n\x07\x64ynamic\x18\x07 \x01(\x0c\x12\x11\n\tcompute_s\x18\x08 \x01(\x01\"\x83\x01\n\x10UndistortRequest\x12\x1e\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x0e.himo.v1.Frame\x12\x11\n\testimator\x18\x02 \x01(\t\x12\x11\n\tsensor_hz\x18\x03 \x01(\x01\x12\x17\n\x0fsensor_period_s\x18\x04 \x01(\x01\x12\x10\n\x08scene_id\x18\x05 \x01(\t\"\x8a\x01\n\x11UndistortResponse\x12\x10\n\x08scene_id\x18\x01 \x01(\t\x12\x11\n\testimator\x18\x02 \x01(\t\x12\x17\n\x0fsensor_period_s\x18\x03 \x01(\x01\x12$\n\x06\x66rames\x18\x04 \x03(\x0b\x32\x14.himo.v1.FrameOutput\x12\x11\n\tcompute_s\x18\x05 \x01(\x01\"\xd8\x01\n\x0cStreamHeader\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03rig\x18\x02 \x01(\t\x12\x11\n\tsensor_hz\x18\x03 \x01(\x01\x12\x17\n\x0fsensor_period_s\x18\x04 \x01(\x01\x12\x11\n\testimator\x18\x05 \x01(\t\x12#\n\x08\x65ncoding\x18\x06 \x01(\x0e\x32\x11.himo.v1.Encoding\x12\x1b\n\x04mode\x18\x07 \x01(\x0e\x32\r.himo.v1.Mode\x12\x0e\n\x06resume\x18\x08 \x01(\x08\x12\x16\n\x0elast_acked_seq\x18\t \x01(\x03\"\x88\x01\n\nFrameChunk\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x13\n\x0b\x63hunk_index\x18\x02 \x01(\r\x12\x13\n\x0b\x63hunk_count\x18\x03 \x01(\r\x12\x13\n\x0btotal_bytes\x18\x04 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\x12\x11\n\thas_crc32\x18\x06 \x01(\x08\x12\r\n\x05\x63rc32\x18\x07 \x01(\r\"\x18\n\tResultAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\"\x0c\n\nEndOfInput\"\xac\x01\n\rStreamRequest\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.himo.v1.StreamHeaderH\x00\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x13.himo.v1.FrameChunkH\x00\x12!\n\x03\x61\x63k\x18\x03 \x01(\x0b\x32\x12.himo.v1.ResultAckH\x00\x12\"\n\x03\x65nd\x18\x04 \x01(\x0b\x32\x13.himo.v1.EndOfInputH\x00\x42\x05\n\x03msg\"\xc4\x01\n\x06\x43redit\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1c\n\x14highest_received_seq\x18\x02 \x01(\x03\x12\x19\n\x11next_expected_seq\x18\x03 \x01(\x03\x12\x18\n\x10\x61\x63ked_result_seq\x18\x04 \x01(\x03\x12\x18\n\x10\x63redit_until_seq\x18\x05 \x01(\x03\x12\x15\n\rcredit_window\x18\x06 \x01(\r\x12\x0f\n\x07resumed\x18\x07 \x01(\x08\x12\x11\n\testimator\x18\x08 \x01(\t\"?\n\x07Timings\x12\x0f\n\x07queue_s\x18\x01 \x01(\x01\x12\x11\n\tcompute_s\x18\x02 \x01(\x01\x12\x10\n\x08server_s\x18\x03 \x01(\x01\"\xa4\x01\n\x0cStreamResult\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x1b\n\x04mode\x18\x02 \x01(\x0e\x32\r.himo.v1.Mode\x12#\n\x05\x66rame\x18\x03 \x01(\x0b\x32\x14.himo.v1.FrameOutput\x12\x10\n\x08prev_seq\x18\x04 \x01(\x03\x12\x10\n\x08next_seq\x18\x05 \x01(\x03\x12!\n\x07timings\x18\x06 \x01(\x0b\x32\x10.himo.v1.Timings\"T\n\x0b\x45ndOfStream\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08last_seq\x18\x02 \x01(\x03\x12\x0e\n\x06\x66rames\x18\x03 \x01(\x04\x12\x0f\n\x07results\x18\x04 \x01(\x04\"\x88\x01\n\x0eStreamResponse\x12!\n\x06\x63redit\x18\x01 \x01(\x0b\x32\x0f.himo.v1.CreditH\x00\x12\'\n\x06result\x18\x02 \x01(\x0b\x32\x15.himo.v1.StreamResultH\x00\x12#\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x14.himo.v1.EndOfStreamH\x00\x42\x05\n\x03msg*?\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x10\n\x0cMODE_CENTRED\x10\x01\x12\x0f\n\x0bMODE_CAUSAL\x10\x02*9\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x45NCODING_RAW_LE\x10\x01\x32\x92\x01\n\x04Himo\x12\x42\n\tUndistort\x12\x19.himo.v1.UndistortRequest\x1a\x1a.himo.v1.UndistortResponse\x12\x46\n\x0fStreamUndistort\x12\x16.himo.v1.StreamRequest\x1a\x17.himo.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x12himo/v1/himo.proto\x12\x07himo.v1\"\xd3\x01\n\x05\x46rame\x12\x14\n\x0ctimestamp_ns\x18\x01 \x01(\x03\x12\x0b\n\x03key\x18\x02 \x01(\t\x12\x0e\n\x06points\x18\x03 \x01(\x0c\x12\x10\n\x08lidar_dt\x18\x04 \x01(\x0c\x12\x10\n\x08lidar_id\x18\x05 \x01(\x0c\x12\x0c\n\x04pose\x18\x06 \x01(\x0c\x12\x12\n\nego_motion\x18\x07 \x01(\x0c\x12\x11\n\tintensity\x18\x08 \x01(\x0c\x12\x13\n\x0bground_mask\x18\t \x01(\x0c\x12\x0f\n\x07gt_flow\x18\n \x01(\x0c\x12\x18\n\x10gt_flow_is_valid\x18\x0b \x01(\x0c\"\xa8\x01\n\x0b\x46rameOutput\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\x14\n\x0ctimestamp_ns\x18\x02 \x01(\x03\x12\x12\n\nnum_points\x18\x03 \x01(\r\x12\x1a\n\x12points_undistorted\x18\x04 \x01(\x0c\x12\x10\n\x08\x63omp_dis\x18\x05 \x01(\x0c\x12\x10\n\x08\x66low_est\x18\x06 \x01(\x0c\x12\x0f\n\x07\x64ynamic\x18\x07 \x01(\x0c\x12\x11\n\tcompute_s\x18\x08 \x01(\x01\"\xec\x01\n\x10UndistortRequest\x12\x1e\n\x06\x66rames\x18\x01 \x03(\x0b\x32\x0e.himo.v1.Frame\x12\x11\n\testimator\x18\x02 \x01(\t\x12\x11\n\tsensor_hz\x18\x03 \x01(\x01\x12\x17\n\x0fsensor_period_s\x18\x04 \x01(\x01\x12\x10\n\x08scene_id\x18\x05 \x01(\t\x12\x37\n\x07options\x18\x06 \x03(\x0b\x32&.himo.v1.UndistortRequest.OptionsEntry\x1a.\n\x0cOptionsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x8a\x01\n\x11UndistortResponse\x12\x10\n\x08scene_id\x18\x01 \x01(\t\x12\x11\n\testimator\x18\x02 \x01(\t\x12\x17\n\x0fsensor_period_s\x18\x03 \x01(\x01\x12$\n\x06\x66rames\x18\x04 \x03(\x0b\x32\x14.himo.v1.FrameOutput\x12\x11\n\tcompute_s\x18\x05 \x01(\x01\"\xbd\x02\n\x0cStreamHeader\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0b\n\x03rig\x18\x02 \x01(\t\x12\x11\n\tsensor_hz\x18\x03 \x01(\x01\x12\x17\n\x0fsensor_period_s\x18\x04 \x01(\x01\x12\x11\n\testimator\x18\x05 \x01(\t\x12#\n\x08\x65ncoding\x18\x06 \x01(\x0e\x32\x11.himo.v1.Encoding\x12\x1b\n\x04mode\x18\x07 \x01(\x0e\x32\r.himo.v1.Mode\x12\x0e\n\x06resume\x18\x08 \x01(\x08\x12\x16\n\x0elast_acked_seq\x18\t \x01(\x03\x12\x33\n\x07options\x18\n \x03(\x0b\x32\".himo.v1.StreamHeader.OptionsEntry\x1a.\n\x0cOptionsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x88\x01\n\nFrameChunk\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x13\n\x0b\x63hunk_index\x18\x02 \x01(\r\x12\x13\n\x0b\x63hunk_count\x18\x03 \x01(\r\x12\x13\n\x0btotal_bytes\x18\x04 \x01(\x04\x12\x0c\n\x04\x64\x61ta\x18\x05 \x01(\x0c\x12\x11\n\thas_crc32\x18\x06 \x01(\x08\x12\r\n\x05\x63rc32\x18\x07 \x01(\r\"\x18\n\tResultAck\x12\x0b\n\x03seq\x18\x01 \x01(\x03\"\x0c\n\nEndOfInput\"\xac\x01\n\rStreamRequest\x12\'\n\x06header\x18\x01 \x01(\x0b\x32\x15.himo.v1.StreamHeaderH\x00\x12$\n\x05\x63hunk\x18\x02 \x01(\x0b\x32\x13.himo.v1.FrameChunkH\x00\x12!\n\x03\x61\x63k\x18\x03 \x01(\x0b\x32\x12.himo.v1.ResultAckH\x00\x12\"\n\x03\x65nd\x18\x04 \x01(\x0b\x32\x13.himo.v1.EndOfInputH\x00\x42\x05\n\x03msg\"\xc4\x01\n\x06\x43redit\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1c\n\x14highest_received_seq\x18\x02 \x01(\x03\x12\x19\n\x11next_expected_seq\x18\x03 \x01(\x03\x12\x18\n\x10\x61\x63ked_result_seq\x18\x04 \x01(\x03\x12\x18\n\x10\x63redit_until_seq\x18\x05 \x01(\x03\x12\x15\n\rcredit_window\x18\x06 \x01(\r\x12\x0f\n\x07resumed\x18\x07 \x01(\x08\x12\x11\n\testimator\x18\x08 \x01(\t\"?\n\x07Timings\x12\x0f\n\x07queue_s\x18\x01 \x01(\x01\x12\x11\n\tcompute_s\x18\x02 \x01(\x01\x12\x10\n\x08server_s\x18\x03 \x01(\x01\"\xa4\x01\n\x0cStreamResult\x12\x0b\n\x03seq\x18\x01 \x01(\x03\x12\x1b\n\x04mode\x18\x02 \x01(\x0e\x32\r.himo.v1.Mode\x12#\n\x05\x66rame\x18\x03 \x01(\x0b\x32\x14.himo.v1.FrameOutput\x12\x10\n\x08prev_seq\x18\x04 \x01(\x03\x12\x10\n\x08next_seq\x18\x05 \x01(\x03\x12!\n\x07timings\x18\x06 \x01(\x0b\x32\x10.himo.v1.Timings\"T\n\x0b\x45ndOfStream\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x10\n\x08last_seq\x18\x02 \x01(\x03\x12\x0e\n\x06\x66rames\x18\x03 \x01(\x04\x12\x0f\n\x07results\x18\x04 \x01(\x04\"\x88\x01\n\x0eStreamResponse\x12!\n\x06\x63redit\x18\x01 \x01(\x0b\x32\x0f.himo.v1.CreditH\x00\x12\'\n\x06result\x18\x02 \x01(\x0b\x32\x15.himo.v1.StreamResultH\x00\x12#\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x14.himo.v1.EndOfStreamH\x00\x42\x05\n\x03msg*?\n\x04Mode\x12\x14\n\x10MODE_UNSPECIFIED\x10\x00\x12\x10\n\x0cMODE_CENTRED\x10\x01\x12\x0f\n\x0bMODE_CAUSAL\x10\x02*9\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x13\n\x0f\x45NCODING_RAW_LE\x10\x01\x32\x92\x01\n\x04Himo\x12\x42\n\tUndistort\x12\x19.himo.v1.UndistortRequest\x1a\x1a.himo.v1.UndistortResponse\x12\x46\n\x0fStreamUndistort\x12\x16.himo.v1.StreamRequest\x1a\x17.himo.v1.StreamResponse(\x01\x30\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'himo.v1.himo_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_MODE']._serialized_start=1920
-  _globals['_MODE']._serialized_end=1983
-  _globals['_ENCODING']._serialized_start=1985
-  _globals['_ENCODING']._serialized_end=2042
+  _globals['_UNDISTORTREQUEST_OPTIONSENTRY']._loaded_options = None
+  _globals['_UNDISTORTREQUEST_OPTIONSENTRY']._serialized_options = b'8\001'
+  _globals['_STREAMHEADER_OPTIONSENTRY']._loaded_options = None
+  _globals['_STREAMHEADER_OPTIONSENTRY']._serialized_options = b'8\001'
+  _globals['_MODE']._serialized_start=2126
+  _globals['_MODE']._serialized_end=2189
+  _globals['_ENCODING']._serialized_start=2191
+  _globals['_ENCODING']._serialized_end=2248
   _globals['_FRAME']._serialized_start=32
   _globals['_FRAME']._serialized_end=243
   _globals['_FRAMEOUTPUT']._serialized_start=246
   _globals['_FRAMEOUTPUT']._serialized_end=414
   _globals['_UNDISTORTREQUEST']._serialized_start=417
-  _globals['_UNDISTORTREQUEST']._serialized_end=548
-  _globals['_UNDISTORTRESPONSE']._serialized_start=551
-  _globals['_UNDISTORTRESPONSE']._serialized_end=689
-  _globals['_STREAMHEADER']._serialized_start=692
-  _globals['_STREAMHEADER']._serialized_end=908
-  _globals['_FRAMECHUNK']._serialized_start=911
-  _globals['_FRAMECHUNK']._serialized_end=1047
-  _globals['_RESULTACK']._serialized_start=1049
-  _globals['_RESULTACK']._serialized_end=1073
-  _globals['_ENDOFINPUT']._serialized_start=1075
-  _globals['_ENDOFINPUT']._serialized_end=1087
-  _globals['_STREAMREQUEST']._serialized_start=1090
-  _globals['_STREAMREQUEST']._serialized_end=1262
-  _globals['_CREDIT']._serialized_start=1265
-  _globals['_CREDIT']._serialized_end=1461
-  _globals['_TIMINGS']._serialized_start=1463
-  _globals['_TIMINGS']._serialized_end=1526
-  _globals['_STREAMRESULT']._serialized_start=1529
-  _globals['_STREAMRESULT']._serialized_end=1693
-  _globals['_ENDOFSTREAM']._serialized_start=1695
-  _globals['_ENDOFSTREAM']._serialized_end=1779
-  _globals['_STREAMRESPONSE']._serialized_start=1782
-  _globals['_STREAMRESPONSE']._serialized_end=1918
-  _globals['_HIMO']._serialized_start=2045
-  _globals['_HIMO']._serialized_end=2191
+  _globals['_UNDISTORTREQUEST']._serialized_end=653
+  _globals['_UNDISTORTREQUEST_OPTIONSENTRY']._serialized_start=607
+  _globals['_UNDISTORTREQUEST_OPTIONSENTRY']._serialized_end=653
+  _globals['_UNDISTORTRESPONSE']._serialized_start=656
+  _globals['_UNDISTORTRESPONSE']._serialized_end=794
+  _globals['_STREAMHEADER']._serialized_start=797
+  _globals['_STREAMHEADER']._serialized_end=1114
+  _globals['_STREAMHEADER_OPTIONSENTRY']._serialized_start=607
+  _globals['_STREAMHEADER_OPTIONSENTRY']._serialized_end=653
+  _globals['_FRAMECHUNK']._serialized_start=1117
+  _globals['_FRAMECHUNK']._serialized_end=1253
+  _globals['_RESULTACK']._serialized_start=1255
+  _globals['_RESULTACK']._serialized_end=1279
+  _globals['_ENDOFINPUT']._serialized_start=1281
+  _globals['_ENDOFINPUT']._serialized_end=1293
+  _globals['_STREAMREQUEST']._serialized_start=1296
+  _globals['_STREAMREQUEST']._serialized_end=1468
+  _globals['_CREDIT']._serialized_start=1471
+  _globals['_CREDIT']._serialized_end=1667
+  _globals['_TIMINGS']._serialized_start=1669
+  _globals['_TIMINGS']._serialized_end=1732
+  _globals['_STREAMRESULT']._serialized_start=1735
+  _globals['_STREAMRESULT']._serialized_end=1899
+  _globals['_ENDOFSTREAM']._serialized_start=1901
+  _globals['_ENDOFSTREAM']._serialized_end=1985
+  _globals['_STREAMRESPONSE']._serialized_start=1988
+  _globals['_STREAMRESPONSE']._serialized_end=2124
+  _globals['_HIMO']._serialized_start=2251
+  _globals['_HIMO']._serialized_end=2397
 # @@protoc_insertion_point(module_scope)

@@ -70,18 +70,27 @@ class FrameOutput(_message.Message):
     def __init__(self, key: _Optional[str] = ..., timestamp_ns: _Optional[int] = ..., num_points: _Optional[int] = ..., points_undistorted: _Optional[bytes] = ..., comp_dis: _Optional[bytes] = ..., flow_est: _Optional[bytes] = ..., dynamic: _Optional[bytes] = ..., compute_s: _Optional[float] = ...) -> None: ...
 
 class UndistortRequest(_message.Message):
-    __slots__ = ("frames", "estimator", "sensor_hz", "sensor_period_s", "scene_id")
+    __slots__ = ("frames", "estimator", "sensor_hz", "sensor_period_s", "scene_id", "options")
+    class OptionsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     ESTIMATOR_FIELD_NUMBER: _ClassVar[int]
     SENSOR_HZ_FIELD_NUMBER: _ClassVar[int]
     SENSOR_PERIOD_S_FIELD_NUMBER: _ClassVar[int]
     SCENE_ID_FIELD_NUMBER: _ClassVar[int]
+    OPTIONS_FIELD_NUMBER: _ClassVar[int]
     frames: _containers.RepeatedCompositeFieldContainer[Frame]
     estimator: str
     sensor_hz: float
     sensor_period_s: float
     scene_id: str
-    def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., estimator: _Optional[str] = ..., sensor_hz: _Optional[float] = ..., sensor_period_s: _Optional[float] = ..., scene_id: _Optional[str] = ...) -> None: ...
+    options: _containers.ScalarMap[str, str]
+    def __init__(self, frames: _Optional[_Iterable[_Union[Frame, _Mapping]]] = ..., estimator: _Optional[str] = ..., sensor_hz: _Optional[float] = ..., sensor_period_s: _Optional[float] = ..., scene_id: _Optional[str] = ..., options: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class UndistortResponse(_message.Message):
     __slots__ = ("scene_id", "estimator", "sensor_period_s", "frames", "compute_s")
@@ -98,7 +107,14 @@ class UndistortResponse(_message.Message):
     def __init__(self, scene_id: _Optional[str] = ..., estimator: _Optional[str] = ..., sensor_period_s: _Optional[float] = ..., frames: _Optional[_Iterable[_Union[FrameOutput, _Mapping]]] = ..., compute_s: _Optional[float] = ...) -> None: ...
 
 class StreamHeader(_message.Message):
-    __slots__ = ("session_id", "rig", "sensor_hz", "sensor_period_s", "estimator", "encoding", "mode", "resume", "last_acked_seq")
+    __slots__ = ("session_id", "rig", "sensor_hz", "sensor_period_s", "estimator", "encoding", "mode", "resume", "last_acked_seq", "options")
+    class OptionsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     RIG_FIELD_NUMBER: _ClassVar[int]
     SENSOR_HZ_FIELD_NUMBER: _ClassVar[int]
@@ -108,6 +124,7 @@ class StreamHeader(_message.Message):
     MODE_FIELD_NUMBER: _ClassVar[int]
     RESUME_FIELD_NUMBER: _ClassVar[int]
     LAST_ACKED_SEQ_FIELD_NUMBER: _ClassVar[int]
+    OPTIONS_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     rig: str
     sensor_hz: float
@@ -117,7 +134,8 @@ class StreamHeader(_message.Message):
     mode: Mode
     resume: bool
     last_acked_seq: int
-    def __init__(self, session_id: _Optional[str] = ..., rig: _Optional[str] = ..., sensor_hz: _Optional[float] = ..., sensor_period_s: _Optional[float] = ..., estimator: _Optional[str] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., mode: _Optional[_Union[Mode, str]] = ..., resume: _Optional[bool] = ..., last_acked_seq: _Optional[int] = ...) -> None: ...
+    options: _containers.ScalarMap[str, str]
+    def __init__(self, session_id: _Optional[str] = ..., rig: _Optional[str] = ..., sensor_hz: _Optional[float] = ..., sensor_period_s: _Optional[float] = ..., estimator: _Optional[str] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., mode: _Optional[_Union[Mode, str]] = ..., resume: _Optional[bool] = ..., last_acked_seq: _Optional[int] = ..., options: _Optional[_Mapping[str, str]] = ...) -> None: ...
 
 class FrameChunk(_message.Message):
     __slots__ = ("seq", "chunk_index", "chunk_count", "total_bytes", "data", "has_crc32", "crc32")
