@@ -211,3 +211,44 @@ def test_bad_input_is_named():
         SeFlowPPLoss(weights={"chamfer": 1.0})
     with pytest.raises(ConfigError, match="method"):
         SeFlowPPLoss(method="faiss")
+
+
+# ------------------------------------------------------------------ the loss finds the motion
+def test_free_flow_fitted_to_the_loss_recovers_the_gt_motion():
+    """Adam on a free per-point flow, minimising the SeFlow++ loss of a simulated window with
+    perfect labels (GT movers: instance + 1), moves the dynamic points most of the way to their GT
+    residual flow and keeps the static ones near zero: the terms, frames and labels fit together."""
+    from himo_lib.estimators.base import window
+    from himo_lib.models.inputs import network_inputs
+    from himo_lib.motion import next_T_cur, residual_from_full_flow
+    from himo_lib.sim import simulate
+
+    scene = simulate("av2", frames=3, seed=0, column_scale=0.1)
+
+    def labels(i):
+        f = scene.frames[i]
+        r = residual_from_full_flow(f, f.gt.flow, next_T_cur(scene, i))
+        moving = np.linalg.norm(r, axis=1) > 0.05
+        return np.where(moving & (f.gt.instance_id > 0), f.gt.instance_id + 1, 0).astype(np.int64), r
+
+    ni = network_inputs(window(scene, 1), None)
+    (l0, r0), (l1, _), (lh, _) = labels(1), labels(2), labels(0)
+    gt = r0[ni.index0] @ np.asarray(window(scene, 1).next_T_cur)[:3, :3].T  # in the network frame
+    dyn = l0[ni.index0] > 0
+    assert dyn.sum() > DYNAMIC_MIN_POINTS
+    s = LossSample(t(ni.pc0), t(ni.pc1), t(ni.pch1), l0[ni.index0], l1[ni.index1], lh[ni.indexh])
+    flow = torch.zeros(ni.pc0.shape[0], 3, requires_grad=True)
+    opt = torch.optim.Adam([flow], lr=0.1)
+    loss = SeFlowPPLoss()
+    first = None
+    for _ in range(30):
+        total, _ = loss([s], [flow])
+        first = first if first is not None else float(total.detach())
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    err = np.linalg.norm(flow.detach().numpy() - gt, axis=1)
+    zero = np.linalg.norm(gt, axis=1)
+    assert float(total.detach()) < 0.5 * first
+    assert err[dyn].mean() < 0.5 * zero[dyn].mean()  # measured: 2.88 m -> 0.43 m (static 0.07 m)
+    assert err[~dyn].mean() < 0.2
