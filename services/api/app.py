@@ -104,10 +104,9 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
             dispatcher.shutdown()
             decoder.close()
 
-    protect = settings.protect_ops and bool(settings.api_keys)  # then health.py serves keyed docs
     app = FastAPI(title="HiMo", version=__version__, lifespan=lifespan,
-                  docs_url=None if protect else "/docs", redoc_url=None,
-                  openapi_url=None if protect else "/openapi.json",
+                  docs_url=None, redoc_url=None,  # served by routes/docs.py, with local assets
+                  openapi_url=None,
                   description="Non-ego motion compensation of LiDAR point clouds (HiMo). "
                               "See the module docstring of services.api.app for encodings.")
     st = app.state

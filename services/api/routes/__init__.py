@@ -1,6 +1,7 @@
 """The REST API's routes, one :class:`fastapi.APIRouter` per concern:
 
-* :mod:`.health`: ``/healthz``, ``/readyz``, ``/metrics`` (and the key-protected docs);
+* :mod:`.health`: ``/healthz``, ``/readyz``, ``/metrics``;
+* :mod:`.docs`: ``/docs`` (Swagger UI), ``/redoc``, ``/openapi.json``, with their assets served locally;
 * :mod:`.jobs`: ``POST /v1/jobs``, ``GET``/``DELETE /v1/jobs/{id}``, ``GET /v1/jobs/{id}/result``,
   ``GET /v1/estimators``;
 * :mod:`.models`: ``GET /v1/models`` (the trained models the deployment serves);
@@ -15,11 +16,12 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from ...config import Settings
-from . import health, jobs, models, undistort
+from . import docs, health, jobs, models, undistort
 
 __all__ = ["routers"]
 
 
 def routers(settings: Settings) -> list[APIRouter]:
     """The routers of an app with ``settings`` (the health and undistort routes depend on them)."""
-    return [health.build_router(settings), jobs.router, models.router, undistort.build_router(settings)]
+    return [health.build_router(settings), docs.build_router(settings), jobs.router, models.router,
+            undistort.build_router(settings)]

@@ -1,6 +1,5 @@
 """The ops routes: ``GET /healthz`` (liveness), ``GET /readyz`` (readiness: store, workers,
-estimator; cached for 1 s) and ``GET /metrics`` (Prometheus), plus the key-protected ``/docs`` and
-``/openapi.json`` under ``HIMO_PROTECT_OPS`` (the app then serves none of its own).
+estimator; cached for 1 s) and ``GET /metrics`` (Prometheus; key-protected under ``HIMO_PROTECT_OPS``).
 
 :func:`readiness` is also what the gRPC health service follows (see :mod:`services.api.app`).
 """
@@ -50,8 +49,8 @@ def readiness(state: Any) -> tuple[bool, dict]:
 
 
 def build_router(settings: Settings) -> APIRouter:
-    """The ops routes; with ``protect_ops`` and API keys, ``/metrics``, ``/docs`` and
-    ``/openapi.json`` need a key (no rate limit)."""
+    """The ops routes; with ``protect_ops`` and API keys, ``/metrics`` needs a key (no rate limit;
+    the docs pages: :mod:`.docs`)."""
     protect = settings.protect_ops and bool(settings.api_keys)
     ops_auth = Depends(require_ops_key)
     router = APIRouter()
@@ -69,17 +68,6 @@ def build_router(settings: Settings) -> APIRouter:
         return JSONResponse({"ready": ok, "mode": getattr(getattr(state, "dispatcher", None), "mode", None),
                              "checks": checks},
                             status_code=200 if ok else 503, headers=None if ok else {"Retry-After": "5"})
-
-    if protect:
-        from fastapi.openapi.docs import get_swagger_ui_html
-
-        @router.get("/openapi.json", include_in_schema=False, dependencies=[ops_auth])
-        async def openapi_json(request: Request):
-            return JSONResponse(request.app.openapi())
-
-        @router.get("/docs", include_in_schema=False, dependencies=[ops_auth])
-        async def docs_page():
-            return get_swagger_ui_html(openapi_url="/openapi.json", title="HiMo API")
 
     @router.get("/metrics", tags=["health"], summary="Prometheus metrics (API key needed when HIMO_PROTECT_OPS=1)",
                 dependencies=[ops_auth] if protect else [],
