@@ -158,6 +158,24 @@ def test_windows_and_labels(labeled):
     assert not np.array_equal(a.inputs.pc0, ds[0].inputs.pc0)
 
 
+def test_windows_without_points_are_skipped(labeled, tmp_path):
+    import h5py
+
+    from himo_lib.models.data import WindowDataset
+
+    p = tmp_path / "ground3.h5"
+    p.write_bytes(labeled.read_bytes())
+    with h5py.File(p, "r+") as f:
+        key = sorted(f.keys(), key=int)[3]
+        f[key]["ground_mask"][...] = True  # frame 3 is all ground: window t = 2 has no pc1
+    assert [w.index for w in WindowDataset([p], None).windows] == [1]
+    with h5py.File(p, "r+") as f:
+        key = sorted(f.keys(), key=int)[1]
+        f[key]["ground_mask"][...] = True  # frame 1 too: window t = 1 has no pc0
+    with pytest.raises(InputError, match="no training window has points"):
+        WindowDataset([p], None)
+
+
 def test_unlabelled_and_short_scenes_are_refused(tmp_path, sim3):
     from himo_lib.io.h5 import write_scene
     from himo_lib.models.data import WindowDataset

@@ -141,6 +141,9 @@ def _windows_of(path: Path, config, wanted: Optional[set[int]] = None) -> list[T
             continue
         w = frame_window(scene, t)
         ni = network_inputs(w, config, ground=(ground[t - 1], ground[t], ground[t + 1]))
+        if not (ni.pc0.shape[0] and ni.pc1.shape[0] and ni.pch1.shape[0]):
+            log.warning("%s: window at frame %d skipped: a cloud has no non-ground point in range", path.name, t)
+            continue
         out.append(TrainWindow(inputs=ni, label0=labels[t][ni.index0], label1=labels[t + 1][ni.index1],
                                labelh=labels[t - 1][ni.indexh], scene=path.name, index=t))
     return out
@@ -206,6 +209,9 @@ class WindowDataset:
                 windows += _windows_of(p, config, mine)
             elif c == 0:
                 _windows_of(p, config, set())  # still refuses unlabelled or short scenes by name
+        if not windows:
+            raise InputError("scenes", "no training window has points in every cloud (all ground or out of "
+                             "the model's range)", "check the scenes' ground masks and the preset's point_cloud_range")
         self.windows = windows
 
     def __len__(self) -> int:
