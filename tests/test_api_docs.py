@@ -90,3 +90,13 @@ def test_swagger_ui_renders_in_a_browser_with_no_network(tmp_path: Path):
     finally:
         server.should_exit = True
         t.join(30)
+
+
+def test_the_api_key_scheme_is_documented_on_the_v1_routes(client):
+    doc = client.get("/openapi.json").json()
+    scheme = doc["components"]["securitySchemes"]["ApiKey"]
+    assert scheme == {**scheme, "type": "apiKey", "in": "header", "name": "X-API-Key"}
+    for path, ops in doc["paths"].items():
+        for method, op in ops.items():
+            if path.startswith("/v1/"):
+                assert {"ApiKey": []} in op.get("security", []), f"{method.upper()} {path}"

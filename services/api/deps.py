@@ -20,7 +20,8 @@ import math
 from dataclasses import dataclass
 from typing import Optional, Protocol, Sequence
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import APIKeyHeader
 
 from ..config import Settings
 from ..decode import DecodeSandbox
@@ -147,9 +148,17 @@ async def get_services(request: Request) -> Services:
                     metrics=st.metrics, active=st.active)
 
 
+#: the API-key security scheme of the OpenAPI document (what Swagger UI's "Authorize" fills in);
+#: checking stays :meth:`ApiKeys.identify`'s (auto_error off: a deployment without keys is open)
+API_KEY_SCHEME = APIKeyHeader(name="X-API-Key", scheme_name="ApiKey", auto_error=False,
+                              description="Required when the deployment sets HIMO_API_KEYS "
+                                          "(401 without, 403 for an unknown key); jobs are owned per key.")
+
+
 async def require_key(request: Request, keys: ApiKeys = Depends(get_keys),
                       limiter: KeyLimiter = Depends(get_limiter),
-                      m: Optional[ApiMetrics] = Depends(get_metrics)) -> None:
+                      m: Optional[ApiMetrics] = Depends(get_metrics),
+                      _documented: Optional[str] = Security(API_KEY_SCHEME)) -> None:
     """The API key (when configured) and the tenant's rate limit: 401, 403, or 429 + Retry-After."""
     request.state.owner = tenant = keys.identify(request)
     wait = limiter.take(tenant)
@@ -161,7 +170,8 @@ async def require_key(request: Request, keys: ApiKeys = Depends(get_keys),
                       code="rate_limited", headers={"Retry-After": str(max(1, math.ceil(wait)))})
 
 
-async def require_ops_key(request: Request, keys: ApiKeys = Depends(get_keys)) -> None:
+async def require_ops_key(request: Request, keys: ApiKeys = Depends(get_keys),
+                          _documented: Optional[str] = Security(API_KEY_SCHEME)) -> None:
     """The API key of an ops route (``/metrics``, ``/docs``, ``/openapi.json`` under
     ``HIMO_PROTECT_OPS``): 401 or 403, no rate limit."""
     request.state.owner = keys.identify(request)
