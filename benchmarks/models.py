@@ -8,7 +8,7 @@ topped up with ground points (the simulated rig gives ~95k non-ground of ~111k p
 cost depends on the count, not on what the points are). The table states the counts used.
 
 Each row: median of ``--runs`` (≥ 5) timed forward passes after ``--warmup`` untimed ones,
-wall time, weights random (latency does not depend on them). Threads: torch
+wall time and process CPU time (all threads; the load-robust figure on a shared machine), weights random (latency does not depend on them). Threads: torch
 ``set_num_threads(os.cpu_count())``, ORT ``intra_op_num_threads = os.cpu_count()``.
 
     .venv/bin/python benchmarks/models.py                 # all rows
@@ -62,15 +62,19 @@ def window(points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return move(pick(f0), t10), pick(f1).astype(np.float32), move(pick(fh), t10 @ t0h)
 
 
-def time_it(fn, warmup: int, runs: int) -> float:
+def time_it(fn, warmup: int, runs: int) -> tuple[float, float]:
+    """(median wall s, median process CPU s) of ``runs`` calls after ``warmup`` ones. CPU time
+    (all threads of this process) is the load-robust figure on a shared machine: wall time there
+    also counts the time other processes hold the cores."""
     for _ in range(warmup):
         fn()
-    ts = []
+    wall, cpu = [], []
     for _ in range(runs):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def main(argv=None) -> int:
@@ -106,9 +110,9 @@ def main(argv=None) -> int:
                                  ort.get_available_providers() else [])
             for dev in devices:
                 fm = load_flow_model(onnx_path, backend="onnx", device=dev, threads=threads)
-                s = time_it(lambda: fm.predict(pc0, pc1, pch1), args.warmup, args.runs)
-                rows.append((preset, f"onnx {fm.info.device}", s, n, size))
-                print(f"  {rows[-1][0]:<8} {rows[-1][1]:<28} {s:8.3f} s", flush=True)
+                s, c = time_it(lambda: fm.predict(pc0, pc1, pch1), args.warmup, args.runs)
+                rows.append((preset, f"onnx {fm.info.device}", s, c, n, size))
+                print(f"  {preset:<8} {rows[-1][1]:<28} {s:8.3f} s (cpu {c:.3f} s)", flush=True)
             if args.no_torch:
                 continue
             for dev in ["cpu"] + (["cuda"] if cuda else []):
@@ -120,14 +124,16 @@ def main(argv=None) -> int:
                     if dev == "cuda":
                         torch.cuda.synchronize()
 
-                s = time_it(run, args.warmup, args.runs)
-                rows.append((preset, f"torch {dev}", s, n, size))
-                print(f"  {rows[-1][0]:<8} {rows[-1][1]:<28} {s:8.3f} s", flush=True)
+                s, c = time_it(run, args.warmup, args.runs)
+                rows.append((preset, f"torch {dev}", s, c, n, size))
+                print(f"  {preset:<8} {rows[-1][1]:<28} {s:8.3f} s (cpu {c:.3f} s)", flush=True)
     print()
-    print(f"| preset | backend / device | s / window | parameters | ONNX MB |")
-    print(f"| --- | --- | ---: | ---: | ---: |")
-    for preset, backend, s, n, size in rows:
-        print(f"| {preset} | {backend} | {s:.3f} | {n:,} | {size:.1f} |")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"load average (1 min) at the end: {load:.2f} on {threads} cores")
+    print("| preset | backend / device | wall s / window | CPU s / window | parameters | ONNX MB |")
+    print("| --- | --- | ---: | ---: | ---: | ---: |")
+    for preset, backend, s, c, n, size in rows:
+        print(f"| {preset} | {backend} | {s:.3f} | {c:.3f} | {n:,} | {size:.1f} |")
     return 0
 
 
