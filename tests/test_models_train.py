@@ -237,15 +237,17 @@ def _tiny_run(labeled, run_dir, epochs, *, resume=False, val=()):
 def test_same_seed_same_weights_and_resume_equals_uninterrupted(labeled, tmp_path):
     a = _tiny_run(labeled, tmp_path / "a", 2)
     assert a.iterations == 2  # 2 windows, batch 2
-    _tiny_run(labeled, tmp_path / "b", 2)
-    sa, meta = _state(tmp_path / "a")
-    sb, _ = _state(tmp_path / "b")
-    assert _same(sa, sb)  # bit-identical
+    _, meta = _state(tmp_path / "a")
     assert meta["preset"] == "test-tiny"
-    # 1 epoch, then resumed to 2: the same weights as the uninterrupted run
+    # two 1-epoch runs: bit-identical weights
+    _tiny_run(labeled, tmp_path / "b", 1)
     _tiny_run(labeled, tmp_path / "c", 1)
+    sb, _ = _state(tmp_path / "b")
     s1, _ = _state(tmp_path / "c")
+    assert _same(sb, s1)
+    sa, _ = _state(tmp_path / "a")
     assert not _same(s1, sa)
+    # the 1-epoch run resumed to 2 epochs: the same weights and log as the uninterrupted run
     r = _tiny_run(labeled, tmp_path / "c", 2, resume=True)
     assert r.iterations == 2
     sc, meta_c = _state(tmp_path / "c")
