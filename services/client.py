@@ -2,6 +2,7 @@
 
     from services.client import HimoClient
     c = HimoClient("http://localhost:8000", api_key=None)
+    res = c.undistort_scene(scene)                                # Scene (or .h5 bytes) in, SceneResult out
     data, info = c.undistort(open("scene.h5", "rb").read())      # HDF5 in, HDF5 result out
     job = c.submit_path("/data/logs")                            # a batch job over server-side scenes
     job = c.wait(job["id"]); res = c.result(job["id"], item=0)
@@ -19,7 +20,7 @@ from urllib.parse import urlencode
 import urllib3
 
 from himo_lib import wire
-from himo_lib.types import Scene
+from himo_lib.types import FrameResult, Scene, SceneResult
 
 
 class HimoAPIError(Exception):
@@ -46,6 +47,21 @@ class Response:
         return json.loads(self.content)
 
 
+def result_from_bytes(data: bytes, content_type: str = wire.ARRAYS) -> SceneResult:
+    """A result body of the API (binary arrays, JSON or HDF5) as a :class:`SceneResult`."""
+    per_frame, meta = wire.decode_result(data, wire.encoding_for(content_type))
+    order = [str(m["key"]) for m in meta.get("frames") or []] or sorted(per_frame)
+    frames = tuple(FrameResult(key=k, points_undistorted=per_frame[k]["lidar_undistorted"],
+                               comp_dis=per_frame[k]["comp_dis"], flow_est=per_frame[k]["flow_est"],
+                               dynamic=per_frame[k].get("dynamic_est")) for k in order)
+    timings = dict(meta.get("timings_s") or {})
+    if meta.get("report") is not None:
+        timings["report"] = meta["report"]
+    return SceneResult(scene_id=str(meta.get("scene_id") or meta.get("himo_scene_id") or "scene"),
+                       estimator=str(meta.get("estimator") or ""),
+                       sensor_period_s=float(meta.get("sensor_period_s") or 0.0), frames=frames, timings_s=timings)
+
+
 class HimoClient:
     """Thread-safe (a connection pool). urllib3 rather than httpx: it moves the 30–45 MB bodies of
     a 5-frame scene in about half the time (measured on loopback)."""
@@ -70,7 +86,8 @@ class HimoClient:
                 headers: Optional[dict] = None) -> Response:
         url = self.url + path
         if params:
-            url += "?" + urlencode({k: (str(v).lower() if isinstance(v, bool) else v) for k, v in params.items()})
+            url += "?" + urlencode({k: (str(v).lower() if isinstance(v, bool) else v) for k, v in params.items()},
+                                   doseq=True)  # a list value repeats the parameter (option=a&option=b)
         r = Response(self.http.request(method, url, body=body, headers={**self.headers, **(headers or {})}))
         if r.status_code >= 400:
             try:
@@ -102,6 +119,26 @@ class HimoClient:
             self.wait(job_id, poll_s=poll_s)
             r = self.request("GET", f"/v1/jobs/{job_id}/result")
         return r.content, r.headers
+
+    def undistort_scene(self, scene_or_bytes, *, estimator: Optional[str] = None, sensor_hz: Optional[float] = None,
+                        options: Optional[dict] = None, wait: float = 600.0, poll_s: float = 0.2) -> SceneResult:
+        """Undistort and decode: a :class:`~himo_lib.types.Scene` (sent as binary arrays) or the
+        bytes of an .h5 scene in, a :class:`~himo_lib.types.SceneResult` out (``timings_s`` and, when
+        the server scored it, ``timings_s["report"]``). ``options``: estimator options, checked by
+        the server like ``himo undistort -O``."""
+        body, enc = self._body(scene_or_bytes, None)
+        params = {k: v for k, v in {"estimator": estimator, "sensor_hz": sensor_hz, "wait": wait}.items()
+                  if v is not None}
+        if options:
+            params["option"] = [f"{k}={'true' if v is True else 'false' if v is False else v}"
+                                for k, v in options.items()]
+        r = self.request("POST", "/v1/undistort", params=params, body=body,
+                         headers={"Content-Type": enc, "Accept": wire.ARRAYS})
+        if r.status_code == 202:
+            job_id = r.json()["id"]
+            self.wait(job_id, poll_s=poll_s)
+            r = self.request("GET", f"/v1/jobs/{job_id}/result", headers={"Accept": wire.ARRAYS})
+        return result_from_bytes(r.content, r.headers.get("content-type", wire.ARRAYS))
 
     def submit(self, scene_or_bytes, *, encoding: Optional[str] = None, estimator: Optional[str] = None,
                sensor_hz: Optional[float] = None, idempotency_key: Optional[str] = None,
