@@ -305,3 +305,17 @@ def test_from_module_keeps_training_mode():
     assert model.training and out.shape == pc[0].shape
     with pytest.raises(ConfigError):
         TorchFlowModel.from_module(torch.nn.Linear(2, 2))
+
+
+def test_model_files_are_readable_by_other_users(tmp_path):
+    """Written atomically through mkstemp (0600), a model file still gets the umask's mode: the
+    workers that load it run as another user than the one who trained or exported it."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        path = save_model(tmp_path / "m.pt", DeFlowPP(get_preset("compact")))
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

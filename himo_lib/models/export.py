@@ -22,7 +22,7 @@ import torch
 
 from ..errors import ConfigError, InputError
 from .deflowpp import DeFlowPP, parameter_count
-from .files import file_sha256, load_model
+from .files import file_mode, file_sha256, load_model
 from .infer import (ONNX_INPUTS, ONNX_META_CONFIG, ONNX_META_FORMAT, ONNX_META_META,
                     ONNX_META_PARAMETERS, ONNX_OUTPUT)
 
@@ -178,6 +178,7 @@ def export_module(model: DeFlowPP, output: str | os.PathLike, *, opset: int = 17
             entry = proto.metadata_props.add()
             entry.key, entry.value = k, v
         onnx.save(proto, tmp)
+        os.chmod(tmp, file_mode())  # mkstemp makes 0600; workers run as another user
         os.replace(tmp, output)
     finally:
         if os.path.exists(tmp):

@@ -41,6 +41,14 @@ def _json_safe_meta(meta: Any) -> dict:
                           "list/dict values only)") from None
 
 
+def file_mode() -> int:
+    """The mode a normally created file gets under this process's umask (0644 under 022): files
+    written through ``mkstemp`` (0600) get it before they are renamed into place."""
+    um = os.umask(0)
+    os.umask(um)
+    return 0o666 & ~um
+
+
 def save_model(path: str | os.PathLike, model: DeFlowPP, *, meta: dict | None = None) -> Path:
     """Write ``model`` (its config, weights and ``meta``) to ``path`` atomically (tmp + rename).
 
@@ -62,6 +70,7 @@ def save_model(path: str | os.PathLike, model: DeFlowPP, *, meta: dict | None = 
             torch.save(payload, fh)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, file_mode())  # mkstemp makes 0600; a model file is read by other users (workers)
         os.replace(tmp, path)
     except BaseException:
         try:
