@@ -154,10 +154,14 @@ def check_request_options(settings: Settings, name: str, opts: dict) -> None:
     """What a request may not choose (REST and gRPC alike): ``file`` (it reads server files), and
     for ``seflowpp`` the option ``model`` (the server runs the model it serves, ``GET /v1/models``),
     a ``backend``/``device`` other than the served model's (workers load one model once), and any
-    request when no model is served. Raises :class:`OptionRefused`."""
+    request when no model is served; ``threads`` of any estimator (the operator's resources). Raises :class:`OptionRefused`."""
     if name == "file":
         raise OptionRefused(None, "estimator 'file' (another model's flow read from the scene file) is not "
                             "served over the API yet", "run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY")
+    if "threads" in opts:  # rigid's: how many cores one request may take is the operator's choice
+        raise OptionRefused("threads", f"option 'threads' of estimator {name!r} is not accepted over the API: "
+                            "the server decides how many threads a frame takes",
+                            "leave threads out (it changes the speed, never the result)")
     if name != SEFLOWPP:
         return
     if "model" in opts:

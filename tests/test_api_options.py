@@ -56,6 +56,8 @@ def test_options_reach_the_estimator_and_the_keys(client, scene):
     (["voxel_m=-1"], ("voxel_m", "> 0")),
     (["icp_iters=many"], ("icp_iters", "whole number")),
     (["voxel_m"], ("key=value",)),
+    (["threads=8"], ("threads", "server decides")),  # the operator's cores, not a request's
+    (["threads=1000"], ("threads", "at most 64")),
 ])
 def test_bad_options_are_a_422_naming_the_option(client, scene, option, words):
     r = _post(client, scene, option=option)

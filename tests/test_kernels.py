@@ -252,3 +252,50 @@ def test_whole_frame_queries_work_in_a_forked_child():
         got = int(os.read(r, 64).decode())
         os.waitpid(pid, 0)
     assert got == ref == pts.shape[0]
+
+
+def test_rigid_estimator_same_result_on_any_thread_count():
+    """Clusters estimated on several threads: the same flow, the same objects in the same order
+    (they are the next frame's priors), bit for bit, as on the calling thread alone."""
+    from himo_lib.pipeline import estimate_flows
+
+    scene = simulate(rig="av2", frames=4, seed=2, scenario="urban")
+    runs = {}
+    for threads in (1, 2, 3):
+        est = build_estimator("rigid", threads=threads)
+        runs[threads] = (est, [ff.estimate for ff in estimate_flows(scene, est)])
+    est1, ref = runs[1]
+    assert est1.stats["moving"] >= 4 and sum(int(e.dynamic.sum()) for e in ref) > 1000
+    for threads in (2, 3):
+        est, got = runs[threads]
+        assert est.stats == est1.stats
+        for a, b in zip(ref, got):
+            assert np.array_equal(a.residual_flow, b.residual_flow)
+            assert np.array_equal(a.motion.cluster, b.motion.cluster)
+            assert np.array_equal(a.motion.transforms, b.motion.transforms)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_cluster_pool_works_in_a_forked_child():
+    """The cluster threads after a fork (Celery prefork children): a new pool, not the parent's
+    (whose threads do not exist in the child)."""
+    import os
+    import select
+
+    from himo_lib.estimators import rigid
+
+    assert rigid._cluster_pool(2).submit(int, "7").result(timeout=60) == 7  # the parent's pool
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            os.write(w, str(rigid._cluster_pool(2).submit(int, "7").result()).encode())
+        finally:
+            os._exit(0)
+    os.close(w)
+    ready, _, _ = select.select([r], [], [], 120)
+    if not ready:
+        os.kill(pid, 9)
+    os.waitpid(pid, 0)
+    assert ready, "the forked child's cluster pool hung"
+    assert os.read(r, 64) == b"7"

@@ -67,14 +67,18 @@ Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/R
 the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
 votes of step 4, voxel components, the candidates' exact scores (one call per cluster) — are numba kernels with NumPy/SciPy twins
 (:mod:`himo_lib.estimators._kernels`, ``HIMO_KERNELS=numpy``); the screens of steps 3 and 10 and
-the "votable" masks of step 9 share one whole-frame grid query per neighbour frame; and a cluster
+the "votable" masks of step 9 share one whole-frame grid query per neighbour frame; a cluster
 without a prior whose quick score no candidate beats is static without exact scores
-(``quick_static_reject``).
+(``quick_static_reject``); and a frame's clusters are estimated on ``threads`` threads (default 2;
+the kernels release the GIL: urban av2 rig 0.90 → 0.70 s/frame of flow on this 2-core machine),
+their results put back in the single-thread order, so the output is the same bit for bit.
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass, fields
 
@@ -160,6 +164,9 @@ class RigidConfig:
     #: slides along itself at any speed (without these limits 14 of 16 swept "movers" were walls)
     sweep_max_range_m: float = 30.0
     sweep_min_width_m: float = 0.3
+    #: threads that estimate a frame's clusters side by side (the kernels release the GIL); the
+    #: result is the same for any count (tests). 1 = all on the calling thread
+    threads: int = 2
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -173,17 +180,21 @@ class RigidConfig:
                 need = "> 0" if f.name in _POSITIVE else ">= 0"
                 raise ConfigError(f"rigid: option {f.name}={v!r} must be a finite number {need} "
                                   f"(default {f.default})")
+        if self.threads > _MAX_THREADS:
+            raise ConfigError(f"rigid: option threads={self.threads} must be at most {_MAX_THREADS}")
         if self.min_speed_mps >= self.max_speed_mps:
             raise ConfigError(f"rigid: min_speed_mps={self.min_speed_mps} must be below "
                               f"max_speed_mps={self.max_speed_mps}")
 
+
+_MAX_THREADS = 64
 
 #: options of :class:`RigidConfig` that must be > 0 (the others >= 0)
 _POSITIVE = {"voxel_m", "max_range_m", "min_cluster_points", "max_speed_mps", "static_screen_m", "vote_samples",
              "vote_region_points", "vote_bin_mps", "vote_peaks", "cost_samples", "inlier_m", "icp_iters",
              "exact_candidates", "max_cluster_points", "max_object_length_m", "max_object_width_m",
              "max_object_height_m", "small_cluster_points", "sweep_max_mps", "sweep_step_mps", "sweep_samples",
-             "max_yaw_rate_rps"}
+             "max_yaw_rate_rps", "threads"}
 
 
 @dataclass
@@ -297,6 +308,11 @@ class RigidFlowEstimator:
         self.name = name
         self._cache: OrderedDict[int, _FrameData] = OrderedDict()
         self.stats = {"clusters": 0, "estimated": 0, "moving": 0}
+        self._stats_lock = threading.Lock()
+
+    def _count(self, key: str, n: int = 1) -> None:
+        with self._stats_lock:  # clusters may be estimated on several threads
+            self.stats[key] = self.stats.get(key, 0) + n
 
     # ------------------------------------------------------------------ per frame
     def _data(self, frame: Frame) -> _FrameData:
@@ -373,26 +389,45 @@ class RigidFlowEstimator:
         self.stats["estimated"] += len(todo)
         cluster = np.full(cur.num_points, -1, np.int32)
         transforms, objects = [], []
-        jobs = [(order[bounds[lab]:bounds[lab + 1]], int(lab), 0) for lab in todo]
-        while jobs:
-            members, lab, depth = jobs.pop(0)
-            rng = np.random.default_rng((cfg.seed, lab, depth))
-            own = (d0.tree, d0.labels, lab)
-            prior = priors.get(lab)
-            m, regions = self._cluster_velocity(pts[members], times[members], nbs, T, rng, own=own,
-                                                prior=prior)
-            if m is None:
-                if depth < cfg.resplit_depth:
-                    jobs += self._resplit(pts, members, lab, depth, far_masks)
-                continue
-            keep = self._moving_part(m, pts[members], times[members], regions, depth)
-            if keep is not None:  # part of the cluster is static background: fit the rest again
-                members = members[keep]
-                m, _ = self._cluster_velocity(pts[members], times[members], nbs, T, rng, own=own,
-                                              prior=prior)
+
+        def solve(i: int, lab: int):
+            """One frame-t cluster with its re-split parts, breadth first; returns (depth, path,
+            rows, motion) per moving part. Clusters are independent (each job draws from its own
+            seeded generator), so they may run on several threads."""
+            out = []
+            jobs = [(order[bounds[lab]:bounds[lab + 1]], 0, (i,))]
+            while jobs:
+                members, depth, path = jobs.pop(0)
+                rng = np.random.default_rng((cfg.seed, lab, depth))
+                own = (d0.tree, d0.labels, lab)
+                prior = priors.get(lab)
+                m, regions = self._cluster_velocity(pts[members], times[members], nbs, T, rng,
+                                                    own=own, prior=prior)
                 if m is None:
+                    if depth < cfg.resplit_depth:
+                        jobs += [(part, d, path + (j,)) for j, (part, _, d) in
+                                 enumerate(self._resplit(pts, members, lab, depth, far_masks))]
                     continue
-            self.stats["moving"] += 1
+                keep = self._moving_part(m, pts[members], times[members], regions, depth)
+                if keep is not None:  # part of the cluster is static background: fit the rest again
+                    members = members[keep]
+                    m, _ = self._cluster_velocity(pts[members], times[members], nbs, T, rng,
+                                                  own=own, prior=prior)
+                    if m is None:
+                        continue
+                out.append((depth, path, members, m))
+            return out
+
+        if cfg.threads > 1 and len(todo) > 1:
+            parts = list(_cluster_pool(cfg.threads).map(solve, range(len(todo)), todo))
+        else:
+            parts = [solve(i, lab) for i, lab in enumerate(todo)]
+        # the order of a single breadth-first queue over all clusters (every depth-0 cluster in
+        # label order, then their parts), whatever the threads' timing: the objects' order
+        # decides which one claims a cluster as a prior in frame t+1
+        found = sorted((r for part in parts for r in part), key=lambda r: (r[0], r[1]))
+        for _, _, members, m in found:
+            self._count("moving")
             motion = twist_transform(m, T)
             p = pts[members]
             residual[rows[members]] = (p @ motion[:3, :3].T + motion[:3, 3] - p).astype(np.float32)
@@ -668,13 +703,13 @@ class RigidFlowEstimator:
             grow = cfg.local_margin_m + cfg.inlier_m + np.abs(axis) * reach
             keep = np.all((r.points >= lo - grow) & (r.points <= hi + grow), axis=1)
             crops.append((r.points[keep], r.times[keep], r.labels[keep]))
-        self.stats["sweeps"] = self.stats.get("sweeps", 0) + 1
+        self._count("sweeps")
         vels = np.concatenate([[0.0], steps, -steps])[:, None] * axis
         costs = _k.sweep_costs(a, ta, sub, crops, vels, centre, cfg.inlier_m, cfg.local_margin_m,
                                cfg.tie_weight)
         k = int(np.argmin(costs))
         best = vels[k] if costs[k] < costs[0] else None
-        self.stats["sweeps_found"] = self.stats.get("sweeps_found", 0) + int(best is not None)
+        self._count("sweeps_found", int(best is not None))
         return best
 
     def _match_candidates(self, a: np.ndarray, ta: np.ndarray, n_all: int,
@@ -911,6 +946,31 @@ _VOXEL_INDEX_LIMIT = 2**19
 #: The 13 "forward" offsets of the 26-neighbourhood; the other 13 are their mirror images.
 _HALF_OFFSETS = np.array([o for o in np.ndindex(3, 3, 3)
                           if tuple(np.subtract(o, 1)) > (0, 0, 0)], np.int64) - 1
+
+
+_CLUSTER_POOLS: dict[int, "concurrent.futures.ThreadPoolExecutor"] = {}
+_POOL_LOCK = threading.Lock()
+
+
+def _cluster_pool(threads: int):
+    """A process-wide pool per thread count (not the kernels' pool: a cluster's whole-frame query
+    submits to that one, and waiting on it from its own threads could deadlock)."""
+    with _POOL_LOCK:
+        pool = _CLUSTER_POOLS.get(threads)
+        if pool is None:
+            import concurrent.futures
+            pool = _CLUSTER_POOLS[threads] = concurrent.futures.ThreadPoolExecutor(
+                threads, thread_name_prefix="himo-clusters")
+        return pool
+
+
+def _forget_cluster_pools() -> None:
+    """In a forked child (a Celery prefork worker) the parent's pool threads do not exist."""
+    _CLUSTER_POOLS.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_cluster_pools)
 
 
 def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:

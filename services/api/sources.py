@@ -116,8 +116,7 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
         raise Problem(422, "Invalid parameter", str(exc), field=field,
                       fix=f"GET /v1/estimators lists the estimators; `himo options {est}` their options",
                       code="invalid_parameter") from None
-    if est == "seflowpp":
-        _check_model_options(settings, opts, field)
+    _check_request_options(settings, est, opts, field)
     out = {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
            "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
     if opts:  # only when given: the content-addressed keys of option-less jobs stay what they were
@@ -125,12 +124,12 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
     return out
 
 
-def _check_model_options(settings: Settings, opts: dict, field: str) -> None:
-    """422 for ``seflowpp`` options a client may not choose (:func:`services.models.check_request_options`)."""
+def _check_request_options(settings: Settings, est: str, opts: dict, field: str) -> None:
+    """422 for options a client may not choose (:func:`services.models.check_request_options`)."""
     from ..models import OptionRefused, check_request_options
 
     try:
-        check_request_options(settings, "seflowpp", opts)
+        check_request_options(settings, est, opts)
     except OptionRefused as exc:
         raise Problem(422, "Invalid parameter", exc.problem, field=field if exc.key else "estimator",
                       fix=exc.fix, code="invalid_parameter") from None
