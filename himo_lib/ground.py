@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["ground_mask_grid", "ensure_ground_mask"]
+__all__ = ["ground_mask_grid", "height_above_ground", "ensure_ground_mask"]
 
 
 def _opening(zmin: np.ndarray, k: int) -> np.ndarray:
@@ -54,9 +54,19 @@ def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float
         wide_window_m, step_m: the occlusion check (module doc, step 4); ``wide_window_m=0`` turns
             it off.
     """
+    return height_above_ground(points, cell_m=cell_m, window_m=window_m, max_range_m=max_range_m,
+                               wide_window_m=wide_window_m, step_m=step_m) < height_m
+
+
+def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: float = 10.0,
+                        max_range_m: float = 150.0, wide_window_m: float = 40.0,
+                        step_m: float = 0.8) -> np.ndarray:
+    """(N,) float64 height of each point above the fitted ground surface (steps 1–4 of the module
+    doc), metres; +inf for points farther than ``max_range_m`` or with a non-finite z (never
+    ground). :func:`ground_mask_grid` is ``height < height_m``."""
     p = np.asarray(points, dtype=np.float64)
     n = p.shape[0]
-    out = np.zeros(n, bool)
+    out = np.full(n, np.inf)
     if n == 0:
         return out
     # the raster spans at most (2·max_range_m / cell_m + 1)² cells whatever the input's extent
@@ -82,8 +92,7 @@ def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float
         wide = _opening(coarse, max(3, int(round(wide_window_m / (f * cell_m))) | 1))
         wide = np.repeat(np.repeat(wide, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         surface = np.where(surface - wide > step_m, wide, surface)
-    h = surface.reshape(-1)[flat]
-    out[np.nonzero(near)[0]] = q[:, 2] - h < height_m
+    out[np.nonzero(near)[0]] = q[:, 2] - surface.reshape(-1)[flat]
     return out
 
 

@@ -165,6 +165,22 @@ def test_ground_is_fitted_when_the_input_has_no_mask():
     assert m[high].mean() < 0.01
 
 
+def test_height_above_ground_is_the_mask_s_measure():
+    """ground_mask_grid is height_above_ground < height_m; far or non-finite points are +inf."""
+    from himo_lib.ground import ground_mask_grid, height_above_ground
+    from himo_lib.sim import simulate
+
+    f = simulate(rig="av2", frames=1, seed=4, scenario="urban").frames[0]
+    p = np.concatenate([f.points, [[500.0, 0.0, 0.0], [1.0, 1.0, np.nan]]]).astype(np.float32)
+    h = height_above_ground(p)
+    for cut in (0.1, 0.2, 0.5):
+        assert np.array_equal(ground_mask_grid(p, height_m=cut), h < cut)
+    assert np.isinf(h[-2:]).all()
+    road = f.ground_mask
+    assert np.abs(h[:-2][road]).max() < 0.1  # the simulator's road is flat: it sits on the fit
+    assert np.median(h[:-2][~road & (f.points[:, 2] > 1.0)]) > 1.0
+
+
 def test_twist_transform_is_the_exponential_of_the_velocity_field():
     from himo_lib.estimators.rigid import Twist, twist_transform
     from himo_lib.geometry import se3_exp
@@ -256,3 +272,58 @@ def test_a_car_sliding_along_its_own_side_is_found_on_the_first_frame():
         err = np.linalg.norm(out.residual_flow[obj] - r_gt, axis=1).mean()
         errs[sweep] = err / np.linalg.norm(r_gt, axis=1).mean()
     assert errs[True] < 0.45 and errs[False] > 0.9, errs
+
+
+def _without_ground(scene: Scene) -> Scene:
+    return Scene(frames=tuple(f.with_(ground_mask=None) for f in scene.frames),
+                 sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id, attrs=scene.attrs)
+
+
+def test_the_lowest_slab_of_a_moving_object_moves_with_it():
+    """rigid step 14: the points the ground fit takes from a moving car (its lowest 0.2 m) get the
+    car's motion; nothing else changes, and the road itself is left alone."""
+    from himo_lib.pipeline import estimate_flows
+    from himo_lib.sim import simulate
+
+    truth = simulate("av2", frames=3, seed=2, scenario="urban")
+    scene = _without_ground(truth)
+    on, off = build_estimator("rigid"), build_estimator("rigid", ground_rescue_m=0)
+    got = [ff.estimate for ff in estimate_flows(scene, on)]
+    ref = [ff.estimate for ff in estimate_flows(scene, off)]
+    added = same = tried = 0
+    for f, a, b in zip(truth.frames, got, ref):
+        new = a.dynamic & ~b.dynamic
+        assert not (b.dynamic & ~a.dynamic).any()
+        np.testing.assert_array_equal(a.residual_flow[~new], b.residual_flow[~new])
+        assert not (f.ground_mask[new]).any()  # the road is never moved (a flat one, here)
+        # each added point moves with the object it joined, and is that object's point in truth
+        obj = a.motion.cluster[new]
+        assert (obj >= 0).all()
+        m = a.motion.transforms[obj]
+        p = f.points[new].astype(np.float64)
+        want = np.einsum("rij,rj->ri", m[:, :3, :3], p) + m[:, :3, 3] - p
+        np.testing.assert_allclose(a.residual_flow[new], want, atol=1e-5)
+        # ... of the object the estimator found moving (where it found a real one: a part of a
+        # wall taken for a mover takes its own lowest slab along, the same mistake)
+        inst = f.gt.instance_id
+        for k in np.unique(obj):
+            found = np.unique(inst[(a.motion.cluster == k) & ~new])
+            if found.max() > 0:
+                tried += int((obj == k).sum())
+                same += int(np.isin(inst[new][obj == k], found[found > 0]).sum())
+        added += int(new.sum())
+    assert added == on.stats["rescued"] > 200
+    assert tried > 0.5 * added and same >= 0.95 * tried
+
+
+def test_no_rescue_with_an_input_ground_mask():
+    """With the input's ground mask (a map's, trusted) the estimator has no fitted surface: it
+    moves none of those points."""
+    from himo_lib.sim import simulate
+
+    scene = simulate("av2", frames=2, seed=2, scenario="urban")
+    est = build_estimator("rigid")
+    for i in range(len(scene)):
+        e = est.estimate(window(scene, i))
+        assert not (e.dynamic & scene.frames[i].ground_mask).any()
+    assert est.stats.get("rescued", 0) == 0 and est.stats["moving"] > 0

@@ -62,6 +62,14 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     scored exactly (one compiled call, on a crop of the regions that holds every point the score
     can reach), and the best, when it beats static, is refined and accepted like any candidate.
     Only for clusters within 30 m, at least 0.3 m wide and of 100 points or more.
+14. **The lowest slab** (``ground_rescue_m``): the ground fit takes every point less than 0.2 m
+    above the road, so a moving car's sills, bumpers and wheels kept no flow. Where this estimator
+    fits the ground itself, a ground point standing ≥ ``ground_rescue_min_m`` (0.06 m) above the
+    fitted surface whose nearest clustered point (≤ 0.3 m) is a moving object's moves with it.
+    Simulation (4 seeds × 5 frames): urban av2 CDE/MPE −85/−87 % → −87/−89 %, urban truck
+    −85/−89 % → −89/−93 %, highway a little better; still true at 5 cm range noise (31 of 6,851
+    added points were road). The real AV2 log with its ground withheld: 66 points, no change
+    (real cars stand on wheels, not on their whole length; the simulator's boxes reach the road).
 
 Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/RESULTS.md "Speed"):
 the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
@@ -89,7 +97,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import ConfigError
 from ..geometry import inv_se3, transform_points
-from ..ground import ground_mask_grid
+from ..ground import height_above_ground
 from ..types import Frame
 from . import _kernels as _k
 from .base import FlowEstimate, FrameWindow, ObjectMotions
@@ -164,6 +172,12 @@ class RigidConfig:
     #: slides along itself at any speed (without these limits 14 of 16 swept "movers" were walls)
     sweep_max_range_m: float = 30.0
     sweep_min_width_m: float = 0.3
+    #: step 14 (module doc): ground-fit points within this distance of a moving object's point,
+    #: standing at least ``ground_rescue_min_m`` above the fitted surface, move with the object
+    #: (0 = off). 0.06 m: above the road's noise around the fit where the fit is good, and below the
+    #: sills and bumpers of cars; only where this estimator fits the ground (not with an input mask)
+    ground_rescue_m: float = 0.3
+    ground_rescue_min_m: float = 0.06
     #: threads that estimate a frame's clusters side by side (the kernels release the GIL); the
     #: result is the same for any count (tests). 1 = all on the calling thread
     threads: int = 2
@@ -207,6 +221,9 @@ class _FrameData:
     tree: cKDTree
     labels: np.ndarray  # (M,) voxel-component label
     index: np.ndarray  # (M,) rows of these points in the frame
+    #: rows of the ground points that stand clearly above the fitted surface, within range (the
+    #: lowest slab of the objects standing on it; module doc, step 14); empty with an input mask
+    low: np.ndarray = None
     #: the moving objects estimated on this frame, (centroid (3,), Twist), once it was estimated:
     #: the motion prior of the next frame (module doc, step 8)
     objects: list | None = None
@@ -321,11 +338,16 @@ class RigidFlowEstimator:
             self._cache.move_to_end(id(frame))
             return hit
         cfg = self.cfg
+        p = frame.points
+        low = np.zeros(0, np.int64)
         if cfg.use_input_ground and frame.ground_mask is not None:
             ground = frame.ground_mask
         else:
-            ground = ground_mask_grid(frame.points)
-        p = frame.points
+            height = height_above_ground(p)
+            ground = height < GROUND_HEIGHT_M
+            if cfg.ground_rescue_m > 0:
+                low = np.nonzero(ground & (height >= cfg.ground_rescue_min_m)
+                                 & (np.hypot(p[:, 0], p[:, 1]) <= cfg.max_range_m))[0]
         reach = cfg.max_range_m + cfg.max_speed_mps * 0.3
         # a box, not a cylinder: points more than ``reach`` above/below the sensor (sky, garbage
         # such as z = 3 km, non-finite values of frames made with Frame.with_) are never
@@ -334,7 +356,7 @@ class RigidFlowEstimator:
                            & (np.abs(p[:, 2]) <= reach))[0]
         pts = p[index].astype(np.float64)
         data = _FrameData(frame=frame, points=pts, times=frame.lidar_dt_s[index].astype(np.float64),
-                          tree=cKDTree(pts), labels=self._clusters(pts), index=index)
+                          tree=cKDTree(pts), labels=self._clusters(pts), index=index, low=low)
         self._cache[id(frame)] = data
         while len(self._cache) > 4:
             self._cache.popitem(last=False)
@@ -426,6 +448,8 @@ class RigidFlowEstimator:
         # label order, then their parts), whatever the threads' timing: the objects' order
         # decides which one claims a cluster as a prior in frame t+1
         found = sorted((r for part in parts for r in part), key=lambda r: (r[0], r[1]))
+        owner = np.full(d0.points.shape[0], -1, np.int64)  # object per clustered point
+        inside_rows = np.nonzero(inside)[0]
         for _, _, members, m in found:
             self._count("moving")
             motion = twist_transform(m, T)
@@ -433,11 +457,34 @@ class RigidFlowEstimator:
             residual[rows[members]] = (p @ motion[:3, :3].T + motion[:3, 3] - p).astype(np.float32)
             dynamic[rows[members]] = True
             cluster[rows[members]] = len(transforms)
+            owner[inside_rows[members]] = len(transforms)
             transforms.append(motion)
             objects.append((p.mean(axis=0), m))
+        if transforms and d0.low.size:
+            self._rescue_low(cur, d0, owner, transforms, residual, dynamic, cluster)
         d0.objects = objects
         motions = ObjectMotions(cluster, np.asarray(transforms, np.float64).reshape(-1, 4, 4))
         return FlowEstimate(residual, dynamic, motions)
+
+    def _rescue_low(self, cur: Frame, d0: _FrameData, owner: np.ndarray, transforms: list,
+                    residual: np.ndarray, dynamic: np.ndarray, cluster: np.ndarray) -> None:
+        """Step 14: a point the ground fit took that stands ``ground_rescue_min_m`` above the
+        fitted surface and lies within ``ground_rescue_m`` of a moving object's point (its nearest
+        clustered point) is that object's lowest slab (bumper, sill, wheels): it moves with it."""
+        lp = cur.points[d0.low].astype(np.float64)
+        d, j = d0.tree.query(lp, k=1, distance_upper_bound=self.cfg.ground_rescue_m)
+        hit = np.nonzero(np.isfinite(d))[0]
+        obj = owner[j[hit]]
+        rows, obj = d0.low[hit[obj >= 0]], obj[obj >= 0]
+        if not rows.size:
+            return
+        self._count("rescued", int(rows.size))
+        motions = np.asarray(transforms, np.float64)[obj]  # (R, 4, 4)
+        p = cur.points[rows].astype(np.float64)
+        moved = np.einsum("rij,rj->ri", motions[:, :3, :3], p) + motions[:, :3, 3]
+        residual[rows] = (moved - p).astype(np.float32)
+        dynamic[rows] = True
+        cluster[rows] = obj
 
     def _neighbour(self, d0: _FrameData, dn: _FrameData, nb_T_cur: np.ndarray,
                    offset: float) -> _Neighbour:
@@ -950,6 +997,10 @@ _HALF_OFFSETS = np.array([o for o in np.ndindex(3, 3, 3)
 
 _CLUSTER_POOLS: dict[int, "concurrent.futures.ThreadPoolExecutor"] = {}
 _POOL_LOCK = threading.Lock()
+
+
+#: points less than this above the fitted surface are ground (:func:`himo_lib.ground.ground_mask_grid`)
+GROUND_HEIGHT_M = 0.2
 
 
 def _cluster_pool(threads: int):
