@@ -97,3 +97,60 @@ print("ok")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-3000:]
+
+
+#: packages the client install must not bring (the library's and the server's)
+HEAVY = {"scipy", "numba", "llvmlite", "pyarrow", "matplotlib", "dufomap", "hdbscan", "fast-hdbscan", "click",
+         "fastapi", "uvicorn", "celery", "redis", "kombu", "torch", "onnxruntime", "scikit-learn", "rerun-sdk"}
+
+LIGHT_SCRIPT = """
+import sys
+import numpy as np
+from services.client import HimoClient
+import services.grpc.client  # the streaming client imports too
+h5 = open(sys.argv[2], "rb").read()
+with HimoClient(sys.argv[1]) as c:
+    r = c.undistort_scene(h5)
+np.savez(sys.argv[3], estimator=r.estimator, **{"f" + f.key: f.comp_dis for f in r.frames})
+"""
+
+
+@pytest.mark.slow
+def test_a_fresh_venv_with_only_the_client_extra_runs_the_client(url, scene, tmp_path: Path):
+    """Issue 14: ``pip install -e '.[client]'`` in a fresh venv (no system packages) brings numpy,
+    h5py, urllib3, grpcio and protobuf only; its client gets, from a server of the full install, the
+    library's result; its ``himo`` command says what to install instead of a traceback."""
+    import json
+    import os
+
+    root = Path(__file__).resolve().parents[1]
+    env_dir = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(env_dir)], check=True, timeout=300)
+    py = env_dir / "bin" / "python"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
+    r = subprocess.run([str(py), "-m", "pip", "install", "--quiet", "-e", f"{root}[client]"],
+                       capture_output=True, text=True, timeout=900, env=env, cwd=tmp_path)
+    if r.returncode != 0 and ("No matching distribution" in r.stderr or "Could not find a version" in r.stderr):
+        pytest.skip(f"no package index reachable for the fresh venv: {r.stderr[-300:]}")
+    assert r.returncode == 0, r.stderr[-3000:]
+    listed = subprocess.run([str(py), "-m", "pip", "list", "--format", "json"], capture_output=True,
+                            text=True, timeout=120, env=env, check=True)
+    names = {p["name"].lower().replace("_", "-") for p in json.loads(listed.stdout)}
+    assert {"numpy", "h5py", "urllib3", "grpcio", "protobuf", "himo"} <= names
+    assert not names & HEAVY, f"the client install brought {sorted(names & HEAVY)}"
+
+    h5 = write_scene(scene, tmp_path / "s.h5")
+    out = tmp_path / "got.npz"
+    run = subprocess.run([str(py), "-c", LIGHT_SCRIPT, url, str(h5), str(out)], capture_output=True,
+                         text=True, timeout=300, env=env, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = np.load(out)
+    ref = undistort_scene(scene, "rigid")
+    assert str(got["estimator"]) == "rigid"
+    for f in ref.frames:
+        np.testing.assert_array_equal(got["f" + f.key], f.comp_dis)
+
+    cli = subprocess.run([str(env_dir / "bin" / "himo"), "--help"], capture_output=True, text=True,
+                         timeout=120, env=env, cwd=tmp_path)
+    assert cli.returncode == 2 and "pip install 'himo[lib]'" in cli.stderr, cli.stderr[-2000:]
+    assert "Traceback" not in cli.stderr
