@@ -545,6 +545,8 @@ def encode_result(result: SceneResult, encoding: str, *, source: Optional[bytes]
     meta = {"kind": "result", "scene_id": result.scene_id, "estimator": result.estimator,
             "sensor_period_s": result.sensor_period_s, "timings_s": result.timings_s, "report": report,
             "frames": [{"key": fr.key} for fr in result.frames]}
+    if scene is not None and scene.attrs.get("himo_warning"):  # e.g. a raw recording without poses
+        meta["warning"] = str(scene.attrs["himo_warning"])
     if encoding in (ARRAYS, JSON):
         return _encode_named(meta, [result_frame_arrays(fr) for fr in result.frames], encoding)
     from .io.h5 import _h5py, write_result

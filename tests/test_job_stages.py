@@ -107,3 +107,27 @@ def test_bad_input_fails_the_job_naming_the_field():
     j = store.get_job(job["id"])
     assert j["state"] == "failed" and j["error"]["code"] == "invalid_input"
     assert j["error"]["field"] and j["error"]["fix"], j["error"]
+
+
+def test_a_scene_without_ground_masks_gives_the_library_result():
+    """Frames without a ground mask reach the estimator as they came (it fits its own ground, and
+    ``rigid`` moves the lowest slab of moving cars with them from that fit): the service's result is
+    the library's, point for point (a mask made by a service stage once broke this)."""
+    from himo_lib.sim import simulate
+
+    sim = simulate("av2", frames=3, seed=2, scenario="urban", column_scale=0.5)
+    scene = Scene(frames=tuple(f.with_(ground_mask=None) for f in sim.frames), sensor_period_s=sim.sensor_period_s,
+                  scene_id="no-ground", attrs=sim.attrs)
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    run_item(env, job["id"], 0)
+    j = store.get_job(job["id"])
+    assert j["state"] == "succeeded", j.get("error")
+    arrays, _ = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)
+    est = build_estimator("rigid")
+    ref = undistort_scene(scene, est)
+    assert est.stats.get("rescued", 0) > 0  # the case that differed
+    for fr in ref.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)

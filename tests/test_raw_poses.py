@@ -128,3 +128,92 @@ def test_no_poses_warns_on_stderr_and_in_the_result(tmp_path) -> None:
     assert r.exit_code == 0 and "no poses given" not in r.output, r.output
     with h5py.File(out2) as f:
         assert "himo_warning" not in f.attrs
+
+
+def _batch(c, doc: dict, timeout_s: float = 600.0) -> dict:
+    import time
+
+    r = c.post("/v1/jobs", json=doc)
+    assert r.status_code == 202, r.text
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        job = c.get(f"/v1/jobs/{r.json()['id']}").json()
+        if job["state"] in ("succeeded", "failed", "cancelled"):
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job {r.json()['id']} not done in {timeout_s} s: {job}")
+
+
+@realdata
+def test_batch_source_takes_poses_and_meta_like_the_cli(tmp_path) -> None:
+    """REST: ``{"source": recording.pcap, "poses": ..., "meta": ...}`` (server-side files under the
+    data roots, named unlike the siblings) gives the library's result for the same files; without
+    poses the result says the sensor was taken as static."""
+    import io
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    from himo_lib import wire
+    from himo_lib.pipeline import undistort_scene
+    from services.api.app import create_app
+    from services.config import Settings
+
+    _need_ouster()
+    root = tmp_path / "data"
+    root.mkdir()
+    for src, name in ((PCAP, "run.pcap"), (META, "sensor.json"), (POSES, "trajectory.txt")):
+        shutil.copyfile(src, root / name)
+    ref = undistort_scene(load_scene(root / "run.pcap", meta=root / "sensor.json", poses=root / "trajectory.txt"),
+                          "rigid")
+    app = create_app(Settings(estimator="rigid", data_roots=(str(root),)), grpc_port=None)
+    with TestClient(app) as c:
+        job = _batch(c, {"source": str(root / "run.pcap"), "poses": str(root / "trajectory.txt"),
+                         "meta": str(root / "sensor.json"), "response_encoding": wire.ARRAYS})
+        assert job["state"] == "succeeded", job
+        body = c.get(f"/v1/jobs/{job['id']}/result").content
+        arrays, meta = wire.decode_result(body, wire.ARRAYS)
+        assert "warning" not in meta
+        for f in ref.frames:
+            np.testing.assert_array_equal(arrays[f.key]["comp_dis"], f.comp_dis)
+        # the same recording without its poses: a result, and the warning in it (both encodings)
+        job = _batch(c, {"source": str(root / "run.pcap"), "meta": str(root / "sensor.json"),
+                         "estimator": "none", "response_encoding": wire.ARRAYS})
+        assert job["state"] == "succeeded", job
+        _, meta = wire.decode_result(c.get(f"/v1/jobs/{job['id']}/result").content, wire.ARRAYS)
+        assert "static sensor" in meta["warning"]
+        job = _batch(c, {"source": str(root / "run.pcap"), "meta": str(root / "sensor.json"), "estimator": "none"})
+        with h5py.File(io.BytesIO(c.get(f"/v1/jobs/{job['id']}/result").content)) as f:
+            assert "static sensor" in f.attrs["himo_warning"]
+
+
+def test_batch_poses_and_meta_are_checked_naming_the_field(tmp_path) -> None:
+    from fastapi.testclient import TestClient
+
+    from services.api.app import create_app
+    from services.config import Settings
+
+    root = tmp_path / "data"
+    root.mkdir()
+    write_scene(moving_car_scene(n_frames=2), root / "s.h5")
+    (root / "run.pcap").write_bytes(b"")  # checked before the recording is read
+    (root / "run.osf").write_bytes(b"")
+    (root / "bad.txt").write_text("1 2 3\n")
+    (root / "ok.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    outside = tmp_path / "outside.txt"
+    outside.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n")
+    cases = [
+        ({"source": str(root / "s.h5"), "poses": str(root / "ok.txt")}, 422, "poses", "h5 input"),
+        ({"source": str(root), "poses": str(root / "ok.txt")}, 422, "poses", "a directory"),
+        ({"source": str(root / "run.pcap"), "poses": str(outside)}, 403, "poses", "outside"),
+        ({"source": str(root / "run.pcap"), "poses": str(root / "bad.txt")}, 422, "poses", "bad.txt"),
+        ({"source": str(root / "run.pcap"), "poses": str(root / "nope.txt")}, 422, "poses", "does not exist"),
+        ({"source": str(root / "run.pcap"), "poses": 7}, 422, "poses", "path"),
+        ({"source": str(root / "run.osf"), "meta": str(root / "ok.txt")}, 422, "meta", "own metadata"),
+        ({"source": str(root / "run.pcap"), "meta": "http://x/m.json"}, 422, "meta", "URI scheme"),
+    ]
+    with TestClient(create_app(Settings(estimator="rigid", data_roots=(str(root),)), grpc_port=None)) as c:
+        for doc, status, field, words in cases:
+            r = c.post("/v1/jobs", json=doc)
+            assert r.status_code == status and r.json()["field"] == field and words in r.json()["detail"], \
+                (doc, r.text)

@@ -130,6 +130,15 @@ SOURCE_JOB = {
                    "description": "task=autolabel: dataset preset (default: chosen for the scene)"},
         "label_fn": {"type": "string", "enum": list(AUTOLABEL_LABEL_FNS),
                      "description": "task=autolabel: label function (default: the preset's)"},
+        "options": {"type": "object", "description": "estimator options, e.g. {\"voxel_m\": 0.5} "
+                                                     "(GET /v1/estimators; `himo options NAME`)"},
+        "poses": {"type": "string", "minLength": 1, "maxLength": 4096, "example": "/data/ouster/run_poses.txt",
+                  "description": "a raw Ouster source (.pcap/.osf): its poses, KITTI / TUM / CSV, under "
+                                 "HIMO_DATA_ROOTS (default: <stem>_poses_kitti.txt beside it; none: the "
+                                 "sensor is taken as static and the result says so)"},
+        "meta": {"type": "string", "minLength": 1, "maxLength": 4096, "example": "/data/ouster/run.json",
+                 "description": "a .pcap source: its sensor metadata JSON, under HIMO_DATA_ROOTS "
+                                "(default: <stem>.json beside it)"},
     },
 }
 

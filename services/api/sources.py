@@ -312,7 +312,7 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
     """POST /v1/jobs with JSON ``{"source": path, ...}``: the fields checked (422 naming the one at
     fault), the scenes listed by :func:`path_items`, the job created; 202 (200 for a replay)."""
     allowed = {"source", "estimator", "sensor_hz", "eval_preset", "response_encoding", "task", "preset",
-               "label_fn", "options"}
+               "label_fn", "options", "poses", "meta"}
     extra = set(doc) - allowed
     if extra:
         raise Problem(422, "Invalid parameter", f"unknown field(s) {sorted(extra)}", field=sorted(extra)[0],
@@ -340,7 +340,8 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
         autolabel_only(preset=doc.get("preset"), label_fn=doc.get("label_fn"))
         params = job_params(svc.settings, doc.get("estimator"), hz, doc.get("eval_preset"), renc,
                             options=doc.get("options"), options_field="options")
-    items = await run_in_threadpool(path_items, svc.settings, doc.get("source"), params["sensor_period_s"])
+    items = await run_in_threadpool(path_items, svc.settings, doc.get("source"), params["sensor_period_s"],
+                                    doc.get("poses"), doc.get("meta"))
     await run_in_threadpool(shed_if_full, svc.settings, svc.dispatcher, svc.metrics)
     await run_in_threadpool(require_consumers, svc.dispatcher, svc.metrics, task)
     fingerprint = digest([it["digest"] for it in items], params)
@@ -349,30 +350,40 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
     return accepted(request, job, created)
 
 
-def path_items(settings: Settings, source: Any, period: Optional[float]) -> list[dict]:
+def _plain_path(value: Any, field: str) -> Path:
+    """A path or ``file://`` URI given in field ``field``, or 422 naming the field."""
+    if not isinstance(value, str) or not value:
+        raise Problem(422, "Invalid parameter", f"{field} must be a path or file:// URI", field=field,
+                      fix=f'send one path as a string, e.g. "{field}": "/data/logs/x.h5"')
+    if "\x00" in value or len(value) > 4096 or any(len(part) > 255 for part in value.split("/")):
+        raise Problem(422, "Invalid parameter", f"{field} holds a NUL byte or is too long (4096 bytes, "
+                      "255 per path component)", field=field, fix="send a plain path under the data roots")
+    if "://" in value and not value.startswith("file://"):
+        raise Problem(422, "Invalid parameter", f"unsupported URI scheme in {value!r}", field=field,
+                      fix="use a path or file:// URI under the server's HIMO_DATA_ROOTS")
+    return Path(value[7:] if value.startswith("file://") else value)
+
+
+def path_items(settings: Settings, source: Any, period: Optional[float], poses: Any = None,
+               meta: Any = None) -> list[dict]:
     """The job items of a server-side ``source`` (a path or ``file://`` URI of a scene, or of a
     directory of scenes): 403 outside ``HIMO_DATA_ROOTS`` (symbolic links resolved first) or
-    without data roots, 422 for a malformed, missing or empty source."""
-    if not isinstance(source, str) or not source:
-        raise Problem(422, "Invalid parameter", "source must be a path or file:// URI", field="source",
-                      fix='send one path as a string, e.g. "source": "/data/logs/x.h5"')
-    if "\x00" in source or len(source) > 4096 or any(len(part) > 255 for part in source.split("/")):
-        raise Problem(422, "Invalid parameter", "source holds a NUL byte or is too long (4096 bytes, "
-                      "255 per path component)", field="source", fix="send a plain path under the data roots")
-    if "://" in source and not source.startswith("file://"):
-        raise Problem(422, "Invalid parameter", f"unsupported URI scheme in {source!r}", field="source",
-                      fix="use a path or file:// URI under the server's HIMO_DATA_ROOTS")
-    path = Path(source[7:] if source.startswith("file://") else source)
+    without data roots, 422 for a malformed, missing or empty source.
+
+    ``poses`` (KITTI / TUM / CSV) and ``meta`` (sensor JSON, .pcap only) are server-side files too,
+    for a ``source`` that is one raw Ouster recording (what ``himo undistort --poses/--meta`` take);
+    without them the files beside each recording are used (:func:`himo_lib.io.ouster_siblings`)."""
+    path = _plain_path(source, "source")
     if not settings.data_roots:
         raise Problem(403, "Forbidden", "server-side paths are disabled on this server", field="source",
                       fix="upload the scene, or ask the operator to set HIMO_DATA_ROOTS")
     roots = [Path(os.path.realpath(r)) for r in settings.data_roots]
 
-    def inside(p: Path) -> Path:  # symlinks resolved, then checked: an escaping link is refused
-        real = Path(os.path.realpath(p))
+    def inside(p: Path, given: Path = path, field: str = "source") -> Path:
+        real = Path(os.path.realpath(p))  # symlinks resolved, then checked: an escaping link is refused
         if not any(real == r or r in real.parents for r in roots):
-            raise Problem(403, "Forbidden", f"{source if p == path else p} resolves outside the allowed "
-                          "data roots", field="source", fix=f"use a path under {', '.join(settings.data_roots)} "
+            raise Problem(403, "Forbidden", f"{given if p == given else p} resolves outside the allowed "
+                          "data roots", field=field, fix=f"use a path under {', '.join(settings.data_roots)} "
                           "(symbolic links must stay inside them)")
         return real
 
@@ -397,12 +408,40 @@ def path_items(settings: Settings, source: Any, period: Optional[float]) -> list
     else:
         scene_kind(real)
         paths = [real]
+    extra = {}
+    for field, value in (("poses", poses), ("meta", meta)):
+        if value is None:
+            continue
+        if len(paths) != 1 or scene_kind(paths[0]) != "ouster":
+            raise Problem(422, "Invalid parameter", f"{field} is for one raw Ouster recording (.pcap/.osf), "
+                          f"and source is {'a directory' if len(paths) != 1 else 'a ' + scene_kind(paths[0]) + ' input'}",
+                          field=field, fix=f"drop {field} (AV2 logs and h5 scenes carry their own poses), or name one "
+                          "recording as source; in a directory, put <stem>_poses_kitti.txt and <stem>.json beside each")
+        if field == "meta" and paths[0].suffix.lower() == ".osf":
+            raise Problem(422, "Invalid parameter", "meta is for .pcap recordings: an .osf file carries its own "
+                          "metadata", field="meta", fix="drop meta")
+        given = _plain_path(value, field)
+        p = inside(given, given, field)
+        if not p.is_file():
+            raise Problem(422, "Invalid input", f"{value} does not exist or is not a file", field=field)
+        if field == "poses":
+            from himo_lib.io.raw import read_poses
+
+            try:
+                read_poses(p)
+            except (HimoError, ValueError, UnicodeDecodeError) as exc:
+                raise Problem(422, "Invalid input", f"{value}: {exc}", field="poses",
+                              fix="KITTI (12 numbers per line), TUM (t x y z qx qy qz qw) or CSV with "
+                                  "timestamp_ns/timestamp_s, x, y, z, qx, qy, qz, qw") from None
+        extra[field] = p
     items = []
     for p in paths:
         st = p.stat()
-        items.append({"name": p.stem if p.is_file() else p.name, "source": {"path": str(p)},
+        src = {"path": str(p), **{k: str(v) for k, v in extra.items()}}
+        stamp = [(str(v), v.stat().st_size, v.stat().st_mtime_ns) for v in extra.values()]
+        items.append({"name": p.stem if p.is_file() else p.name, "source": src,
                       "frames": None, "points": None,
-                      "digest": digest(str(p), st.st_size, st.st_mtime_ns, period)})
+                      "digest": digest(str(p), st.st_size, st.st_mtime_ns, period, *stamp)})
     return items
 
 

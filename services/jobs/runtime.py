@@ -123,7 +123,7 @@ class WorkerEnv:
         else:
             from himo_lib.io import load_scene
 
-            scene = load_scene(src["path"], sensor_period_s=period)
+            scene = load_scene(src["path"], sensor_period_s=period, poses=src.get("poses"), meta=src.get("meta"))
         if task_of(job) == TASK_UNDISTORT:  # autolabel_scene checks its own input (InputError)
             scene.require_frames(2, "scene-flow-based undistortion")
         self.remember(key, scene)

@@ -3,7 +3,9 @@
 A job holds one or more *items* (scenes). Each item runs four stages, passing blob keys, never
 arrays (claim-check):
 
-    ground      ground masks for frames without one (:func:`himo_lib.ground.ensure_ground_mask`)
+    ground      the input decoded and checked (the estimators fit the ground where a frame has no
+                mask, as in the library: ``rigid`` uses its own fit's heights, so a mask made
+                here and handed to it would change its result)
     flow        residual flow per frame with the job's estimator (t−1, t, t+1 windows)
     compensate  D = V·ΔT per point, rotation-aware where the estimator reports object motions
                 (:func:`himo_lib.compensation.compensate_points`)
@@ -48,7 +50,6 @@ import numpy as np
 from himo_lib import wire
 from himo_lib.errors import HimoError
 from himo_lib.estimators.base import FlowEstimate, ObjectMotions
-from himo_lib.ground import ensure_ground_mask
 from himo_lib.pipeline import ROTATION_AWARE, FrameFlow, compensate_frame, estimate_flows
 from himo_lib.types import FrameResult, Scene, SceneResult
 
@@ -140,20 +141,8 @@ def _stage_ground(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     key = keys["ground"]
     if _have(env, job, i, keys["result"], kind="k"):  # the same request before: no stage recomputes
         return {**ctx, "ground": key, "reuse": True}
-    if not _have(env, job, i, key):
-        scene = env.scene(job, i)
-        masks = [{"ground_mask": np.asarray(ensure_ground_mask(f), bool)} for f in scene.frames]
-        _arrays_blob(env, job, i, key, scene, masks)
+    env.scene(job, i)  # decoded and checked once (InputError naming the field), then cached
     return {**ctx, "ground": key}
-
-
-def _scene_with_ground(env: WorkerEnv, job: dict, i: int, ground_key: str) -> Scene:
-    scene = env.scene(job, i)
-    masks = _load_arrays(env, ground_key)
-    frames = tuple(f if f.ground_mask is not None else f.with_(ground_mask=m["ground_mask"].copy())
-                   for f, m in zip(scene.frames, masks))
-    return Scene(frames=frames, sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
-                 attrs=scene.attrs)
 
 
 def _flow_key(ground_key: str, params: dict) -> str:
@@ -169,7 +158,7 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     est_name = job["params"]["estimator"]
     key = _flow_key(ctx["ground"], job["params"])
     if not ctx.get("reuse") and not _have(env, job, i, key):
-        scene = _scene_with_ground(env, job, i, ctx["ground"])
+        scene = env.scene(job, i)  # as the input gave it: the library's composition
         out: list[dict] = []
 
         def on_frame(ff: FrameFlow) -> None:  # the library's frame loop (himo_lib.pipeline)
