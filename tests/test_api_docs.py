@@ -100,3 +100,68 @@ def test_the_api_key_scheme_is_documented_on_the_v1_routes(client):
         for method, op in ops.items():
             if path.startswith("/v1/"):
                 assert {"ApiKey": []} in op.get("security", []), f"{method.upper()} {path}"
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium on this machine (apt-get install chromium)")
+def test_try_it_out_uploads_a_scene_and_shows_the_result_headers(tmp_path: Path):
+    """Issue 14: on the offline /docs page (every request outside the server refused), "Try it out"
+    on POST /v1/undistort with the documented JSON scene example, then "Execute": the page shows a
+    200 with the result's headers (HDF5, estimator, job id), and that job exists on the server.
+    ``HIMO_SCREENSHOT_DIR=docs/img`` also writes docs/img/api_try_it_out.png."""
+    import json
+    import os
+    import shutil
+    import socket
+    import urllib.request
+
+    import uvicorn
+
+    from .cdp import Browser
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    app = create_app(Settings(estimator="rigid"), grpc_port=None)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    op = "#operations-undistort-undistort_v1_undistort_post"
+    try:
+        deadline = time.monotonic() + 60
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert server.started
+        with Browser(CHROMIUM, tmp_path / "profile", extra_args=(
+                "--proxy-server=http://127.0.0.1:9", "--proxy-bypass-list=127.0.0.1")) as b:
+            b.open(f"http://127.0.0.1:{port}/docs")
+            b.wait_for(f"!!document.querySelector('{op}')")
+            b.evaluate(f"(document.querySelector('{op} .opblock-summary-control') || "
+                       f"document.querySelector('{op} .opblock-summary')).click(), true")
+            b.wait_for(f"!!document.querySelector('{op} .try-out__btn')")
+            b.evaluate(f"document.querySelector('{op} .try-out__btn').click(), true")
+            b.wait_for(f"!!document.querySelector('{op} .opblock-section-request-body select')")
+            # the request body's media type: the JSON scene (React reads the value through its setter)
+            b.evaluate(f"""(() => {{
+              const sel = document.querySelector('{op} .opblock-section-request-body select');
+              Object.getOwnPropertyDescriptor(HTMLSelectElement.prototype, 'value').set.call(sel, 'application/json');
+              sel.dispatchEvent(new Event('change', {{bubbles: true}}));
+              return true; }})()""")
+            body = b.wait_for(f"(document.querySelector('{op} textarea') || {{}}).value")
+            assert json.loads(body)["frames"], body[:500]  # the documented example scene
+            b.evaluate(f"document.querySelector('{op} .execute').click(), true")
+            status = b.wait_for(f"(document.querySelector('{op} .live-responses-table tbody .response-col_status') "
+                                "|| {}).innerText", timeout_s=180)
+            shown = " ".join(b.evaluate(f"document.querySelector('{op} .live-responses-table').innerText").split())
+            assert status.strip() == "200", shown[:2000]
+            assert "content-type: application/x-hdf5" in shown and "x-himo-estimator: rigid" in shown, shown
+            job_id = shown.split("x-himo-job-id:")[1].split()[0]
+            shot = b.screenshot(tmp_path / "try.png", top=f"{op}", bottom=f"{op} .live-responses-table")
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/v1/jobs/{job_id}", timeout=60) as r:
+            job = json.loads(r.read())
+        assert job["state"] == "succeeded" and job["params"]["estimator"] == "rigid", job
+        assert shot.stat().st_size > 10_000
+        if os.environ.get("HIMO_SCREENSHOT_DIR"):
+            shutil.copyfile(shot, Path(os.environ["HIMO_SCREENSHOT_DIR"]) / "api_try_it_out.png")
+    finally:
+        server.should_exit = True
+        t.join(30)
