@@ -150,14 +150,26 @@ class OptionRefused(ConfigError):
         super().__init__(f"{problem} (fix: {fix})")
 
 
-def check_request_options(settings: Settings, name: str, opts: dict) -> None:
-    """What a request may not choose (REST and gRPC alike): ``file`` (it reads server files), and
-    for ``seflowpp`` the option ``model`` (the server runs the model it serves, ``GET /v1/models``),
+def check_request_options(settings: Settings, name: str, opts: dict, *, scene_file: bool = False) -> None:
+    """What a request may not choose (REST and gRPC alike): for ``file``, the option ``path`` (it
+    would read server files) and any request without an HDF5 scene of its own (``scene_file``: the
+    flow datasets live in it) or without ``flow_key``; for ``seflowpp`` the option ``model`` (the server runs the model it serves, ``GET /v1/models``),
     a ``backend``/``device`` other than the served model's (workers load one model once), and any
     request when no model is served; ``threads`` of any estimator (the operator's resources). Raises :class:`OptionRefused`."""
-    if name == "file":
-        raise OptionRefused(None, "estimator 'file' (another model's flow read from the scene file) is not "
-                            "served over the API yet", "run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY")
+    if name == "file":  # another model's flow, read from the scene file the request itself sends
+        if "path" in opts:
+            raise OptionRefused("path", "option 'path' of estimator 'file' is not accepted over the API: the flow "
+                                "is read from the scene the request sends, never from a file it names",
+                                "leave path out and send the HDF5 scene that holds the flow datasets")
+        if not scene_file:
+            raise OptionRefused(None, "estimator 'file' reads each frame's flow dataset from an HDF5 scene file, "
+                                "and this request carries none",
+                                "send the scene as application/x-hdf5 over REST (upload, or a server-side .h5 "
+                                "source), or run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY")
+        if not opts.get("flow_key"):
+            raise OptionRefused("flow_key", "estimator 'file' needs option flow_key (the dataset of each frame "
+                                "group, e.g. seflowpp_best)", "add option flow_key=KEY")
+        return
     if "threads" in opts:  # rigid's: how many cores one request may take is the operator's choice
         raise OptionRefused("threads", f"option 'threads' of estimator {name!r} is not accepted over the API: "
                             "the server decides how many threads a frame takes",

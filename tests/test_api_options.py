@@ -69,8 +69,12 @@ def test_bad_options_are_a_422_naming_the_option(client, scene, option, words):
 def test_options_for_an_estimator_without_any_and_the_file_estimator(client, scene):
     r = _post(client, scene, estimator="none", option=["voxel_m=1"])
     assert r.status_code == 422 and "no options" in r.json()["detail"]
-    r = _post(client, scene, estimator="file")
-    assert r.status_code == 422 and r.json()["field"] == "estimator" and "himo undistort" in r.json()["fix"]
+    r = _post(client, scene, estimator="file")  # no flow_key
+    assert r.status_code == 422 and r.json()["field"] == "option" and "flow_key" in r.json()["detail"], r.text
+    r = _post(client, scene, estimator="file", option=["flow_key=seflowpp_best"])  # arrays carry no flow datasets
+    assert r.status_code == 422 and r.json()["field"] == "estimator" and "HDF5" in r.json()["detail"], r.text
+    r = _post(client, scene, estimator="file", option=["flow_key=k", "path=/etc/passwd"])
+    assert r.status_code == 422 and "never from a file" in r.json()["detail"], r.text
 
 
 def test_a_path_job_takes_options_as_an_object(tmp_path, scene):

@@ -79,3 +79,60 @@ def test_bad_datasets_and_options_are_named(scene_file, tmp_path):
     assert r.exit_code == 2 and "short" in r.output and not (tmp_path / "x.h5").exists()
     r = _run("undistort", scene_file, "-o", tmp_path / "x.h5", "-e", "rigid", "--flow-key", "k")
     assert r.exit_code == 2 and "--flow-key" in r.output
+
+
+def test_over_rest_an_uploaded_or_server_side_scene_brings_its_own_flow(scene_file, tmp_path):
+    """REST: an HDF5 upload (or a server-side .h5 source) holding ``<frame>/seflowpp_best`` with
+    estimator=file, option flow_key: the result equals the GT oracle's; ``path`` is refused (the
+    flow is read from the scene sent, never from a file a request names), and so is an input that
+    is not an HDF5 file."""
+    from fastapi.testclient import TestClient
+
+    from himo_lib import wire
+    from himo_lib.pipeline import undistort_scene
+    from services.api.app import create_app
+    from services.config import Settings
+
+    scene = read_scene(scene_file)
+    ref = undistort_scene(scene, "gt")
+    body = scene_file.read_bytes()
+    app = create_app(Settings(estimator="rigid", data_roots=(str(tmp_path),)), grpc_port=None)
+    with TestClient(app) as c:
+        def post(content, ctype, **params):
+            return c.post("/v1/undistort", content=content, headers={"content-type": ctype, "accept": wire.ARRAYS},
+                          params={"wait": 120, **params})
+
+        r = post(body, wire.HDF5, estimator="file", option=["flow_key=seflowpp_best"])
+        assert r.status_code == 200, r.text
+        assert r.headers["x-himo-estimator"] == "file"
+        arrays, _ = wire.decode_result(r.content, wire.ARRAYS)
+        for fr in ref.frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        assert max(np.abs(fr.comp_dis).max() for fr in ref.frames) > 0.1
+        # a server-side source: the same
+        job = c.post("/v1/jobs", json={"source": str(scene_file), "estimator": "file",
+                                       "options": {"flow_key": "seflowpp_best"}, "response_encoding": wire.ARRAYS})
+        assert job.status_code == 202, job.text
+        got = c.get(f"/v1/jobs/{job.json()['id']}/result", params={"wait": 120})
+        deadline = __import__("time").monotonic() + 120
+        while got.status_code == 409 and __import__("time").monotonic() < deadline:
+            __import__("time").sleep(0.2)
+            got = c.get(f"/v1/jobs/{job.json()['id']}/result")
+        assert got.status_code == 200, got.text
+        arrays, _ = wire.decode_result(got.content, wire.ARRAYS)
+        for fr in ref.frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        # refused, naming what to change
+        bad = post(body, wire.HDF5, estimator="file", option=["flow_key=seflowpp_best", f"path={scene_file}"])
+        assert bad.status_code == 422 and "path" in bad.json()["detail"] and "never from a file" in bad.json()["detail"]
+        bad = post(body, wire.HDF5, estimator="file")
+        assert bad.status_code == 422 and "flow_key" in bad.json()["detail"], bad.text
+        bad = post(wire.encode_scene(scene, wire.ARRAYS), wire.ARRAYS, estimator="file", option=["flow_key=x"])
+        assert bad.status_code == 422 and bad.json()["field"] == "estimator" and "HDF5" in bad.json()["detail"]
+        # a dataset of the wrong shape: the job fails naming it
+        with h5py.File(scene_file, "r+") as h:
+            k = sorted(h.keys())[1]
+            del h[k]["seflowpp_best"]
+            h[k].create_dataset("seflowpp_best", data=np.zeros((3, 3), np.float32))
+        bad = post(scene_file.read_bytes(), wire.HDF5, estimator="file", option=["flow_key=seflowpp_best"])
+        assert bad.status_code == 422 and "seflowpp_best" in bad.text and "(3, 3)" in bad.text, bad.text

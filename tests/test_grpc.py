@@ -308,7 +308,9 @@ def _bad_frame_cases(scene: Scene, sid: str):
         "unknown_option": ([_header(sid, estimator="rigid", options={"nope": "1"})],
                            grpc.StatusCode.INVALID_ARGUMENT, "header.options"),
         "file_estimator": ([_header(sid, estimator="file", options={"path": "/etc/passwd"})],
-                           grpc.StatusCode.INVALID_ARGUMENT, "not served over the API"),
+                           grpc.StatusCode.INVALID_ARGUMENT, "never from a file it names"),
+        "file_without_h5": ([_header(sid, estimator="file", options={"flow_key": "seflowpp_best"})],
+                            grpc.StatusCode.INVALID_ARGUMENT, "HDF5 scene file"),
         "threads_option": ([_header(sid, estimator="rigid", options={"threads": "16"})],
                            grpc.StatusCode.INVALID_ARGUMENT, "server decides"),
         "truncated_chunks": ([h, *_chunks(0, f0, 4096)[:-1], *_chunks(1, f1, 4096)],
@@ -318,7 +320,8 @@ def _bad_frame_cases(scene: Scene, sid: str):
 
 @pytest.mark.parametrize("case", ["length_mismatch", "nan", "non_monotonic_time", "duplicate_seq",
                                   "seq_gap", "frame_before_header", "bad_estimator", "bad_option",
-                                  "unknown_option", "file_estimator", "threads_option", "truncated_chunks"])
+                                  "unknown_option", "file_estimator", "file_without_h5", "threads_option",
+                                  "truncated_chunks"])
 def test_bad_stream_input_is_rejected_and_server_stays_up(target, scene, case):
     requests, code, needle = _bad_frame_cases(scene, f"bad-{case}")[case]
     _, err = _raw_stream(target, requests)

@@ -36,7 +36,9 @@ FLOW_KINDS = ("full", "residual")
 
 
 class FileFlowEstimator:
-    """Per frame, the dataset ``<frame key>/<flow_key>`` of ``path`` as the frame's flow."""
+    """Per frame, the dataset ``<frame key>/<flow_key>`` of ``path`` as the frame's flow.
+
+    ``path``: the scene's HDF5 file, or its bytes (the service reads an uploaded scene so)."""
 
     name = "file"
 
@@ -46,8 +48,9 @@ class FileFlowEstimator:
                               f"(e.g. seflowpp_best)")
         if flow_kind not in FLOW_KINDS:
             raise ConfigError(f"file: flow_kind={flow_kind!r}; choose one of {', '.join(FLOW_KINDS)}")
-        self.path = Path(path)
-        if not self.path.is_file():
+        self._image = bytes(path) if isinstance(path, (bytes, bytearray, memoryview)) else None
+        self.path = Path("<the uploaded scene>") if self._image is not None else Path(path)
+        if self._image is None and not self.path.is_file():
             raise ConfigError(f"file: path={str(path)!r} is not a file; give the scene's HDF5 file "
                               f"that holds the flow datasets")
         self.flow_key, self.flow_kind = flow_key, flow_kind
@@ -59,7 +62,10 @@ class FileFlowEstimator:
             from ..io.h5 import _h5py
 
             try:
-                self._file = _h5py().File(self.path, "r")
+                import io
+
+                src = io.BytesIO(self._image) if self._image is not None else self.path
+                self._file = _h5py().File(src, "r")
             except Exception as exc:
                 raise InputError(str(self.path), f"is not a readable HDF5 file ({exc})",
                                  "give the OpenSceneFlow scene file the model wrote its flow into") from exc

@@ -98,10 +98,6 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
     if est not in REGISTRY:
         raise Problem(422, "Invalid parameter", f"unknown estimator '{est}'", field="estimator",
                       fix=f"use one of {', '.join(REGISTRY)}", code="invalid_parameter")
-    if est == "file":
-        raise Problem(422, "Invalid parameter", "estimator 'file' (another model's flow read from the scene "
-                      "file) is not served over the API yet", field="estimator",
-                      fix="run it locally: himo undistort SCENE.h5 -o OUT.h5 -e file:KEY", code="invalid_parameter")
     if eval_preset is not None and eval_preset not in PRESETS:
         raise Problem(422, "Invalid parameter", f"unknown eval_preset '{eval_preset}'", field="eval_preset",
                       fix=f"use one of {', '.join(PRESETS)}", code="invalid_parameter")
@@ -125,14 +121,27 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
 
 
 def _check_request_options(settings: Settings, est: str, opts: dict, field: str) -> None:
-    """422 for options a client may not choose (:func:`services.models.check_request_options`)."""
+    """422 for options a client may not choose (:func:`services.models.check_request_options`);
+    whether the scene is an HDF5 file (what ``file`` needs) is checked where the input is known
+    (:func:`require_scene_file`)."""
     from ..models import OptionRefused, check_request_options
 
     try:
-        check_request_options(settings, est, opts)
+        check_request_options(settings, est, opts, scene_file=True)
     except OptionRefused as exc:
         raise Problem(422, "Invalid parameter", exc.problem, field=field if exc.key else "estimator",
                       fix=exc.fix, code="invalid_parameter") from None
+
+
+def require_scene_file(params: dict, hdf5: bool) -> None:
+    """422 for estimator ``file`` on an input that is not an HDF5 scene file (the flow datasets it
+    reads live in that file: a JSON or arrays upload, an AV2 log or a raw recording has none)."""
+    if params.get("estimator") == "file" and not hdf5:
+        raise Problem(422, "Invalid parameter", "estimator 'file' reads each frame's flow dataset from the HDF5 "
+                      "scene file, and this input is not one", field="estimator",
+                      fix="send the scene as application/x-hdf5 (or a .h5 source) with the flow datasets in it",
+                      code="invalid_parameter")
+
 
 
 def autolabel_params(preset: Any, label_fn: Any, sensor_hz: Optional[float], unused: dict) -> dict:
@@ -274,6 +283,7 @@ async def accept_upload(request: Request, svc: Services, kind: str, params: dict
     """A scene in the request body: size-checked, decoded in the sandbox (422 for bad input), stored
     as a blob and submitted as a one-item job; ``(job, created)``."""
     settings, m = svc.settings, svc.metrics
+    require_scene_file(params, enc == wire.HDF5)
     route = request.scope.get("route")
     m.payload.labels(getattr(route, "path", "?"), enc).observe(len(body))
     if enc == wire.JSON and len(body) > settings.max_json_bytes:
@@ -342,6 +352,7 @@ async def submit_path(request: Request, svc: Services, doc: dict) -> JSONRespons
                             options=doc.get("options"), options_field="options")
     items = await run_in_threadpool(path_items, svc.settings, doc.get("source"), params["sensor_period_s"],
                                     doc.get("poses"), doc.get("meta"))
+    require_scene_file(params, all(Path(it["source"]["path"]).suffix.lower() in (".h5", ".hdf5") for it in items))
     await run_in_threadpool(shed_if_full, svc.settings, svc.dispatcher, svc.metrics)
     await run_in_threadpool(require_consumers, svc.dispatcher, svc.metrics, task)
     fingerprint = digest([it["digest"] for it in items], params)

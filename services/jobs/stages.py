@@ -174,7 +174,15 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
             if ff.index + 1 < len(scene):
                 _check_live(env, job["id"])  # cancellation is honoured between frames
 
-        est = env.estimator(est_name, job["params"].get("estimator_options"))
+        if est_name == "file":  # another model's flow: the datasets of this item's own HDF5 scene
+            from himo_lib.estimators.fileflow import FileFlowEstimator
+
+            src = job["items"][i]["source"]
+            opts = job["params"].get("estimator_options") or {}
+            est = FileFlowEstimator(src["path"] if "path" in src else env.input_bytes(job["items"][i]),
+                                    opts["flow_key"], opts.get("flow_kind", "full"))
+        else:
+            est = env.estimator(est_name, job["params"].get("estimator_options"))
         per_frame = [ff.seconds for ff in estimate_flows(scene, est, on_frame=on_frame)]
         _arrays_blob(env, job, i, key, scene, out)
         ctx = {**ctx, "flow_per_frame_s": per_frame}
