@@ -150,7 +150,8 @@ class OptionRefused(ConfigError):
         super().__init__(f"{problem} (fix: {fix})")
 
 
-def check_request_options(settings: Settings, name: str, opts: dict, *, scene_file: bool = False) -> None:
+def check_request_options(settings: Settings, name: str, opts: dict, *, scene_file: bool = False,
+                          frame_flow: bool = False) -> None:
     """What a request may not choose (REST and gRPC alike): for ``file``, the option ``path`` (it
     would read server files) and any request without an HDF5 scene of its own (``scene_file``: the
     flow datasets live in it) or without ``flow_key``; for ``seflowpp`` the option ``model`` (the server runs the model it serves, ``GET /v1/models``),
@@ -161,6 +162,11 @@ def check_request_options(settings: Settings, name: str, opts: dict, *, scene_fi
             raise OptionRefused("path", "option 'path' of estimator 'file' is not accepted over the API: the flow "
                                 "is read from the scene the request sends, never from a file it names",
                                 "leave path out and send the HDF5 scene that holds the flow datasets")
+        if frame_flow:  # gRPC: each Frame carries its flow (Frame.flow); there is no file to key into
+            if "flow_key" in opts:
+                raise OptionRefused("flow_key", "option 'flow_key' names a dataset of an HDF5 scene file; over gRPC "
+                                    "each Frame carries its flow in Frame.flow", "leave flow_key out")
+            return
         if not scene_file:
             raise OptionRefused(None, "estimator 'file' reads each frame's flow dataset from an HDF5 scene file, "
                                 "and this request carries none",
@@ -198,7 +204,7 @@ def check_request_options(settings: Settings, name: str, opts: dict, *, scene_fi
                                 f"leave {key} out, or use {key}={loaded}")
 
 
-def request_options(settings: Optional[Settings], name: str, options) -> dict:
+def request_options(settings: Optional[Settings], name: str, options, **where) -> dict:
     """A request's estimator options (``KEY=VALUE`` texts, a mapping of texts, or typed JSON
     values), typed and checked (:func:`himo_lib.estimators.options.parse_options`), then
     :func:`check_request_options`. ConfigError / OptionRefused naming the option."""
@@ -210,17 +216,22 @@ def request_options(settings: Optional[Settings], name: str, options) -> dict:
     if isinstance(options, dict) and all(isinstance(v, str) for v in options.values()):
         options = [f"{k}={v}" for k, v in sorted(options.items())]
     opts = parse_options(name, options or None)
-    check_request_options(settings or Settings.from_env(), name, opts)
+    check_request_options(settings or Settings.from_env(), name, opts, **where)
     return opts
 
 
-def build_served(name: str, settings: Optional[Settings] = None, options: Optional[dict] = None):
+def build_served(name: str, settings: Optional[Settings] = None, options: Optional[dict] = None,
+                 frame_flows: Optional[dict] = None):
     """``build_estimator(name, **options)``; for ``seflowpp`` with the served model of ``settings``
     (default: the environment's, HIMO_MODEL / HIMO_MODEL_BACKEND) under the request's options, so
     the gRPC sessions of a process run the copy its workers loaded. ConfigError for an unknown name
     or a model that is not there."""
     from himo_lib.estimators import build_estimator
 
+    if name == "file" and frame_flows is not None:  # gRPC: the flows the frames carry (key → (N, 3))
+        from himo_lib.estimators.fileflow import ArrayFlowEstimator
+
+        return ArrayFlowEstimator(frame_flows, (options or {}).get("flow_kind", "full"))
     if name != SEFLOWPP:
         return build_estimator(name, **(options or {}))
     return build_estimator(name, **served_options(settings or Settings.from_env(), name, options))

@@ -843,3 +843,30 @@ def test_partial_frames_share_a_server_wide_buffer_budget(loop_thread, scene):
         assert [i.seq for i in client.stream_scene(short, tgt, estimator="none")] == [0, 1, 2, 3]
         assert [i.seq for i in client.stream_scene(short, tgt, estimator="none", chunk_bytes=16_384)] == [0, 1, 2, 3]
         _wait_until(lambda: sv.buffered_bytes == 0, what="no bytes left after complete frames")
+
+
+def test_bring_your_own_flow_in_frames_unary_and_streamed(target, scene):
+    """Estimator ``file`` over gRPC: each Frame carries another model's full flow (``Frame.flow``;
+    here the GT flow) and the result equals the GT oracle's, unary and streamed (centred and
+    causal); a frame without it gets pose flow only; ``flow_key`` is refused (no file here)."""
+    short = Scene(frames=scene.frames[:4], sensor_period_s=scene.sensor_period_s, scene_id="byof")
+    ref = undistort_scene(short, "gt")
+    assert max(np.abs(f.comp_dis).max() for f in ref.frames) > 0.1
+    flows = {f.key: f.gt.flow for f in short.frames}
+    got = client.undistort(short, target, estimator="file", flows=flows, send_gt=False, timeout=120)
+    assert got.estimator == "file"
+    for a, b in zip(got.frames, ref.frames):
+        _assert_equal(a, b)
+    for mode in ("centred", "causal"):
+        want = ref.frames if mode == "centred" else _causal_reference(short, "gt")
+        items = list(client.stream_scene(short, target, mode=mode, estimator="file", flows=flows, send_gt=False))
+        assert [i.seq for i in items] == [0, 1, 2, 3]
+        for it, w in zip(items, want):
+            _assert_equal(it.result, w)
+    partial = {k: v for k, v in flows.items() if k != short.frames[1].key}
+    got = client.undistort(short, target, estimator="file", flows=partial, send_gt=False, timeout=120)
+    assert not np.any(got.frames[1].comp_dis) and np.any(got.frames[0].comp_dis)
+    with pytest.raises(grpc.RpcError) as ei:
+        client.undistort(short, target, estimator="file", options={"flow_key": "seflowpp_best"}, flows=flows,
+                         timeout=60)
+    assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "Frame.flow" in ei.value.details()

@@ -29,7 +29,7 @@ from ..motion import residual_from_full_flow
 from .base import FlowEstimate, FrameWindow
 from .simple import DYNAMIC_SPEED_MPS
 
-__all__ = ["FileFlowEstimator", "build", "FLOW_KINDS"]
+__all__ = ["FileFlowEstimator", "ArrayFlowEstimator", "build", "FLOW_KINDS"]
 
 log = logging.getLogger(__name__)
 FLOW_KINDS = ("full", "residual")
@@ -80,27 +80,14 @@ class FileFlowEstimator:
             raise InputError(f"{key}/{self.flow_key}", "is a group, not a dataset", "write an (N, 3) float array")
         return np.asarray(ds[()])
 
+    def _field(self, key: str) -> str:
+        return f"{key}/{self.flow_key}"
+
+    def _where(self) -> str:
+        return f"dataset {self.flow_key!r} in {self.path}"
+
     def estimate(self, window: FrameWindow) -> FlowEstimate:
-        f = window.cur
-        n = f.num_points
-        flow = self._read(f.key)
-        if flow is None:
-            log.warning("frame %s has no dataset %r in %s: pose flow only (no object correction)",
-                        f.key, self.flow_key, self.path)
-            return FlowEstimate(np.zeros((n, 3), np.float32), np.zeros(n, bool))
-        field = f"{f.key}/{self.flow_key}"
-        if flow.ndim != 2 or flow.shape != (n, 3) or flow.dtype.kind not in "fiu":
-            raise InputError(field, f"has shape {flow.shape} / dtype {flow.dtype}; the frame has {n} points",
-                             "write one (x, y, z) flow row per point of 'lidar', in its order")
-        if not np.all(np.isfinite(flow)):
-            raise InputError(field, f"has {int((~np.isfinite(flow)).any(axis=1).sum())} rows with NaN/Inf",
-                             "write a finite flow for every point (zeros where the model has none)")
-        if self.flow_kind == "full":
-            r = residual_from_full_flow(f, flow, window.next_T_cur)
-        else:
-            r = flow.astype(np.float32)
-        dynamic = np.linalg.norm(r, axis=1) / window.sensor_period_s >= DYNAMIC_SPEED_MPS
-        return FlowEstimate(r, dynamic)
+        return _estimate(self, window)
 
     def close(self) -> None:
         if self._file is not None:
@@ -112,6 +99,56 @@ class FileFlowEstimator:
             self.close()
         except Exception:
             pass
+
+
+class ArrayFlowEstimator:
+    """``file`` for inputs that carry the flow beside each frame rather than in an HDF5 file (the
+    gRPC ``Frame.flow`` field): ``flows`` maps frame key → (N, 3) flow, filled as frames arrive."""
+
+    name = "file"
+
+    def __init__(self, flows: dict, flow_kind: str = "full", source: str = "the frame's flow field") -> None:
+        if flow_kind not in FLOW_KINDS:
+            raise ConfigError(f"file: flow_kind={flow_kind!r}; choose one of {', '.join(FLOW_KINDS)}")
+        self.flows, self.flow_kind, self.source = flows, flow_kind, source
+        self._seen_any = False
+
+    def _read(self, key: str) -> Optional[np.ndarray]:
+        v = self.flows.get(key)
+        return None if v is None else np.asarray(v)
+
+    def _field(self, key: str) -> str:
+        return f"frame {key}: flow"
+
+    def _where(self) -> str:
+        return self.source
+
+    def estimate(self, window: FrameWindow) -> FlowEstimate:
+        return _estimate(self, window)
+
+
+def _estimate(est, window: FrameWindow) -> FlowEstimate:
+    """The frame's flow from ``est._read(key)``: checked, turned into residual flow (``full``) or
+    taken as it is (``residual``); pose flow only, with a warning, where the frame has none."""
+    f = window.cur
+    n = f.num_points
+    flow = est._read(f.key)
+    if flow is None:
+        log.warning("frame %s has no flow in %s: pose flow only (no object correction)", f.key, est._where())
+        return FlowEstimate(np.zeros((n, 3), np.float32), np.zeros(n, bool))
+    field = est._field(f.key)
+    if flow.ndim != 2 or flow.shape != (n, 3) or flow.dtype.kind not in "fiu":
+        raise InputError(field, f"has shape {flow.shape} / dtype {flow.dtype}; the frame has {n} points",
+                         "write one (x, y, z) flow row per point of 'lidar', in its order")
+    if not np.all(np.isfinite(flow)):
+        raise InputError(field, f"has {int((~np.isfinite(flow)).any(axis=1).sum())} rows with NaN/Inf",
+                         "write a finite flow for every point (zeros where the model has none)")
+    if est.flow_kind == "full":
+        r = residual_from_full_flow(f, flow, window.next_T_cur)
+    else:
+        r = flow.astype(np.float32)
+    dynamic = np.linalg.norm(r, axis=1) / window.sensor_period_s >= DYNAMIC_SPEED_MPS
+    return FlowEstimate(r, dynamic)
 
 
 def build(**cfg) -> FileFlowEstimator:

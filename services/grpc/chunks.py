@@ -168,6 +168,7 @@ def decode_frame(c: pb.FrameChunk, payload: bytes) -> Frame:
         raise Abort(grpc.StatusCode.INVALID_ARGUMENT,
                     f"chunk.data: frame seq={c.seq} is not a serialized himo.v1.Frame ({exc})") from None
     try:
-        return wire.frame_from_proto(msg, prefix=f"frame[seq={c.seq}].")
+        frame = wire.frame_from_proto(msg, prefix=f"frame[seq={c.seq}].")
+        return frame, wire.flow_from_proto(msg, frame.num_points, prefix=f"frame[seq={c.seq}].")
     except HimoError as exc:
         raise input_abort(exc) from None

@@ -137,14 +137,16 @@ def _options(options: Optional[Mapping[str, Any]]) -> dict[str, str]:
 
 
 def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[float] = 60.0, *,
-              options: Optional[Mapping[str, Any]] = None, send_gt: Optional[bool] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
+              options: Optional[Mapping[str, Any]] = None, send_gt: Optional[bool] = None,
+              flows: Optional[Mapping[str, Any]] = None, metadata: Optional[Sequence[tuple[str, str]]] = None,
               channel: Optional[grpc.Channel] = None, api_key: Optional[str] = None,
               credentials: Optional[grpc.ChannelCredentials] = None) -> SceneResult:
     """Undistort a whole scene with one ``Undistort`` call; equals ``undistort_scene`` on the server.
 
     ``options``: estimator options (``{"voxel_m": 0.5}``; checked on the server like
     ``himo undistort -O``). ``send_gt``: also send the ground-truth flow (None = only for the ``gt``
-    estimator). ``api_key``: sent as ``x-api-key`` metadata. ``credentials``: TLS (:func:`tls_credentials`)
+    estimator). ``flows``: frame key → another model's (N, 3) flow, sent as ``Frame.flow`` for
+    estimator ``file`` (bring your own flow). ``api_key``: sent as ``x-api-key`` metadata. ``credentials``: TLS (:func:`tls_credentials`)
     for the channel made here (ignored with ``channel``).
 
     Raises:
@@ -153,7 +155,8 @@ def undistort(scene: Scene, target: str, estimator: str = "", timeout: Optional[
             RESOURCE_EXHAUSTED (server busy), UNAUTHENTICATED (missing/wrong API key), UNAVAILABLE.
     """
     gt = (estimator == "gt") if send_gt is None else send_gt
-    req = pb.UndistortRequest(frames=[wire.frame_to_proto(f, with_gt=gt) for f in scene.frames],
+    flows = flows or {}
+    req = pb.UndistortRequest(frames=[wire.frame_to_proto(f, with_gt=gt, flow=flows.get(f.key)) for f in scene.frames],
                               estimator=estimator, sensor_hz=1.0 / scene.sensor_period_s,
                               sensor_period_s=scene.sensor_period_s, scene_id=scene.scene_id,
                               options=_options(options))
@@ -229,6 +232,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                  chunk_bytes: int = wire.DEFAULT_CHUNK_BYTES, crc: bool = True, speed: float = 1.0,
                  max_reconnects: int = 5, reconnect_delay_s: float = 0.2,
                  connect_timeout_s: float = 10.0, send_gt: Optional[bool] = None,
+                 flows: Optional[Mapping[str, Any]] = None,
                  metadata: Optional[Sequence[tuple[str, str]]] = None, api_key: Optional[str] = None,
                  credentials: Optional[grpc.ChannelCredentials] = None,
                  tls_server_name: Optional[str] = None) -> Iterator[StreamedFrame]:
@@ -250,6 +254,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
         chunk_bytes / crc: chunk size of serialized frames and their crc32 check.
         max_reconnects: reconnect-and-resume attempts after UNAVAILABLE before giving up.
         send_gt: also send the ground-truth flow (None = only for the ``gt`` estimator).
+        flows: frame key → another model's (N, 3) flow (``Frame.flow``) for estimator ``file``.
         api_key: sent as ``x-api-key`` metadata on every (re)connect.
         credentials / tls_server_name: TLS, see :func:`make_channel` / :func:`tls_credentials`.
     Raises:
@@ -274,7 +279,8 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
 
     def payload(seq: int) -> bytes:
         if seq not in payloads:
-            payloads[seq] = wire.frame_to_proto(scene.frames[seq], with_gt=gt).SerializeToString()
+            payloads[seq] = wire.frame_to_proto(scene.frames[seq], with_gt=gt,
+                                                flow=(flows or {}).get(scene.frames[seq].key)).SerializeToString()
             for old in [s for s in payloads if s < seq - 8]:
                 del payloads[old]
         return payloads[seq]

@@ -100,6 +100,8 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         try:
             period = wire.period_from(request.sensor_hz, request.sensor_period_s)
             frames = [wire.frame_from_proto(m, prefix=f"frames[{i}].") for i, m in enumerate(request.frames)]
+            flows = {f.key: fl for i, (f, m) in enumerate(zip(frames, request.frames))
+                     if (fl := wire.flow_from_proto(m, f.num_points, f"frames[{i}].")) is not None}
             if len(frames) < 2:
                 raise InputError("frames", f"has {len(frames)} frame(s); Undistort needs at least 2",
                                  "send consecutive sweeps of the same log together")
@@ -107,14 +109,15 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                           scene_id=request.scene_id or "scene")
             name = request.estimator or self.default_estimator
             try:
-                opts = request_options(None, name, dict(request.options))
+                opts = request_options(None, name, dict(request.options), frame_flow=True)
             except OptionRefused as exc:
                 raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"options: {exc}") from None
             except ConfigError as exc:
                 if name not in REGISTRY:
                     raise
                 raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"options: {exc}") from None
-            est = build_served(name, options=opts)  # seflowpp: the process's served model (HIMO_MODEL)
+            # seflowpp: the process's served model (HIMO_MODEL); file: the frames' own flow fields
+            est = build_served(name, options=opts, frame_flows=flows)
         except HimoError as exc:
             raise input_abort(exc) from None
         remaining = context.time_remaining()
@@ -304,7 +307,10 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 done = frames.add(req.chunk)
                 if done is not None:
                     c, payload = done
-                    s.accept(att, c.seq, decode_frame(c, payload), time.perf_counter())
+                    frame, flow = decode_frame(c, payload)
+                    if flow is not None:
+                        s.frame_flows[frame.key] = flow  # estimator 'file' reads it when the frame is estimated
+                    s.accept(att, c.seq, frame, time.perf_counter())
             elif kind == "end":
                 frames.check_between_frames("end: sent inside")
                 s.close_input(att)

@@ -78,7 +78,8 @@ class Session:
         self.estimator_name = estimator_name
         self.options = dict(options or {})
         # ConfigError for unknown names; seflowpp: the served model (HIMO_MODEL)
-        self.estimator = build_served(estimator_name, options=self.options)
+        self.frame_flows: dict = {}  # frame key → Frame.flow, for estimator 'file' (dropped once estimated)
+        self.estimator = build_served(estimator_name, options=self.options, frame_flows=self.frame_flows)
         self.period = period
         self.rig = rig
         self.credit = credit
@@ -216,6 +217,7 @@ class Session:
             del self.frames[s]
 
     def add_result(self, res: pb.StreamResult) -> None:
+        self.frame_flows.pop(res.frame.key, None)  # its frame is estimated: 'file' reads it no more
         self.results[res.seq] = res
         self.highest_result = res.seq
         self.n_results += 1
@@ -252,7 +254,7 @@ class SessionStore:
         name = h.estimator or default_estimator
         mode = pb.MODE_CAUSAL if h.mode == pb.MODE_CAUSAL else pb.MODE_CENTRED
         try:
-            options = request_options(None, name, dict(h.options))
+            options = request_options(None, name, dict(h.options), frame_flow=True)
         except OptionRefused as exc:
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"header.options: {exc}") from None
         except ConfigError as exc:

@@ -21,7 +21,7 @@ from ._gen.himo.v1 import himo_pb2 as pb
 __all__ = [
     "pb", "MAX_MESSAGE_BYTES", "DEFAULT_CHUNK_BYTES", "MAX_FRAME_BYTES", "MAX_POINTS",
     "DEFAULT_CREDIT_WINDOW", "SERVICE_NAME", "client_channel_options", "frame_to_proto",
-    "frame_from_proto", "output_to_proto", "output_from_proto", "chunk_frame", "period_from",
+    "frame_from_proto", "flow_from_proto", "output_to_proto", "output_from_proto", "chunk_frame", "period_from",
     "MODE_NAMES",
 ]
 
@@ -92,8 +92,9 @@ def _le(arr: np.ndarray, dtype: str) -> bytes:
     return np.ascontiguousarray(arr, dtype=np.dtype(dtype).newbyteorder("<")).tobytes()
 
 
-def frame_to_proto(frame: Frame, *, with_gt: bool = True) -> "pb.Frame":
-    """Pack a library frame (every field the estimators may use)."""
+def frame_to_proto(frame: Frame, *, with_gt: bool = True, flow: "np.ndarray | None" = None) -> "pb.Frame":
+    """Pack a library frame (every field the estimators may use); ``flow``: another model's (N, 3)
+    flow for estimator ``file`` (``Frame.flow``)."""
     msg = pb.Frame(timestamp_ns=int(frame.timestamp_ns), key=frame.key,
                    points=_le(frame.points, "f4"), lidar_dt=_le(frame.lidar_dt_s, "f4"),
                    lidar_id=_le(frame.lidar_id, "u1"), pose=_le(frame.world_T_ego, "f8"))
@@ -106,6 +107,8 @@ def frame_to_proto(frame: Frame, *, with_gt: bool = True) -> "pb.Frame":
     if with_gt and frame.gt is not None and frame.gt.flow is not None:
         msg.gt_flow = _le(frame.gt.flow, "f4")
         msg.gt_flow_is_valid = _le(frame.gt.flow_is_valid, "u1")
+    if flow is not None:
+        msg.flow = _le(np.asarray(flow, np.float32), "f4")
     return msg
 
 
@@ -184,6 +187,13 @@ def frame_from_proto(msg: "pb.Frame", prefix: str = "") -> Frame:
     return Frame.build(prefix=p, timestamp_ns=int(msg.timestamp_ns), key=msg.key or None, points=pts,
                        lidar_dt_s=dt, lidar_id=lid, world_T_ego=pose, intensity=intensity,
                        ground_mask=ground, ego_next_T_ego=ego, gt=gt)
+
+
+def flow_from_proto(msg: "pb.Frame", n: int, prefix: str = "") -> "np.ndarray | None":
+    """The frame's ``flow`` field (estimator ``file``): (N, 3) float32, finite; None when absent."""
+    if not msg.flow:
+        return None
+    return _array(f"{prefix}flow", msg.flow, "f4", 3, n, "N*3 float32", finite=True)
 
 
 def output_from_proto(msg: "pb.FrameOutput") -> FrameResult:

@@ -24,7 +24,7 @@ ENCODING_UNSPECIFIED: Encoding
 ENCODING_RAW_LE: Encoding
 
 class Frame(_message.Message):
-    __slots__ = ("timestamp_ns", "key", "points", "lidar_dt", "lidar_id", "pose", "ego_motion", "intensity", "ground_mask", "gt_flow", "gt_flow_is_valid")
+    __slots__ = ("timestamp_ns", "key", "points", "lidar_dt", "lidar_id", "pose", "ego_motion", "intensity", "ground_mask", "gt_flow", "gt_flow_is_valid", "flow")
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     KEY_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
@@ -36,6 +36,7 @@ class Frame(_message.Message):
     GROUND_MASK_FIELD_NUMBER: _ClassVar[int]
     GT_FLOW_FIELD_NUMBER: _ClassVar[int]
     GT_FLOW_IS_VALID_FIELD_NUMBER: _ClassVar[int]
+    FLOW_FIELD_NUMBER: _ClassVar[int]
     timestamp_ns: int
     key: str
     points: bytes
@@ -47,7 +48,8 @@ class Frame(_message.Message):
     ground_mask: bytes
     gt_flow: bytes
     gt_flow_is_valid: bytes
-    def __init__(self, timestamp_ns: _Optional[int] = ..., key: _Optional[str] = ..., points: _Optional[bytes] = ..., lidar_dt: _Optional[bytes] = ..., lidar_id: _Optional[bytes] = ..., pose: _Optional[bytes] = ..., ego_motion: _Optional[bytes] = ..., intensity: _Optional[bytes] = ..., ground_mask: _Optional[bytes] = ..., gt_flow: _Optional[bytes] = ..., gt_flow_is_valid: _Optional[bytes] = ...) -> None: ...
+    flow: bytes
+    def __init__(self, timestamp_ns: _Optional[int] = ..., key: _Optional[str] = ..., points: _Optional[bytes] = ..., lidar_dt: _Optional[bytes] = ..., lidar_id: _Optional[bytes] = ..., pose: _Optional[bytes] = ..., ego_motion: _Optional[bytes] = ..., intensity: _Optional[bytes] = ..., ground_mask: _Optional[bytes] = ..., gt_flow: _Optional[bytes] = ..., gt_flow_is_valid: _Optional[bytes] = ..., flow: _Optional[bytes] = ...) -> None: ...
 
 class FrameOutput(_message.Message):
     __slots__ = ("key", "timestamp_ns", "num_points", "points_undistorted", "comp_dis", "flow_est", "dynamic", "compute_s")
