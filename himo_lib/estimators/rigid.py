@@ -87,6 +87,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, fields
 
@@ -325,6 +326,7 @@ class RigidFlowEstimator:
         self.name = name
         self._cache: OrderedDict[int, _FrameData] = OrderedDict()
         self.stats = {"clusters": 0, "estimated": 0, "moving": 0}
+        self.last_timings: dict = {}  # the last estimate()'s seconds per step (see estimate)
         self._stats_lock = threading.Lock()
 
     def _count(self, key: str, n: int = 1) -> None:
@@ -373,6 +375,7 @@ class RigidFlowEstimator:
         T = window.sensor_period_s
         residual = np.zeros((cur.num_points, 3), np.float32)
         dynamic = np.zeros(cur.num_points, bool)
+        t_start = time.perf_counter()
         d0 = self._data(cur)
         inside = np.hypot(d0.points[:, 0], d0.points[:, 1]) <= cfg.max_range_m
         if not inside.any():
@@ -388,6 +391,7 @@ class RigidFlowEstimator:
                 nbs.append(self._neighbour(d0, self._data(nb), nb_T_cur,
                                            (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
 
+        t_nbs = time.perf_counter()
         k = int(labels.max()) if labels.size else 0
         priors = self._priors(window, d0, k)
         counts = np.bincount(labels, minlength=k + 1)
@@ -440,6 +444,7 @@ class RigidFlowEstimator:
                 out.append((depth, path, members, m))
             return out
 
+        t_screens = time.perf_counter()
         if cfg.threads > 1 and len(todo) > 1:
             parts = list(_cluster_pool(cfg.threads).map(solve, range(len(todo)), todo))
         else:
@@ -460,8 +465,15 @@ class RigidFlowEstimator:
             owner[inside_rows[members]] = len(transforms)
             transforms.append(motion)
             objects.append((p.mean(axis=0), m))
+        t_clusters = time.perf_counter()
         if transforms and d0.low.size:
             self._rescue_low(cur, d0, owner, transforms, residual, dynamic, cluster)
+        t_end = time.perf_counter()
+        # where a frame's time goes (benchmarks/realtime.py): frame data + neighbour frames in
+        # frame t's axes, screens and priors, the clusters, the lowest-slab rescue
+        self.last_timings = {"data_neighbours": t_nbs - t_start, "screens": t_screens - t_nbs,
+                             "clusters": t_clusters - t_screens, "rescue": t_end - t_clusters,
+                             "clusters_tried": len(todo)}
         d0.objects = objects
         motions = ObjectMotions(cluster, np.asarray(transforms, np.float64).reshape(-1, 4, 4))
         return FlowEstimate(residual, dynamic, motions)
