@@ -58,20 +58,31 @@ def _env_epilog() -> str:
 @click.option("--log-level", default="info", show_default=True)
 @click.option("--grace", default=30.0, show_default=True, type=float,
               help="SIGTERM: seconds to finish in-flight requests; the process exits by then even if a job is stuck.")
+@click.option("--no-rest", is_flag=True, default=False,
+              help="gRPC only (no HTTP port): stream servers scaled apart from the REST API.")
 def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estimator: Optional[str],
-          log_level: str, grace: float) -> None:
+          log_level: str, grace: float, no_rest: bool) -> None:
     """Run the REST API (and the gRPC server) — embedded without --redis-url."""
     import logging
     import threading
+
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = _settings_or_exit("serve", check_model=True, redis_url=redis_url, estimator=estimator)
+    if no_rest:
+        if grpc_port < 0:
+            click.echo("himo serve: --no-rest with --grpc-port -1 would serve nothing; fix: give a gRPC port",
+                       err=True)
+            sys.exit(2)
+        from services.grpc.server import main as grpc_main
+
+        click.echo(f"himo serve: gRPC only on {host}:{grpc_port} (no REST)", err=True)
+        sys.exit(grpc_main(["--port", str(grpc_port), "--host", host, "--estimator", settings.estimator,
+                            "--grace", str(grace)] + (["-v"] if log_level.lower() in ("info", "debug") else [])))
 
     import uvicorn
 
     from services.api.app import create_app
     from services.api.protocol import MAX_HEADER_BYTES, guarded_protocol
-    from services.config import Settings
-
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    settings = _settings_or_exit("serve", check_model=True, redis_url=redis_url, estimator=estimator)
     mode = f"Celery workers on {_redact(redis_url)}" if redis_url else "embedded (in-process jobs; no Redis)"
     click.echo(f"himo serve: http://{host}:{port} (docs /docs), gRPC :{grpc_port}, {mode}", err=True)
     app = create_app(settings, grpc_port=None if grpc_port < 0 else grpc_port, grpc_host=host)

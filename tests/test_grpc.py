@@ -870,3 +870,35 @@ def test_bring_your_own_flow_in_frames_unary_and_streamed(target, scene):
         client.undistort(short, target, estimator="file", options={"flow_key": "seflowpp_best"}, flows=flows,
                          timeout=60)
     assert ei.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "Frame.flow" in ei.value.details()
+
+
+def test_himo_serve_no_rest_is_grpc_only(scene):
+    """``himo serve --no-rest``: the gRPC server alone (streams scaled apart from the REST API): it
+    serves the library's result, binds no HTTP port, and exits 0 on SIGTERM."""
+    http = _free_port_target()
+    proc = subprocess.Popen([sys.executable, "-m", "services.entry", "serve", "--no-rest", "--grpc-port", "0",
+                             "--host", "127.0.0.1", "--port", http.split(":")[1], "--estimator", "rigid",
+                             "--grace", "3"], cwd=REPO, env=_clean_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert "listening on port" in line, line + proc.stderr.read()
+        tgt = f"127.0.0.1:{int(line.split()[-1])}"
+        _wait_health(tgt, health_pb2.HealthCheckResponse.SERVING)
+        short = Scene(frames=scene.frames[:2], sensor_period_s=scene.sensor_period_s, scene_id="norest")
+        got = client.undistort(short, tgt, timeout=120)
+        assert got.estimator == "rigid"
+        for a, b in zip(got.frames, undistort_scene(short, "rigid").frames):
+            _assert_equal(a, b)
+        with socket.socket() as s:  # nothing listens on the HTTP port
+            assert s.connect_ex(("127.0.0.1", int(http.split(":")[1]))) != 0
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=60)
+        assert rc == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    bad = subprocess.run([sys.executable, "-m", "services.entry", "serve", "--no-rest", "--grpc-port", "-1"],
+                         cwd=REPO, env=_clean_env(), capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "--no-rest" in bad.stderr, bad.stderr
