@@ -11,6 +11,7 @@ HIMO_DATA_ROOTS                (unset)         colon-separated dirs batch jobs m
 HIMO_BLOB_TTL_S                3600            inputs and intermediate arrays in Redis
 HIMO_RESULT_TTL_S              86400           results and job records
 HIMO_ESTIMATOR                 rigid           default estimator (loaded by every worker at start)
+HIMO_ESTIMATOR_OPTIONS         (unset)         that estimator's options, KEY=VALUE,... (e.g. threads=1); a request's own win
 HIMO_MODEL                     (shipped)       the seflowpp model file served (.onnx or .pt); default the shipped compact model if present
 HIMO_MODEL_BACKEND             auto            auto|onnx|torch: how workers run that model (auto: ONNX Runtime for .onnx)
 HIMO_MAX_ATTEMPTS              3               executions of one stage before the job is dead-lettered
@@ -111,6 +112,9 @@ class Settings:
     blob_ttl_s: int = 3600
     result_ttl_s: int = 86400
     estimator: str = "rigid"
+    #: HIMO_ESTIMATOR_OPTIONS: the default estimator's options ("threads=1,voxel_m=0.5"): the base
+    #: of every request for that estimator (REST, jobs, gRPC); a request's own options override them
+    estimator_options: str = ""
     max_attempts: int = 3
     task_time_limit_s: int = 3600
     autolabel_time_limit_s: int = 0  # 0: task_time_limit_s
@@ -151,6 +155,7 @@ class Settings:
                 blob_ttl_s=_int("HIMO_BLOB_TTL_S", cls.blob_ttl_s),
                 result_ttl_s=_int("HIMO_RESULT_TTL_S", cls.result_ttl_s),
                 estimator=os.environ.get("HIMO_ESTIMATOR", cls.estimator),
+                estimator_options=os.environ.get("HIMO_ESTIMATOR_OPTIONS", cls.estimator_options),
                 max_attempts=_int("HIMO_MAX_ATTEMPTS", cls.max_attempts),
                 task_time_limit_s=_int("HIMO_TASK_TIME_LIMIT_S", cls.task_time_limit_s),
                 autolabel_time_limit_s=_int("HIMO_AUTOLABEL_TIME_LIMIT_S", cls.autolabel_time_limit_s),
@@ -200,6 +205,7 @@ class Settings:
         if self.estimator not in REGISTRY:
             raise ConfigError(f"HIMO_ESTIMATOR={self.estimator!r} is not an estimator; choose one of "
                               f"{', '.join(sorted(REGISTRY))}")
+        self.default_options(self.estimator)  # HIMO_ESTIMATOR_OPTIONS parse for the estimator
         if self.model_backend not in MODEL_BACKENDS:
             raise ConfigError(f"HIMO_MODEL_BACKEND={self.model_backend!r} is not a backend; choose one of "
                               f"{', '.join(MODEL_BACKENDS)} (auto: ONNX Runtime for an .onnx file, torch for a .pt)")
@@ -210,6 +216,20 @@ class Settings:
             raise ConfigError(f"HIMO_ESTIMATOR=seflowpp: no model file at {SHIPPED_MODEL}; set HIMO_MODEL to "
                               f"the model file to serve (.onnx or .pt)")
         return self
+
+    def default_options(self, name: str) -> dict:
+        """HIMO_ESTIMATOR_OPTIONS, typed and checked, when ``name`` is the default estimator; else {}.
+        ConfigError naming the variable."""
+        if name != self.estimator or not self.estimator_options.strip():
+            return {}
+        from himo_lib.estimators.options import parse_options
+
+        items = [t.strip() for t in self.estimator_options.split(",") if t.strip()]
+        try:
+            return parse_options(name, items)
+        except ConfigError as exc:
+            raise ConfigError(f"HIMO_ESTIMATOR_OPTIONS={self.estimator_options!r}: {exc}; give KEY=VALUE pairs "
+                              f"separated by commas (`himo options {name}` lists them)") from None
 
     def model_path(self) -> Optional[str]:
         """The seflowpp model file this deployment serves: HIMO_MODEL, else the shipped compact model

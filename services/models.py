@@ -216,8 +216,9 @@ def request_options(settings: Optional[Settings], name: str, options, **where) -
     if isinstance(options, dict) and all(isinstance(v, str) for v in options.values()):
         options = [f"{k}={v}" for k, v in sorted(options.items())]
     opts = parse_options(name, options or None)
-    check_request_options(settings or Settings.from_env(), name, opts, **where)
-    return opts
+    settings = settings or Settings.from_env()
+    check_request_options(settings, name, opts, **where)
+    return {**settings.default_options(name), **opts}  # HIMO_ESTIMATOR_OPTIONS, the request's own win
 
 
 def build_served(name: str, settings: Optional[Settings] = None, options: Optional[dict] = None,

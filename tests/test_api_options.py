@@ -77,6 +77,27 @@ def test_options_for_an_estimator_without_any_and_the_file_estimator(client, sce
     assert r.status_code == 422 and "never from a file" in r.json()["detail"], r.text
 
 
+def test_the_operator_s_estimator_options_are_the_base_of_every_request(scene):
+    """HIMO_ESTIMATOR_OPTIONS: the default estimator's options for every request (a request's own
+    options win; they are part of the job's parameters, hence of its result keys), including
+    ``threads``, which a request may not set itself."""
+    settings = Settings(estimator="rigid", estimator_options="threads=1,voxel_m=0.9,axis_sweep=false")
+    with TestClient(create_app(settings, grpc_port=None)) as c:
+        r = _post(c, scene)
+        assert r.status_code == 200, r.text
+        job = c.get(f"/v1/jobs/{r.headers['x-himo-job-id']}").json()
+        assert job["params"]["estimator_options"] == {"threads": 1, "voxel_m": 0.9, "axis_sweep": False}
+        ref = undistort_scene(scene, build_estimator("rigid", voxel_m=0.9, axis_sweep=False))
+        arrays, _ = wire.decode_result(r.content, wire.ARRAYS)
+        for fr in ref.frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        r = _post(c, scene, option=["voxel_m=0.5"])
+        job = c.get(f"/v1/jobs/{r.headers['x-himo-job-id']}").json()
+        assert job["params"]["estimator_options"] == {"threads": 1, "voxel_m": 0.5, "axis_sweep": False}
+        r = _post(c, scene, estimator="none")  # another estimator: none of them
+        assert "estimator_options" not in c.get(f"/v1/jobs/{r.headers['x-himo-job-id']}").json()["params"]
+
+
 def test_a_path_job_takes_options_as_an_object(tmp_path, scene):
     from himo_lib.io.h5 import write_scene
 

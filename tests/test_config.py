@@ -45,6 +45,19 @@ def test_bad_settings_name_the_variable_and_the_fix(monkeypatch, env, names):
         assert n in str(exc.value), str(exc.value)
 
 
+def test_estimator_options_are_typed_checked_and_only_for_the_default_estimator(monkeypatch):
+    s = Settings(estimator="rigid", estimator_options=" threads=1, voxel_m=0.9 ,axis_sweep=false").validate()
+    assert s.default_options("rigid") == {"threads": 1, "voxel_m": 0.9, "axis_sweep": False}
+    assert s.default_options("gt") == {} and Settings().default_options("rigid") == {}
+    for bad, words in (("voxel=1", "voxel_m"), ("voxel_m=-1", "> 0"), ("voxel_m", "key=value"),
+                       ("threads=many", "whole number")):
+        with pytest.raises(ConfigError) as exc:
+            Settings(estimator="rigid", estimator_options=bad).validate()
+        assert "HIMO_ESTIMATOR_OPTIONS" in str(exc.value) and words in str(exc.value), str(exc.value)
+    monkeypatch.setenv("HIMO_ESTIMATOR_OPTIONS", "threads=1")
+    assert Settings.from_env().default_options("rigid") == {"threads": 1}
+
+
 def test_a_short_visibility_timeout_is_allowed_only_when_asked(monkeypatch):
     monkeypatch.setenv("HIMO_VISIBILITY_TIMEOUT_S", "6")
     monkeypatch.setenv("HIMO_TASK_TIME_LIMIT_S", "300")
@@ -60,7 +73,8 @@ def test_a_short_visibility_timeout_is_allowed_only_when_asked(monkeypatch):
     ["-m", "services.worker.celery_app", "--redis-url", "redis://127.0.0.1:9/0"],
 ])
 @pytest.mark.parametrize("bad, name", [({"HIMO_VISIBILITY_TIMEOUT_S": "10"}, "HIMO_VISIBILITY_TIMEOUT_S"),
-                                       ({"HIMO_MAX_QUEUED": "-3"}, "HIMO_MAX_QUEUED")])
+                                       ({"HIMO_MAX_QUEUED": "-3"}, "HIMO_MAX_QUEUED"),
+                                       ({"HIMO_ESTIMATOR_OPTIONS": "voxel=1"}, "HIMO_ESTIMATOR_OPTIONS")])
 def test_serve_and_worker_exit_2_with_one_line(argv, bad, name):
     """Before binding a port or starting a Celery child (the Redis URL points nowhere: nothing may
     try to reach it)."""

@@ -445,9 +445,14 @@ class RigidFlowEstimator:
             return out
 
         t_screens = time.perf_counter()
+        parts = None
         if cfg.threads > 1 and len(todo) > 1:
-            parts = list(_cluster_pool(cfg.threads).map(solve, range(len(todo)), todo))
-        else:
+            try:
+                parts = list(_cluster_pool(cfg.threads).map(solve, range(len(todo)), todo))
+            except RuntimeError as exc:  # the interpreter is exiting (a daemon job thread): no pool
+                if "cannot schedule new futures" not in str(exc):
+                    raise
+        if parts is None:
             parts = [solve(i, lab) for i, lab in enumerate(todo)]
         # the order of a single breadth-first queue over all clusters (every depth-0 cluster in
         # label order, then their parts), whatever the threads' timing: the objects' order

@@ -113,6 +113,7 @@ def job_params(settings: Settings, estimator: Optional[str], sensor_hz: Optional
                       fix=f"GET /v1/estimators lists the estimators; `himo options {est}` their options",
                       code="invalid_parameter") from None
     _check_request_options(settings, est, opts, field)
+    opts = {**settings.default_options(est), **opts}  # the operator's defaults, the request's own win
     out = {"estimator": est, "sensor_period_s": (1.0 / sensor_hz) if sensor_hz else None,
            "eval_preset": eval_preset, "response_encoding": response_encoding, "metrics": bool(metrics)}
     if opts:  # only when given: the content-addressed keys of option-less jobs stay what they were
