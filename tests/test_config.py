@@ -102,3 +102,17 @@ def test_serve_help_lists_every_variable():
 
     have = {"HIMO_" + f.name.upper() for f in fields(Settings)} - {"HIMO_EXTRA"}
     assert have <= documented, sorted(have - documented)
+
+
+def test_grpc_requests_get_the_operator_s_estimator_options_too():
+    """services.models.request_options (the gRPC header's and the unary call's options): the
+    operator's HIMO_ESTIMATOR_OPTIONS under the request's own; ``threads`` from a request refused."""
+    from services.models import OptionRefused, request_options
+
+    s = Settings(estimator="rigid", estimator_options="threads=1,voxel_m=0.9").validate()
+    assert request_options(s, "rigid", {"axis_sweep": "false"}) == {"threads": 1, "voxel_m": 0.9,
+                                                                    "axis_sweep": False}
+    assert request_options(s, "rigid", {"voxel_m": "0.5"})["voxel_m"] == 0.5
+    assert request_options(s, "gt", {}) == {}
+    with pytest.raises(OptionRefused):
+        request_options(s, "rigid", {"threads": "4"})
