@@ -136,3 +136,38 @@ def test_over_rest_an_uploaded_or_server_side_scene_brings_its_own_flow(scene_fi
             h[k].create_dataset("seflowpp_best", data=np.zeros((3, 3), np.float32))
         bad = post(scene_file.read_bytes(), wire.HDF5, estimator="file", option=["flow_key=seflowpp_best"])
         assert bad.status_code == 422 and "seflowpp_best" in bad.text and "(3, 3)" in bad.text, bad.text
+
+
+def test_a_flow_dataset_that_would_read_another_file_or_inflate_is_refused(scene_file, tmp_path):
+    """The flow dataset is read only when it is a plain (N, 3) array of the file itself: an
+    external link, a virtual dataset or a shape other than the frame's is an InputError naming
+    it, before a byte is read (the bytes of an upload are opened on a worker)."""
+    sc = read_scene(scene_file)
+    k, n = sc.frames[0].key, sc.frames[0].num_points
+    secret = tmp_path / "secret.h5"  # another file on the server, shaped like the frame's flow
+    with h5py.File(secret, "w") as h:
+        h.create_dataset("x", data=np.full((n, 3), 7.0, np.float32))
+    cases = {
+        "external": lambda g: g.__setitem__("seflowpp_best", h5py.ExternalLink(str(secret), "x")),
+        "soft": lambda g: g.__setitem__("seflowpp_best", h5py.SoftLink(f"/{k}/lidar")),
+        "virtual": lambda g: g.create_virtual_dataset(
+            "seflowpp_best", _layout(h5py, str(secret), n)),
+        "huge": lambda g: g.create_dataset("seflowpp_best", shape=(10 ** 9, 3), dtype=np.float32,
+                                          chunks=(1 << 16, 3), compression="gzip"),
+    }
+    for name, make in cases.items():
+        path = tmp_path / f"{name}.h5"
+        path.write_bytes(scene_file.read_bytes())
+        with h5py.File(path, "r+") as h:
+            del h[k]["seflowpp_best"]
+            make(h[k])
+        est = build_estimator("file", path=str(path), flow_key="seflowpp_best")
+        with pytest.raises(InputError) as ei:
+            est.estimate(window(sc, 0))
+        assert f"{k}/seflowpp_best" in str(ei.value), (name, str(ei.value))
+
+
+def _layout(h5py, src: str, n: int):
+    layout = h5py.VirtualLayout(shape=(n, 3), dtype=np.float32)
+    layout[:] = h5py.VirtualSource(src, "x", shape=(n, 3))
+    return layout

@@ -71,13 +71,30 @@ class FileFlowEstimator:
                                  "give the OpenSceneFlow scene file the model wrote its flow into") from exc
         return self._file
 
-    def _read(self, key: str) -> Optional[np.ndarray]:
+    def _read(self, key: str, n: int) -> Optional[np.ndarray]:
+        """The dataset, read only once it is known to be a plain (n, 3) numeric array stored in this
+        file: no link is followed (soft / external), no virtual or external storage, no filter the
+        server does not decode (what :func:`himo_lib.io.h5.check_file` refuses for uploads), so a
+        file cannot make this read another file or inflate past n × 3 numbers."""
+        from ..io.h5 import _check_dataset, _h5py
+
+        h5py = _h5py()
         f = self._h5()
-        if key not in f or self.flow_key not in f[key]:
-            return None
+        where = f"{key}/{self.flow_key}"
+        for grp, name, path in ((f, key, key), (None, self.flow_key, where)):
+            grp = f[key] if grp is None else grp
+            if name not in grp:
+                return None
+            if grp.id.links.get_info(name.encode()).type != h5py.h5l.TYPE_HARD:
+                raise InputError(path, "is a soft, external or user-defined link",
+                                 "store the data itself in the file (h5repack dereferences links)")
         ds = f[key][self.flow_key]
-        if not hasattr(ds, "shape"):
-            raise InputError(f"{key}/{self.flow_key}", "is a group, not a dataset", "write an (N, 3) float array")
+        if not isinstance(ds, h5py.Dataset):
+            raise InputError(where, "is a group, not a dataset", "write an (N, 3) float array")
+        _check_dataset(h5py, ds, where)
+        if ds.shape != (n, 3):
+            raise InputError(where, f"has shape {ds.shape} / dtype {ds.dtype}; the frame has {n} points",
+                             "write one (x, y, z) flow row per point of 'lidar', in its order")
         return np.asarray(ds[()])
 
     def _field(self, key: str) -> str:
@@ -113,7 +130,7 @@ class ArrayFlowEstimator:
         self.flows, self.flow_kind, self.source = flows, flow_kind, source
         self._seen_any = False
 
-    def _read(self, key: str) -> Optional[np.ndarray]:
+    def _read(self, key: str, n: int) -> Optional[np.ndarray]:
         v = self.flows.get(key)
         return None if v is None else np.asarray(v)
 
@@ -132,7 +149,7 @@ def _estimate(est, window: FrameWindow) -> FlowEstimate:
     taken as it is (``residual``); pose flow only, with a warning, where the frame has none."""
     f = window.cur
     n = f.num_points
-    flow = est._read(f.key)
+    flow = est._read(f.key, n)
     if flow is None:
         log.warning("frame %s has no flow in %s: pose flow only (no object correction)", f.key, est._where())
         return FlowEstimate(np.zeros((n, 3), np.float32), np.zeros(n, bool))

@@ -144,7 +144,6 @@ def require_scene_file(params: dict, hdf5: bool) -> None:
                       code="invalid_parameter")
 
 
-
 def autolabel_params(preset: Any, label_fn: Any, sensor_hz: Optional[float], unused: dict) -> dict:
     """The parameters of an autolabel job; 422 naming the field for an unknown preset or label
     function, or for an undistortion parameter sent with it (it would be silently ignored)."""
