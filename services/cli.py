@@ -66,7 +66,9 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
     import logging
     import threading
 
-    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    # force: the group's own basicConfig (himo -v) already ran at WARNING, which would silence --log-level
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        force=True)
     settings = _settings_or_exit("serve", check_model=True, redis_url=redis_url, estimator=estimator)
     if no_rest:
         if grpc_port < 0:
@@ -77,7 +79,8 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
 
         click.echo(f"himo serve: gRPC only on {host}:{grpc_port} (no REST)", err=True)
         sys.exit(grpc_main(["--port", str(grpc_port), "--host", host, "--estimator", settings.estimator,
-                            "--grace", str(grace)] + (["-v"] if log_level.lower() in ("info", "debug") else [])))
+                            "--grace", str(grace)] + (["--redis-url", redis_url] if redis_url else [])
+                           + (["-v"] if log_level.lower() in ("info", "debug") else [])))
 
     import uvicorn
 

@@ -37,6 +37,7 @@ HIMO_GRPC_TLS_CERT             (unset)         PEM server certificate chain; set
 HIMO_GRPC_TLS_KEY              (unset)         PEM private key of that certificate
 HIMO_GRPC_TLS_CLIENT_CA        (unset)         PEM CA bundle; set = mutual TLS (client certificates required)
 HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
+HIMO_GRPC_SESSIONS             auto            redis|memory|auto: stream sessions in Redis resume on any replica (auto: redis when HIMO_REDIS_URL is set)
 =============================  ==============  ==================================================
 
 :meth:`Settings.validate` checks every value (sizes and limits positive, the visibility timeout above
@@ -63,6 +64,7 @@ from himo_lib.errors import ConfigError
 SHIPPED_MODEL = Path(__file__).resolve().parents[1] / "himo_lib" / "models" / "weights" / "seflowpp-compact.onnx"
 #: HIMO_MODEL_BACKEND's values
 MODEL_BACKENDS = ("auto", "onnx", "torch")
+GRPC_SESSIONS = ("auto", "memory", "redis")
 
 QUEUE_CPU = "himo.cpu"
 QUEUE_FLOW = "himo.flow"
@@ -136,6 +138,9 @@ class Settings:
     grpc_tls_key: Optional[str] = None
     grpc_tls_client_ca: Optional[str] = None
     grpc_reflection: bool = False
+    #: HIMO_GRPC_SESSIONS: where stream sessions live: ``redis`` (resumable on any replica sharing
+    #: HIMO_REDIS_URL), ``memory`` (this process only), ``auto`` (redis when HIMO_REDIS_URL is set)
+    grpc_sessions: str = "auto"
     allow_short_visibility: bool = False
     fuse_stages: bool = True
     #: HIMO_MODEL: the seflowpp model file the deployment serves; None = the shipped compact model
@@ -177,6 +182,7 @@ class Settings:
                 grpc_tls_key=os.environ.get("HIMO_GRPC_TLS_KEY") or None,
                 grpc_tls_client_ca=os.environ.get("HIMO_GRPC_TLS_CLIENT_CA") or None,
                 grpc_reflection=_bool("HIMO_GRPC_REFLECTION", cls.grpc_reflection),
+                grpc_sessions=(os.environ.get("HIMO_GRPC_SESSIONS") or cls.grpc_sessions).strip().lower(),
                 allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility),
                 fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages),
                 model=os.environ.get("HIMO_MODEL") or None,
@@ -200,6 +206,12 @@ class Settings:
                 f"HIMO_VISIBILITY_TIMEOUT_S={self.visibility_timeout_s} must exceed {which}={longest}: Redis would "
                 f"hand a task that is still running to a second worker; set HIMO_VISIBILITY_TIMEOUT_S >= "
                 f"{longest + 60} (or lower {which})")
+        if self.grpc_sessions not in GRPC_SESSIONS:
+            raise ConfigError(f"HIMO_GRPC_SESSIONS={self.grpc_sessions!r} is not a session store; choose one of "
+                              f"{', '.join(GRPC_SESSIONS)} (redis: streams resume on any replica)")
+        if self.grpc_sessions == "redis" and not self.redis_url:
+            raise ConfigError("HIMO_GRPC_SESSIONS=redis needs HIMO_REDIS_URL (the Redis the replicas share); "
+                              "set it, or HIMO_GRPC_SESSIONS=memory")
         from himo_lib.estimators import REGISTRY
 
         if self.estimator not in REGISTRY:
@@ -230,6 +242,12 @@ class Settings:
         except ConfigError as exc:
             raise ConfigError(f"HIMO_ESTIMATOR_OPTIONS={self.estimator_options!r}: {exc}; give KEY=VALUE pairs "
                               f"separated by commas (`himo options {name}` lists them)") from None
+
+    def grpc_session_url(self) -> Optional[str]:
+        """The Redis URL that holds the gRPC stream sessions (HIMO_GRPC_SESSIONS), None = memory."""
+        if self.grpc_sessions == "memory":
+            return None
+        return self.redis_url
 
     def model_path(self) -> Optional[str]:
         """The seflowpp model file this deployment serves: HIMO_MODEL, else the shipped compact model

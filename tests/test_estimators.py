@@ -327,3 +327,39 @@ def test_no_rescue_with_an_input_ground_mask():
         e = est.estimate(window(scene, i))
         assert not (e.dynamic & scene.frames[i].ground_mask).any()
     assert est.stats.get("rescued", 0) == 0 and est.stats["moving"] > 0
+
+
+def test_rigid_state_carried_to_a_fresh_estimator_continues_the_run_exactly():
+    """A stream resumed on another replica (services.grpc.session_redis) hands rigid's motion
+    priors over with ``carry_state`` / ``restore_state``: a fresh estimator given the state of
+    frame k−1 and copies of the frames estimates frame k exactly as the uninterrupted run, and
+    without the state it does not (the priors matter on these scenes, so the test can fail)."""
+    import copy
+
+    from himo_lib.estimators.base import CarriesState
+    from himo_lib.pipeline import estimate_flows
+    from himo_lib.sim import simulate
+
+    for scenario in ("urban", "highway"):
+        sc = simulate(rig="av2", frames=4, seed=1, scenario=scenario, column_scale=0.02)
+        run = build_estimator("rigid")
+        assert isinstance(run, CarriesState)
+        states = {}
+        flows = estimate_flows(sc, run, on_frame=lambda ff: states.__setitem__(
+            ff.index, run.carry_state(sc.frames[ff.index])))
+        assert all(states[i] for i in states), "every frame has moving objects to carry"
+        copies = Scene(frames=tuple(copy.deepcopy(f) for f in sc.frames), sensor_period_s=sc.sensor_period_s)
+        differs = 0
+        for k in range(1, len(sc)):
+            fresh = build_estimator("rigid")
+            fresh.restore_state(copies.frames[k - 1], states[k - 1])
+            got = fresh.estimate(window(copies, k))
+            np.testing.assert_array_equal(got.residual_flow, flows[k].estimate.residual_flow)
+            np.testing.assert_array_equal(got.dynamic, flows[k].estimate.dynamic)
+            alone = build_estimator("rigid").estimate(window(copies, k)).residual_flow
+            differs += not np.array_equal(alone, flows[k].estimate.residual_flow)
+        assert differs >= 1, scenario
+    est = build_estimator("rigid")
+    assert est.carry_state(sc.frames[0]) is None  # never estimated by this one
+    with pytest.raises(ValueError, match="whole number"):
+        est.restore_state(sc.frames[0], b"\0" * 12)

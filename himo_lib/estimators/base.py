@@ -17,7 +17,7 @@ from ..motion import next_T_cur
 from ..geometry import relative_pose
 from ..types import Frame, Scene
 
-__all__ = ["FrameWindow", "FlowEstimate", "ObjectMotions", "Estimator", "window"]
+__all__ = ["FrameWindow", "FlowEstimate", "ObjectMotions", "Estimator", "CarriesState", "window"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,6 +87,25 @@ class Estimator(Protocol):
     name: str
 
     def estimate(self, window: FrameWindow) -> FlowEstimate:  # pragma: no cover - protocol
+        ...
+
+
+@runtime_checkable
+class CarriesState(Protocol):
+    """An estimator whose estimate of frame t uses what it found on frame t−1 (``rigid``'s
+    motion priors). A stream resumed on another server process hands that state over, so that
+    its results equal one uninterrupted run (:mod:`services.grpc.session_redis`):
+
+    * ``carry_state(frame)`` — after ``frame`` was estimated: the state the next frame needs, as
+      bytes (None when there is none);
+    * ``restore_state(frame, data)`` — before the next frame is estimated by a fresh estimator:
+      ``frame`` is (a copy of) that frame, ``data`` what ``carry_state`` returned.
+    """
+
+    def carry_state(self, frame: Frame) -> Optional[bytes]:  # pragma: no cover - protocol
+        ...
+
+    def restore_state(self, frame: Frame, data: bytes) -> None:  # pragma: no cover - protocol
         ...
 
 

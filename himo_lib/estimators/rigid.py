@@ -364,6 +364,31 @@ class RigidFlowEstimator:
             self._cache.popitem(last=False)
         return data
 
+    # ------------------------------------------------------------------ state across frames
+    #: one moving object of ``carry_state``: centroid (3), v (3), w, c (3); float64, little endian
+    _OBJECT_FIELDS = 10
+
+    def carry_state(self, frame: Frame) -> bytes | None:
+        """The moving objects estimated on ``frame`` (the next frame's motion priors, step 8) as
+        bytes: ``(n, 10)`` little-endian float64 rows ``centroid, v, w, c``; None when ``frame``
+        was not estimated by this estimator (see :class:`~.base.CarriesState`)."""
+        hit = self._cache.get(id(frame))
+        if hit is None or hit.frame is not frame or hit.objects is None:
+            return None
+        rows = np.zeros((len(hit.objects), self._OBJECT_FIELDS), "<f8")
+        for i, (centre, m) in enumerate(hit.objects):
+            rows[i, 0:3], rows[i, 3:6], rows[i, 6], rows[i, 7:10] = centre, m.v, m.w, m.c
+        return rows.tobytes()
+
+    def restore_state(self, frame: Frame, data: bytes) -> None:
+        """Seed the priors of the frame after ``frame`` with objects ``carry_state`` gave for it
+        (a stream resumed by another process): the next estimate equals an uninterrupted run."""
+        if len(data) % (8 * self._OBJECT_FIELDS):
+            raise ValueError(f"rigid state: {len(data)} bytes is not a whole number of objects")
+        rows = np.frombuffer(data, "<f8").reshape(-1, self._OBJECT_FIELDS).astype(np.float64)
+        self._data(frame).objects = [(r[0:3].copy(), Twist(r[3:6].copy(), float(r[6]), r[7:10].copy()))
+                                     for r in rows]
+
     def _clusters(self, pts: np.ndarray) -> np.ndarray:
         """26-connected voxel components: (M,) label per point, 1..K (see :func:`voxel_components`)."""
         return voxel_components(pts, self.cfg.voxel_m)

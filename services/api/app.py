@@ -91,7 +91,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                                   api_keys=settings.api_keys, tls_cert=settings.grpc_tls_cert,
                                                   tls_key=settings.grpc_tls_key,
                                                   tls_client_ca=settings.grpc_tls_client_ca,
-                                                  reflection=settings.grpc_reflection)
+                                                  reflection=settings.grpc_reflection,
+                                                  session_redis_url=settings.grpc_session_url())
             st.grpc = grpc_handle
             log.info("gRPC listening on %s:%s", grpc_host, grpc_handle.port)
         log.info("himo API ready (%s mode, store=%s)", dispatcher.mode, store.kind)

@@ -28,7 +28,7 @@ from . import wire
 from .errors import Abort, input_abort
 from .wire import pb
 
-__all__ = ["BufferBudget", "FrameAssembler", "check_first_chunk", "decode_frame"]
+__all__ = ["BufferBudget", "FrameAssembler", "check_first_chunk", "decode_frame", "decode_frame_bytes"]
 
 log = logging.getLogger("himo.grpc")
 
@@ -153,7 +153,7 @@ class FrameAssembler:
                         f"{where} frame seq={cur.seq} ({cur.chunk_index + 1} of {cur.chunk_count} chunks)")
 
 
-def decode_frame(c: pb.FrameChunk, payload: bytes) -> Frame:
+def decode_frame(c: pb.FrameChunk, payload: bytes):
     """A complete frame's payload (``c`` its last chunk) checked against the announced length and
     CRC-32, parsed as ``himo.v1.Frame`` and validated as a library frame."""
     if len(payload) != c.total_bytes:
@@ -162,13 +162,19 @@ def decode_frame(c: pb.FrameChunk, payload: bytes) -> Frame:
                     f"total_bytes says {c.total_bytes}")
     if c.has_crc32 and (zlib.crc32(payload) & 0xFFFFFFFF) != c.crc32:
         raise Abort(grpc.StatusCode.DATA_LOSS, f"chunk.crc32: frame seq={c.seq} fails its checksum")
+    return decode_frame_bytes(c.seq, payload)
+
+
+def decode_frame_bytes(seq: int, payload: bytes):
+    """``(Frame, flow or None)`` of a serialized ``himo.v1.Frame`` (a stream frame, or one kept in
+    the session store), validated as a library frame."""
     try:
         msg = pb.Frame.FromString(payload)
     except DecodeError as exc:
         raise Abort(grpc.StatusCode.INVALID_ARGUMENT,
-                    f"chunk.data: frame seq={c.seq} is not a serialized himo.v1.Frame ({exc})") from None
+                    f"chunk.data: frame seq={seq} is not a serialized himo.v1.Frame ({exc})") from None
     try:
-        frame = wire.frame_from_proto(msg, prefix=f"frame[seq={c.seq}].")
-        return frame, wire.flow_from_proto(msg, frame.num_points, prefix=f"frame[seq={c.seq}].")
+        frame = wire.frame_from_proto(msg, prefix=f"frame[seq={seq}].")
+        return frame, wire.flow_from_proto(msg, frame.num_points, prefix=f"frame[seq={seq}].")
     except HimoError as exc:
         raise input_abort(exc) from None

@@ -21,7 +21,7 @@ import queue
 import threading
 import time
 import uuid
-from typing import Any, Iterator, Mapping, Optional, Sequence
+from typing import Any, Iterator, Mapping, Optional, Sequence, Union
 
 import grpc
 
@@ -225,7 +225,7 @@ class _Sender:
             self.cond.notify_all()
 
 
-def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: bool = False,
+def stream_scene(scene: Scene, target: Union[str, Sequence[str]], mode: str = "centred", realtime: bool = False,
                  session_id: Optional[str] = None, *, estimator: str = "",
                  options: Optional[Mapping[str, Any]] = None, rig: str = "",
                  last_acked_seq: int = -1, resume: Optional[bool] = None,
@@ -240,7 +240,8 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
 
     Args:
         scene: frames in time order; frame i is sent with seq i.
-        target: ``host:port``.
+        target: ``host:port``, or several: reconnects go to the next one in turn (replicas that
+            share their sessions through Redis resume the stream; docs/grpc.md).
         mode: ``"centred"`` (result t after frame t+1 arrived; window t−1, t, t+1) or ``"causal"``
             (result t immediately; window t−1, t).
         realtime: send frame i when it is due, ``(ts_i − ts_0) / speed`` after the start (a
@@ -266,6 +267,9 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
     if mode not in _MODES:
         raise ValueError(f"mode must be 'centred' or 'causal', not {mode!r}")
     sid = session_id or uuid.uuid4().hex
+    targets = [target] if isinstance(target, str) else list(target)
+    if not targets:
+        raise ValueError("target: give at least one host:port")
     gt = (estimator == "gt") if send_gt is None else send_gt
     state = {"last": int(last_acked_seq), "confirmed": bool(last_acked_seq >= 0 if resume is None else resume)}
     n = len(scene.frames)
@@ -293,7 +297,8 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
             estimator=estimator, options=_options(options), encoding=pb.ENCODING_RAW_LE, mode=_MODES[mode],
             resume=state["confirmed"], last_acked_seq=state["last"] if state["confirmed"] else -1)
         sender = _Sender(header)
-        channel = make_channel(target, credentials=credentials, tls_server_name=tls_server_name)
+        here = targets[attempt % len(targets)]
+        channel = make_channel(here, credentials=credentials, tls_server_name=tls_server_name)
         call = None
         thread = None
         got_end = False
@@ -301,7 +306,7 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
             try:
                 grpc.channel_ready_future(channel).result(timeout=connect_timeout_s)
             except grpc.FutureTimeoutError:
-                raise _Unavailable(f"cannot connect to {target} within {connect_timeout_s} s") from None
+                raise _Unavailable(f"cannot connect to {here} within {connect_timeout_s} s") from None
             md = auth_metadata(api_key, [*(metadata or ()), ("x-himo-session", sid)])  # session: for affine LBs
             call = himo_pb2_grpc.HimoStub(channel).StreamUndistort(sender.requests(), metadata=md)
 
@@ -364,8 +369,8 @@ def stream_scene(scene: Scene, target: str, mode: str = "centred", realtime: boo
                 raise
             attempt += 1
             detail = exc.details()
-            log.warning("stream %s: %s (%s); reconnect %d/%d after result %d", sid, code.name,
-                        detail, attempt, max_reconnects, state["last"])
+            log.warning("stream %s: %s (%s); reconnect %d/%d to %s after result %d", sid, code.name,
+                        detail, attempt, max_reconnects, targets[attempt % len(targets)], state["last"])
             time.sleep(reconnect_delay_s * min(2 ** (attempt - 1), 16))
         finally:
             # cancel first: a request iterator that simply ended would half-close the stream,

@@ -29,10 +29,11 @@ Standalone::
 
     (API keys from HIMO_API_KEYS; TLS and reflection default to the HIMO_GRPC_* settings.)
 
-Sessions (resume state) live in this process's memory only: a session is **sticky to one server
-process**. A client that reconnects to another replica, or to this one after a restart, gets
-NOT_FOUND and must start a new session. Route a vehicle's stream to one replica (e.g. hash the
-``x-himo-session`` metadata / session id at the load balancer).
+Sessions (resume state): with ``session_redis_url`` (``HIMO_GRPC_SESSIONS=redis``, the default
+when ``HIMO_REDIS_URL`` is set) they live in Redis (:mod:`.session_redis`) and a stream cut from
+one replica resumes on any other sharing the Redis, with no gap and no duplicate. Without it they
+live in this process's memory only: a session is then sticky to one server process, and a client
+that reconnects to another replica, or to this one after a restart, gets NOT_FOUND.
 """
 
 from __future__ import annotations
@@ -107,6 +108,11 @@ class GrpcHandle:
             self.servicer.store.drop(s)
         self._pool.shutdown(wait=False, cancel_futures=True)
         self._aux_pool.shutdown(wait=False, cancel_futures=True)
+        if self.servicer.durable is not None:
+            try:
+                await self.servicer.durable.close()
+            except Exception as exc:  # Redis already gone: nothing to flush
+                log.info("closing the session store: %r", exc)
         log.info("gRPC server on port %d stopped (%.2f s)", self.port, time.monotonic() - t0)
 
     async def wait_for_termination(self) -> None:
@@ -145,7 +151,8 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
                             default_estimator: str = DEFAULT_ESTIMATOR,
                             api_keys: tuple[str, ...] = (), tls_cert: Optional[str] = None,
                             tls_key: Optional[str] = None, tls_client_ca: Optional[str] = None,
-                            reflection: bool = False, **limits) -> GrpcHandle:
+                            reflection: bool = False, session_redis_url: Optional[str] = None,
+                            **limits) -> GrpcHandle:
     """Start the HiMo gRPC server on the running asyncio loop and return its handle.
 
     Args:
@@ -163,6 +170,10 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
         tls_client_ca: PEM CA bundle; set = mutual TLS, clients must present a certificate
             signed by it (HIMO_GRPC_TLS_CLIENT_CA).
         reflection: serve gRPC server reflection (HIMO_GRPC_REFLECTION; off by default).
+        session_redis_url: keep stream sessions in this Redis (:mod:`.session_redis`), so that
+            any replica sharing it resumes them; None = this process's memory
+            (Settings.grpc_session_url: HIMO_GRPC_SESSIONS, HIMO_REDIS_URL). Readiness then
+            also needs that Redis to answer.
         **limits: fields of :class:`Limits` (credit_window, max_streams, session_ttl_s, ...).
     Raises:
         ConfigError: unknown limit or estimator, invalid value, inconsistent or unreadable TLS
@@ -183,11 +194,23 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
     if lim.max_buffered_bytes < lim.max_frame_bytes:
         log.warning("max_buffered_bytes=%d is below max_frame_bytes=%d: the largest frames can "
                     "never be received", lim.max_buffered_bytes, lim.max_frame_bytes)
+    durable = None
+    if session_redis_url:
+        import redis as _redis
+
+        from .session_redis import RedisSessions
+
+        durable = RedisSessions(session_redis_url, lim.session_ttl_s)
+        probe = _redis.Redis.from_url(session_redis_url, socket_connect_timeout=2, socket_timeout=2)
+        outer = readiness
+
+        def readiness() -> bool:  # noqa: F811 - the caller's readiness, and the session store's
+            return bool(probe.ping()) and outer()
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=lim.compute_workers, thread_name_prefix="himo-compute")
     aux_pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="himo-readiness")
     interceptors = [ApiKeyInterceptor(keys, allow_reflection=reflection)] if keys else []
     server = grpc.aio.server(options=server_options(lim), interceptors=interceptors)
-    servicer = HimoServicer(lim, default_estimator, pool)
+    servicer = HimoServicer(lim, default_estimator, pool, durable)
     himo_pb2_grpc.add_HimoServicer_to_server(servicer, server)
     health = HealthServicer()
     for name in ("", SERVICE_NAME):
@@ -212,9 +235,9 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
     tasks = [loop.create_task(_poll_readiness(health, readiness, lim.readiness_poll_s, aux_pool)),
              loop.create_task(_janitor(servicer.store, max(0.5, min(30.0, lim.session_ttl_s / 4))))]
     transport = "plaintext" if creds is None else ("mutual TLS" if tls_client_ca else "TLS")
-    log.info("gRPC server listening on %s:%d (%s, API keys %s, reflection %s, credit %d, estimator %s)",
-             host, bound, transport, "required" if keys else "off", "on" if reflection else "off",
-             lim.credit_window, default_estimator)
+    log.info("gRPC server listening on %s:%d (%s, API keys %s, reflection %s, credit %d, estimator %s, "
+             "sessions %s)", host, bound, transport, "required" if keys else "off", "on" if reflection else "off",
+             lim.credit_window, default_estimator, "in Redis" if durable is not None else "in memory")
     if creds is None and keys:
         log.warning("gRPC port %d is plaintext but API keys are required: keys travel in clear text; "
                     "set HIMO_GRPC_TLS_CERT and HIMO_GRPC_TLS_KEY (or terminate TLS in front)", bound)
@@ -241,13 +264,19 @@ def main(argv: Optional[list[str]] = None) -> int:
                     help="CA bundle for client certificates = mutual TLS (default: env HIMO_GRPC_TLS_CLIENT_CA)")
     ap.add_argument("--reflection", action=argparse.BooleanOptionalAction, default=None,
                     help="serve gRPC server reflection (default: env HIMO_GRPC_REFLECTION, off)")
+    ap.add_argument("--redis-url", default=None,
+                    help="Redis of the stream sessions (default: env HIMO_REDIS_URL)")
+    ap.add_argument("--sessions", choices=("auto", "memory", "redis"), default=None,
+                    help="where stream sessions live (default: env HIMO_GRPC_SESSIONS, auto = redis when a "
+                         "Redis URL is set: streams resume on any replica)")
     ap.add_argument("-v", "--verbose", action="store_true")
     ns = ap.parse_args(argv)
     from ..config import Settings  # API keys (HIMO_API_KEYS) only from the environment, never argv
 
     try:
         settings = Settings.from_env(grpc_tls_cert=ns.tls_cert, grpc_tls_key=ns.tls_key,
-                                     grpc_tls_client_ca=ns.tls_client_ca, grpc_reflection=ns.reflection)
+                                     grpc_tls_client_ca=ns.tls_client_ca, grpc_reflection=ns.reflection,
+                                     redis_url=ns.redis_url, grpc_sessions=ns.sessions)
     except ValueError as exc:
         print(f"error: invalid environment setting: {exc}", file=sys.stderr)
         return 2
@@ -262,7 +291,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                                          api_keys=settings.api_keys, tls_cert=settings.grpc_tls_cert,
                                          tls_key=settings.grpc_tls_key,
                                          tls_client_ca=settings.grpc_tls_client_ca,
-                                         reflection=settings.grpc_reflection)
+                                         reflection=settings.grpc_reflection,
+                                         session_redis_url=settings.grpc_session_url())
         print(f"himo gRPC listening on port {handle.port}", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()

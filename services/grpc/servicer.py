@@ -26,6 +26,7 @@ import grpc
 
 from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import REGISTRY
+from himo_lib.estimators.base import CarriesState
 from himo_lib.pipeline import compensate_frame, estimate_flows, undistort_frame
 from himo_lib.types import Scene
 
@@ -52,11 +53,13 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
     graceful stop (:meth:`services.grpc.server.GrpcHandle.stop`)."""
 
     def __init__(self, limits: Limits, default_estimator: str,
-                 pool: concurrent.futures.ThreadPoolExecutor) -> None:
+                 pool: concurrent.futures.ThreadPoolExecutor, durable=None) -> None:
         self.limits = limits
         self.default_estimator = default_estimator
         self.pool = pool
-        self.store = SessionStore(limits)
+        #: durable: :class:`~.session_redis.RedisSessions` (sessions resumable on any replica) or None
+        self.store = SessionStore(limits, durable)
+        self.durable = durable
         self.cost = CostModel()
         self.streams = 0
         self.unary = 0
@@ -191,7 +194,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             job = await s.jobs.get()
             t_start = time.perf_counter()
             try:
-                out, dt = await loop.run_in_executor(self.pool, self._compute, s, job)
+                out, dt, carry = await loop.run_in_executor(self.pool, self._compute, s, job)
             except asyncio.CancelledError:
                 raise
             except HimoError as exc:
@@ -199,13 +202,16 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             except Exception as exc:  # a bug: report INTERNAL, keep the server up
                 log.exception("session %s: compute of seq %d failed", s.sid, job.seq)
                 s.error = Abort(grpc.StatusCode.INTERNAL, f"compute of seq {job.seq} failed: {exc!r}")
+            if s.error is None:
+                res = pb.StreamResult(
+                    seq=job.seq, mode=s.mode, frame=out, prev_seq=job.prev_seq, next_seq=job.next_seq,
+                    timings=pb.Timings(queue_s=t_start - job.ready_at, compute_s=dt))
+                await self._persist_result(s, job, res, carry)
             if s.error is not None:
                 s.busy -= 1
                 s.notify()
                 return
-            s.add_result(pb.StreamResult(
-                seq=job.seq, mode=s.mode, frame=out, prev_seq=job.prev_seq, next_seq=job.next_seq,
-                timings=pb.Timings(queue_s=t_start - job.ready_at, compute_s=dt)))
+            s.add_result(res)
             s.busy -= 1
             s.touch()
             s.notify()
@@ -215,7 +221,46 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         scene = Scene(frames=job.frames, sensor_period_s=s.period, scene_id=s.sid)
         res = undistort_frame(scene, job.index, s.estimator)
         dt = time.perf_counter() - t0
-        return wire.output_to_proto(res, job.frames[job.index].timestamp_ns, dt), dt
+        # the estimator's state for the next frame (rigid's motion priors), kept with the result
+        # in Redis so that another replica continues the session as this one would
+        carry = None
+        if self.durable is not None and isinstance(s.estimator, CarriesState):
+            carry = s.estimator.carry_state(job.frames[job.index])
+        return wire.output_to_proto(res, job.frames[job.index].timestamp_ns, dt), dt, carry
+
+    # ------------------------------------------------------------------------- durability
+    async def _persist(self, s: Session, **blobs) -> None:
+        """One fenced write of the session's counters (and ``blobs``) to Redis; nothing without
+        Redis. Another replica owning the session → ABORTED; Redis failing → UNAVAILABLE."""
+        if self.durable is None:
+            return
+        from .session_redis import Fenced
+
+        try:
+            await self.durable.write(s, **blobs)
+        except Fenced:
+            self.store.drop(s)
+            raise Abort(grpc.StatusCode.ABORTED,
+                        f"session {s.sid!r} was taken over by a stream on another server") from None
+        except Abort:
+            raise
+        except Exception as exc:
+            raise self.store.unavailable(exc) from None
+
+    async def _persist_result(self, s: Session, job: Job, res: pb.StreamResult, carry) -> None:
+        """A result is in Redis before any stream sends it (a client never holds a result that
+        another replica would not know of); the frames and estimator state no job needs any more
+        are dropped with it."""
+        if self.durable is None:
+            return
+        try:
+            await self._persist(
+                s, results={job.seq: res.SerializeToString()},
+                carry={job.seq: carry} if carry is not None else None,
+                counters={"highest_result": job.seq, "n_results": s.n_results + 1},
+                drop_frames_below=min(s.scheduled_upto, job.seq), drop_carry_below=job.seq)
+        except Abort as exc:
+            s.error = exc
 
     async def _stream(self, request_iterator, context, att: Attachment) -> None:
         it = request_iterator.__aiter__()
@@ -229,7 +274,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         if kind != "header":
             raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
                         f"header: the first message of a stream must be a StreamHeader (got {kind or 'nothing'})")
-        s, resumed = self.store.open(first.header, att, self.default_estimator, self._worker)
+        s, resumed = await self.store.open(first.header, att, self.default_estimator, self._worker)
         reader = asyncio.get_running_loop().create_task(self._read(it, s, att))
         try:
             await context.write(s.credit_msg(resumed=resumed))
@@ -264,8 +309,9 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                         results=s.n_results)))
                     return
                 if self.draining and (s.busy == 0 or time.monotonic() >= self.drain_deadline):
-                    raise Abort(grpc.StatusCode.UNAVAILABLE,
-                                "server draining; reconnect (sessions are not carried over to other servers)")
+                    raise Abort(grpc.StatusCode.UNAVAILABLE, "server draining; reconnect and resume "
+                                + ("(the session continues on any replica)" if self.durable is not None
+                                   else "(sessions are not carried over to other servers)"))
                 if att.wake.is_set():
                     continue
                 try:
@@ -302,7 +348,10 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
             s.touch()
             kind = req.WhichOneof("msg")
             if kind == "ack":
+                before = s.acked
                 s.ack(att, req.ack.seq)
+                if s.acked != before:
+                    await self._persist(s, drop_results_below=s.acked + 1)
             elif kind == "chunk":
                 done = frames.add(req.chunk)
                 if done is not None:
@@ -311,9 +360,11 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                     if flow is not None:
                         s.frame_flows[frame.key] = flow  # estimator 'file' reads it when the frame is estimated
                     s.accept(att, c.seq, frame, time.perf_counter())
+                    await self._persist(s, frames={c.seq: payload})
             elif kind == "end":
                 frames.check_between_frames("end: sent inside")
                 s.close_input(att)
+                await self._persist(s)
             elif kind == "header":
                 raise Abort(grpc.StatusCode.INVALID_ARGUMENT, "header: sent twice on one stream")
             else:
@@ -327,6 +378,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         await asyncio.sleep(self.limits.bare_eof_wait_s)
         frames.check_between_frames("chunk: the stream ended inside")
         s.close_input(att)
+        await self._persist(s)
         att.notify()
 
     # ------------------------------------------------------------------------- drain

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import json
 import logging
 import re
 import time
@@ -99,6 +100,8 @@ class Session:
         self.n_frames = 0
         self.n_results = 0
         self.worker: Optional[asyncio.Task] = None
+        #: the owner epoch of a session held in Redis (:mod:`.session_redis`); 0 = memory only
+        self.epoch = 0
 
     # --- state -------------------------------------------------------------------------
     @property
@@ -224,18 +227,18 @@ class Session:
 
 
 class SessionStore:
-    """The sessions held by this server process, by id (at most ``limits.max_sessions``)."""
+    """The sessions held by this server process, by id (at most ``limits.max_sessions``); with
+    ``durable`` (:class:`~.session_redis.RedisSessions`) their durable part lives in Redis and a
+    session opened on another replica can be resumed here."""
 
-    def __init__(self, limits: Limits) -> None:
+    def __init__(self, limits: Limits, durable=None) -> None:
         self.limits = limits
         self.sessions: dict[str, Session] = {}
+        self.durable = durable
 
-    def open(self, h: pb.StreamHeader, att: Attachment, default_estimator: str,
-             run: Callable[[Session], Coroutine]) -> tuple[Session, bool]:
-        """The session a stream's header names, attached to ``att``: a new one (its worker task
-        ``run(session)`` started) or, with ``resume``, the held one, taken over from any stream
-        still attached. Returns ``(session, resumed)``; a header that is invalid or does not
-        match the held session raises :class:`Abort` with the status of docs/grpc.md."""
+    @staticmethod
+    def _check_header(h: pb.StreamHeader, default_estimator: str) -> tuple[int, float, str, dict]:
+        """The header's (mode, period, estimator, options), or :class:`Abort` naming the field."""
         sid = h.session_id
         if not sid:
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT, "header.session_id: is empty "
@@ -260,21 +263,40 @@ class SessionStore:
         except ConfigError as exc:
             field = "header.estimator" if name not in REGISTRY else "header.options"
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"{field}: {exc}") from None
+        return mode, period, name, options
+
+    @staticmethod
+    def _check_same(sid: str, held: tuple[int, str, dict, float], mode: int, name: str, options: dict,
+                    period: float) -> None:
+        """A resume must send the header the session was opened with."""
+        h_mode, h_name, h_options, h_period = held
+        for field, want, got in (("mode", wire.MODE_NAMES[h_mode], wire.MODE_NAMES[mode]),
+                                 ("estimator", h_name, name), ("options", h_options, options)):
+            if want != got:
+                raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
+                            f"header.{field}: session {sid!r} was opened with {want!r}, resume sent {got!r}")
+        if abs(h_period - period) > 1e-12:
+            raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
+                        f"header.sensor_hz: session {sid!r} was opened with period {h_period!r} s")
+
+    async def open(self, h: pb.StreamHeader, att: Attachment, default_estimator: str,
+                   run: Callable[[Session], Coroutine]) -> tuple[Session, bool]:
+        """The session a stream's header names, attached to ``att``: a new one (its worker task
+        ``run(session)`` started) or, with ``resume``, the held one, taken over from any stream
+        still attached — with Redis, also one another replica held (rebuilt from Redis, its
+        unanswered frames computed here). Returns ``(session, resumed)``; a header that is
+        invalid or does not match the session raises :class:`Abort` with the status of docs/grpc.md."""
+        mode, period, name, options = self._check_header(h, default_estimator)
+        sid = h.session_id
         s = self.sessions.get(sid)
         if h.resume:
+            if self.durable is not None:
+                s = await self._take_over(sid, s, mode, period, name, options, run)
             if s is None:
                 raise Abort(grpc.StatusCode.NOT_FOUND,
                             f"header.session_id: session {sid!r} is not held by this server (expired, "
                             "evicted, or opened on another server process); start a new session")
-            for field, want, got in (("mode", wire.MODE_NAMES[s.mode], wire.MODE_NAMES[mode]),
-                                     ("estimator", s.estimator_name, name),
-                                     ("options", s.options, options)):
-                if want != got:
-                    raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
-                                f"header.{field}: session {sid!r} was opened with {want!r}, resume sent {got!r}")
-            if abs(s.period - period) > 1e-12:
-                raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
-                            f"header.sensor_hz: session {sid!r} was opened with period {s.period!r} s")
+            self._check_same(sid, (s.mode, s.estimator_name, s.options, s.period), mode, name, options, period)
             last = h.last_acked_seq
             if last < s.acked:
                 raise Abort(grpc.StatusCode.OUT_OF_RANGE,
@@ -298,19 +320,78 @@ class SessionStore:
         if h.last_acked_seq not in (0, -1):
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT,
                         "header.last_acked_seq: must be -1 when opening a new session")
-        while len(self.sessions) >= self.limits.max_sessions:
-            if not self.evict_one():
-                raise Abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too many sessions; retry later")
+        self._make_room()
         try:
             s = Session(sid, mode, name, period, h.rig, self.limits.credit_window, options)
         except ConfigError as exc:
             raise Abort(grpc.StatusCode.INVALID_ARGUMENT, f"header.estimator: {exc}") from None
-        s.worker = asyncio.get_running_loop().create_task(run(s), name=f"himo-session-{sid}")
-        self.sessions[sid] = s
+        if self.durable is not None:
+            try:
+                created = await self.durable.create(s)
+            except Exception as exc:  # Redis unreachable: a session that could not resume anywhere
+                raise self.unavailable(exc) from None
+            if not created:
+                raise Abort(grpc.StatusCode.ALREADY_EXISTS,
+                            f"header.session_id: session {sid!r} exists (on this or another replica); "
+                            "send resume=true to continue it")
+        self._start(s, run)
         s.attachment = att
-        log.info("session %s opened (mode %s, estimator %s, T %.6g s, rig %r)", sid,
-                 wire.MODE_NAMES[mode], name, period, h.rig)
+        log.info("session %s opened (mode %s, estimator %s, T %.6g s, rig %r%s)", sid,
+                 wire.MODE_NAMES[mode], name, period, h.rig, ", in Redis" if self.durable else "")
         return s, False
+
+    async def _take_over(self, sid: str, s: Optional[Session], mode: int, period: float, name: str,
+                         options: dict, run) -> Optional[Session]:
+        """Resume with Redis: become the session's owner; keep the session held here when this
+        replica still owns it, else rebuild it from Redis. None when Redis has no such session."""
+        from .session_redis import session_from_snapshot
+
+        try:
+            meta = await self.durable.meta(sid)
+        except Exception as exc:
+            raise self.unavailable(exc) from None
+        if meta is None:
+            if s is not None:
+                self.drop(s)
+            return None
+        held = (int(meta["mode"]), meta["estimator"], json.loads(meta["options"]), float(meta["period"]))
+        self._check_same(sid, held, mode, name, options, period)  # before fencing its owner out
+        try:
+            snap = await self.durable.take_over(sid)
+        except Exception as exc:
+            raise self.unavailable(exc) from None
+        if snap is None:
+            return None
+        if s is not None and s.epoch == snap.epoch - 1 and s.error is None:
+            s.epoch = snap.epoch  # nobody else held it since: keep the warm session (and estimator)
+            return s
+        if s is not None:
+            self.drop(s)  # another replica held it meanwhile: what is here is stale
+        self._make_room()
+        try:
+            s = session_from_snapshot(sid, snap)
+        except ConfigError as exc:
+            raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
+                        f"header.estimator: this server cannot run session {sid!r}'s estimator: {exc}") from None
+        self._start(s, run)
+        log.info("session %s resumed from Redis (epoch %d): %d frame(s) to compute again, %d result(s) "
+                 "to send again", sid, s.epoch, s.busy, len(s.results))
+        return s
+
+    @staticmethod
+    def unavailable(exc: Exception) -> Abort:
+        log.warning("session store (Redis) failed: %r", exc)
+        return Abort(grpc.StatusCode.UNAVAILABLE, f"the session store (Redis) is unavailable ({exc}); "
+                     "reconnect and resume")
+
+    def _make_room(self) -> None:
+        while len(self.sessions) >= self.limits.max_sessions:
+            if not self.evict_one():
+                raise Abort(grpc.StatusCode.RESOURCE_EXHAUSTED, "too many sessions; retry later")
+
+    def _start(self, s: Session, run) -> None:
+        s.worker = asyncio.get_running_loop().create_task(run(s), name=f"himo-session-{s.sid}")
+        self.sessions[s.sid] = s
 
     def evict_one(self) -> bool:
         """Drop the detached session least worth keeping (finished first, then least recently
@@ -324,8 +405,9 @@ class SessionStore:
         return True
 
     def drop(self, s: Session) -> None:
-        """Forget a session and cancel its worker task."""
-        self.sessions.pop(s.sid, None)
+        """Forget a session (here: Redis keeps its durable part) and cancel its worker task."""
+        if self.sessions.get(s.sid) is s:
+            del self.sessions[s.sid]
         if s.worker is not None:
             s.worker.cancel()
 
