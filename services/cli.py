@@ -59,9 +59,12 @@ def _env_epilog() -> str:
 @click.option("--grace", default=30.0, show_default=True, type=float,
               help="SIGTERM: seconds to finish in-flight requests; the process exits by then even if a job is stuck.")
 @click.option("--no-rest", is_flag=True, default=False,
-              help="gRPC only (no HTTP port): stream servers scaled apart from the REST API.")
+              help="gRPC only (no REST API): stream servers scaled apart from the REST API.")
+@click.option("--ops-port", default=-1, show_default=True, type=int,
+              help="With --no-rest: plain-HTTP /healthz, /readyz, /metrics (probes, Prometheus, autoscaling "
+                   "on himo_grpc_active_streams); -1 = none.")
 def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estimator: Optional[str],
-          log_level: str, grace: float, no_rest: bool) -> None:
+          log_level: str, grace: float, no_rest: bool, ops_port: int) -> None:
     """Run the REST API (and the gRPC server) — embedded without --redis-url."""
     import logging
     import threading
@@ -79,7 +82,8 @@ def serve(host: str, port: int, grpc_port: int, redis_url: Optional[str], estima
 
         click.echo(f"himo serve: gRPC only on {host}:{grpc_port} (no REST)", err=True)
         sys.exit(grpc_main(["--port", str(grpc_port), "--host", host, "--estimator", settings.estimator,
-                            "--grace", str(grace)] + (["--redis-url", redis_url] if redis_url else [])
+                            "--grace", str(grace), "--ops-port", str(ops_port)]
+                           + (["--redis-url", redis_url] if redis_url else [])
                            + (["-v"] if log_level.lower() in ("info", "debug") else [])))
 
     import uvicorn

@@ -50,21 +50,24 @@ class Replica:
     """One ``himo serve --no-rest`` process; its stderr is collected for the failure report."""
 
     def __init__(self, name: str, extra_env: dict | None = None) -> None:
+        """Started with ``--ops-port 0``: ``self.ops`` is its /healthz /readyz /metrics base URL."""
         env = {k: v for k, v in os.environ.items() if not k.startswith("HIMO_")}
         env.update({"HIMO_REDIS_URL": REDIS_URL, "HIMO_GRPC_SESSIONS": "redis",
                     "HIMO_ESTIMATOR_OPTIONS": "threads=1", **(extra_env or {})})
         self.name = name
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "services.entry", "serve", "--no-rest", "--grpc-port", "0", "--host",
-             "127.0.0.1", "--estimator", "rigid", "--grace", "5", "--log-level", "info"],
+             "127.0.0.1", "--estimator", "rigid", "--grace", "5", "--log-level", "info", "--ops-port", "0"],
             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         self.log: list[str] = []
         line = self.proc.stdout.readline()
+        ops_line = self.proc.stdout.readline()
         threading.Thread(target=self._drain, daemon=True).start()
-        if "listening on port" not in line:
+        if "listening on port" not in line or "ops" not in ops_line:
             self.proc.wait(timeout=60)
-            raise AssertionError(f"{name} did not start: {line!r}\n{self.logs()}")
+            raise AssertionError(f"{name} did not start: {line!r} {ops_line!r}\n{self.logs()}")
         self.target = f"127.0.0.1:{int(line.split()[-1])}"
+        self.ops = f"http://127.0.0.1:{int(ops_line.split()[-1])}"
         from grpc_health.v1 import health_pb2, health_pb2_grpc
 
         deadline = time.monotonic() + 90
@@ -79,6 +82,25 @@ class Replica:
             if time.monotonic() > deadline:
                 raise AssertionError(f"{name} never became SERVING\n{self.logs()}")
             time.sleep(0.1)
+
+    def get(self, path: str) -> tuple[int, str]:
+        import urllib.error
+        import urllib.request
+
+        try:
+            with urllib.request.urlopen(self.ops + path, timeout=10) as r:
+                return r.status, r.read().decode()
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read().decode()
+
+    def metric(self, name: str) -> float:
+        """The value of one sample line of /metrics (``name`` with its labels, as printed)."""
+        code, text = self.get("/metrics")
+        assert code == 200, text
+        for line in text.splitlines():
+            if line.startswith(name + " "):
+                return float(line.split()[-1])
+        raise AssertionError(f"{name} not in /metrics:\n{text}")
 
     def _drain(self) -> None:
         for line in self.proc.stderr:
@@ -154,6 +176,10 @@ def test_a_stream_cut_from_one_replica_resumes_on_another(replicas, scene, mode,
     if cut == "kill":  # a crash: everything after the cut is B's
         assert min(attempts[cut_after + 1:]) >= 1, attempts
     assert any("resumed from Redis" in line for line in b.log), b.logs()
+    assert b.metric('himo_grpc_session_resumes_total{source="redis"}') == 1
+    assert b.metric("himo_grpc_stream_results_total") >= 1
+    assert b.metric("himo_grpc_session_store_writes_total") > 0
+    assert b.get("/healthz")[0] == 200 and b.get("/readyz")[0] == 200
     for it, w in zip(got, want):
         _assert_equal(it.result, w, f"{mode} seq {it.seq}")
 
@@ -195,6 +221,8 @@ def test_the_old_replica_is_fenced_out_when_another_resumes(replicas, scene):
     while sum(r.WhichOneof("msg") == "result" for r in out_a) < 3:
         assert time.monotonic() < deadline and not err, (err, a.logs())
         time.sleep(0.05)
+    assert a.metric("himo_grpc_active_streams") == 1  # what the HPA of deploy/k8s/grpc.yaml scales on
+    assert a.metric("himo_grpc_sessions") == 1
     # B resumes after result 0 while A's stream is still open: B sends results 1, 2 again
     items = list(client.stream_scene(Scene(frames=scene.frames[:5], sensor_period_s=scene.sensor_period_s),
                                      b.target, mode="causal", estimator="rigid", session_id=sid,

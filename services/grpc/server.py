@@ -120,7 +120,7 @@ class GrpcHandle:
 
 
 async def _poll_readiness(health: HealthServicer, readiness: Callable[[], bool], interval: float,
-                          pool: concurrent.futures.ThreadPoolExecutor) -> None:
+                          pool: concurrent.futures.ThreadPoolExecutor, servicer: HimoServicer) -> None:
     loop = asyncio.get_running_loop()
     last = None
     while True:
@@ -131,6 +131,7 @@ async def _poll_readiness(health: HealthServicer, readiness: Callable[[], bool],
         except Exception as exc:  # a failing or hanging probe means not ready
             log.warning("readiness probe failed: %r", exc)
             ok = False
+        servicer.ready = ok
         status = health_pb2.HealthCheckResponse.SERVING if ok else health_pb2.HealthCheckResponse.NOT_SERVING
         if status != last:
             for name in ("", SERVICE_NAME):
@@ -232,7 +233,7 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
         raise OSError(f"cannot bind gRPC server to {host}:{port}")
     await server.start()
     loop = asyncio.get_running_loop()
-    tasks = [loop.create_task(_poll_readiness(health, readiness, lim.readiness_poll_s, aux_pool)),
+    tasks = [loop.create_task(_poll_readiness(health, readiness, lim.readiness_poll_s, aux_pool, servicer)),
              loop.create_task(_janitor(servicer.store, max(0.5, min(30.0, lim.session_ttl_s / 4))))]
     transport = "plaintext" if creds is None else ("mutual TLS" if tls_client_ca else "TLS")
     log.info("gRPC server listening on %s:%d (%s, API keys %s, reflection %s, credit %d, estimator %s, "
@@ -269,6 +270,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--sessions", choices=("auto", "memory", "redis"), default=None,
                     help="where stream sessions live (default: env HIMO_GRPC_SESSIONS, auto = redis when a "
                          "Redis URL is set: streams resume on any replica)")
+    ap.add_argument("--ops-port", type=int, default=-1,
+                    help="plain-HTTP /healthz, /readyz, /metrics on this port (probes, Prometheus, the "
+                         "HPA on himo_grpc_active_streams); -1 = none, 0 = any free port")
     ap.add_argument("-v", "--verbose", action="store_true")
     ns = ap.parse_args(argv)
     from ..config import Settings  # API keys (HIMO_API_KEYS) only from the environment, never argv
@@ -294,6 +298,13 @@ def main(argv: Optional[list[str]] = None) -> int:
                                          reflection=settings.grpc_reflection,
                                          session_redis_url=settings.grpc_session_url())
         print(f"himo gRPC listening on port {handle.port}", flush=True)
+        ops = None
+        if ns.ops_port >= 0:
+            from .ops import OpsServer
+
+            ops = OpsServer(ns.host, ns.ops_port, handle.servicer, lambda: handle.servicer.ready,
+                            api_keys=settings.api_keys, protect=settings.protect_ops).start()
+            print(f"himo ops (/healthz /readyz /metrics) on port {ops.port}", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
@@ -301,6 +312,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         await stop.wait()
         print("himo gRPC shutting down", flush=True)
         await handle.stop(ns.grace)
+        if ops is not None:
+            ops.stop()
 
     try:
         asyncio.run(run())

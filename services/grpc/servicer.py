@@ -60,6 +60,8 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
         #: durable: :class:`~.session_redis.RedisSessions` (sessions resumable on any replica) or None
         self.store = SessionStore(limits, durable)
         self.durable = durable
+        self.counts = self.store.counts
+        self.ready = False  # the last readiness poll (grpc.health.v1 SERVING); the ops port's /readyz
         self.cost = CostModel()
         self.streams = 0
         self.unary = 0
@@ -212,6 +214,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 s.notify()
                 return
             s.add_result(res)
+            self.counts["results"] += 1
             s.busy -= 1
             s.touch()
             s.notify()
@@ -360,6 +363,7 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                     if flow is not None:
                         s.frame_flows[frame.key] = flow  # estimator 'file' reads it when the frame is estimated
                     s.accept(att, c.seq, frame, time.perf_counter())
+                    self.counts["frames"] += 1
                     await self._persist(s, frames={c.seq: payload})
             elif kind == "end":
                 frames.check_between_frames("end: sent inside")

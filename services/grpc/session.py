@@ -102,6 +102,7 @@ class Session:
         self.worker: Optional[asyncio.Task] = None
         #: the owner epoch of a session held in Redis (:mod:`.session_redis`); 0 = memory only
         self.epoch = 0
+        self.from_redis = False  # rebuilt from Redis and not yet attached (counted as such)
 
     # --- state -------------------------------------------------------------------------
     @property
@@ -235,6 +236,8 @@ class SessionStore:
         self.limits = limits
         self.sessions: dict[str, Session] = {}
         self.durable = durable
+        #: what /metrics of the ops port counts (services/grpc/ops.py)
+        self.counts = {"frames": 0, "results": 0, "resumed_memory": 0, "resumed_redis": 0}
 
     @staticmethod
     def _check_header(h: pb.StreamHeader, default_estimator: str) -> tuple[int, float, str, dict]:
@@ -313,6 +316,8 @@ class SessionStore:
             s.attachment = att
             att.sent_upto = s.acked
             s.touch()
+            self.counts["resumed_redis" if s.from_redis else "resumed_memory"] += 1
+            s.from_redis = False
             return s, True
         if s is not None:
             raise Abort(grpc.StatusCode.ALREADY_EXISTS,
@@ -344,8 +349,6 @@ class SessionStore:
                          options: dict, run) -> Optional[Session]:
         """Resume with Redis: become the session's owner; keep the session held here when this
         replica still owns it, else rebuild it from Redis. None when Redis has no such session."""
-        from .session_redis import session_from_snapshot
-
         try:
             meta = await self.durable.meta(sid)
         except Exception as exc:
@@ -369,11 +372,12 @@ class SessionStore:
             self.drop(s)  # another replica held it meanwhile: what is here is stale
         self._make_room()
         try:
-            s = session_from_snapshot(sid, snap)
+            s = self.durable.rebuild(sid, snap)
         except ConfigError as exc:
             raise Abort(grpc.StatusCode.FAILED_PRECONDITION,
                         f"header.estimator: this server cannot run session {sid!r}'s estimator: {exc}") from None
         self._start(s, run)
+        s.from_redis = True
         log.info("session %s resumed from Redis (epoch %d): %d frame(s) to compute again, %d result(s) "
                  "to send again", sid, s.epoch, s.busy, len(s.results))
         return s

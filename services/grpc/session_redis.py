@@ -205,6 +205,11 @@ class RedisSessions:
         if not ok:
             raise Fenced(s.sid)
 
+    @staticmethod
+    def rebuild(sid: str, snap: Snapshot) -> Session:
+        """:func:`session_from_snapshot` (the session store calls it through its ``durable``)."""
+        return session_from_snapshot(sid, snap)
+
     async def forget(self, sid: str) -> None:
         await self.r.delete(*_keys(sid))
 
