@@ -67,21 +67,21 @@ NO_K8S_SCHEMA = {
     ("keda.sh/v1alpha1", "ScaledObject"): "KEDA CRD, not part of the Kubernetes OpenAPI schemas",
     ("keda.sh/v1alpha1", "TriggerAuthentication"): "KEDA CRD, not part of the Kubernetes OpenAPI schemas",
 }
-API_PORT, GRPC_PORT = 8000, 50051
+API_PORT, GRPC_PORT, OPS_PORT = 8000, 50051, 9090
 REDIS_PORT = 6379
 HIMO_UID = 10001
 # The Redis password: a required compose variable, and the key of the Kubernetes Secret himo-redis.
 REDIS_PW = "HIMO_REDIS_PASSWORD"
 REDIS_SECRET = ("himo-redis", REDIS_PW)
 # Workloads that talk to Redis (and only these may reach it).
-REDIS_CLIENTS = {"himo-api", "himo-worker", "himo-worker-gpu"}
+REDIS_CLIENTS = {"himo-api", "himo-grpc", "himo-worker", "himo-worker-gpu"}
 COMPOSE_REDIS_CLIENTS = ("api", "worker", "worker-gpu")
 # As deployed (deploy/README.md states the resulting recovery bound): a SIGKILLed worker's stage is
 # redelivered once older than the visibility timeout, found by a sweep every restore interval.
 DEPLOYED_TIME_LIMIT_S, DEPLOYED_VISIBILITY_S, DEPLOYED_RESTORE_S = 240, 300, 10
 VISIBILITY_MARGIN_S = 30   # visibility timeout >= task time limit + this (Celery's Redis transport rule)
 # Keys of the ConfigMap that compose.env does not have, and the other way round, and why.
-K8S_ONLY_SETTINGS = {"HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY"}   # the Secret volume of api.yaml
+K8S_ONLY_SETTINGS = {"HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY"}   # the Secret volume of grpc.yaml
 COMPOSE_ONLY_SETTINGS = {"HIMO_DATA_ROOTS": "/data"}               # ./data is mounted at /data
 SECRET_NAME = re.compile(r"PASSWORD|SECRET|TOKEN|API_KEYS|REDISCLI_AUTH")
 
@@ -493,7 +493,7 @@ def test_workload_selectors_match_templates_and_are_disjoint():
 
 
 def test_services_select_exactly_their_workload_and_ports_exist():
-    expected = {"himo-api": "himo-api", "redis": "redis", "redis-headless": "redis"}
+    expected = {"himo-api": "himo-api", "himo-grpc": "himo-grpc", "redis": "redis", "redis-headless": "redis"}
     services = [d for _, d in ALL_DOCS if d["kind"] == "Service"]
     assert {s["metadata"]["name"] for s in services} == set(expected)
     for svc in services:
@@ -507,7 +507,9 @@ def test_services_select_exactly_their_workload_and_ports_exist():
     headless = _find("Service", sts["spec"]["serviceName"])
     assert headless["spec"].get("clusterIP") == "None", "a StatefulSet's governing Service is headless"
     api_svc = {p["name"]: p for p in _find("Service", "himo-api")["spec"]["ports"]}
-    assert api_svc["http"]["port"] == API_PORT and api_svc["grpc"]["port"] == GRPC_PORT
+    assert set(api_svc) == {"http"} and api_svc["http"]["port"] == API_PORT
+    grpc_svc = {p["name"]: p for p in _find("Service", "himo-grpc")["spec"]["ports"]}
+    assert set(grpc_svc) == {"grpc"} and grpc_svc["grpc"]["port"] == GRPC_PORT
 
 
 def test_every_container_has_requests_and_limits():
@@ -546,9 +548,10 @@ def test_api_probes_ports_and_command():
     c = _container(api, "api")
     argv = _argv(c)
     assert argv[:2] == ["himo", "serve"]
-    assert int(_flag(argv, "--port")) == API_PORT and int(_flag(argv, "--grpc-port")) == GRPC_PORT
+    # gRPC is its own Deployment (grpc.yaml): the API process only decodes, enqueues and answers
+    assert int(_flag(argv, "--port")) == API_PORT and int(_flag(argv, "--grpc-port")) == -1
     assert _flag(argv, "--host") == "0.0.0.0"
-    assert {p["containerPort"] for p in c["ports"]} == {API_PORT, GRPC_PORT}
+    assert {p["containerPort"] for p in c["ports"]} == {API_PORT}
     expected = {"livenessProbe": "/healthz", "readinessProbe": "/readyz", "startupProbe": "/healthz"}
     for probe, path in expected.items():
         get = c[probe]["httpGet"]
@@ -571,6 +574,38 @@ def test_api_pdb_selects_the_api_and_allows_a_disruption():
     api = _find("Deployment", "himo-api")
     assert pdb["spec"]["selector"]["matchLabels"] == api["spec"]["selector"]["matchLabels"]
     assert 1 <= pdb["spec"]["minAvailable"] < api["spec"]["replicas"]
+
+
+def test_grpc_deployment_streams_resume_anywhere_and_scale_on_open_streams():
+    """grpc.yaml: `himo serve --no-rest` with its sessions in Redis (any pod resumes a stream),
+    probes on the ops port's HTTP (the gRPC port is TLS), a Service on 50051, a PDB, and an HPA on
+    the gauge the ops port really exports (services/grpc/ops.py)."""
+    d = _find("Deployment", "himo-grpc")
+    c = _container(d, "grpc")
+    argv = _argv(c)
+    assert argv[:3] == ["himo", "serve", "--no-rest"]
+    assert int(_flag(argv, "--grpc-port")) == GRPC_PORT and int(_flag(argv, "--ops-port")) == OPS_PORT
+    assert _flag(argv, "--host") == "0.0.0.0" and "--redis-url" not in argv
+    assert {p["name"]: p["containerPort"] for p in c["ports"]} == {"grpc": GRPC_PORT, "ops": OPS_PORT}
+    env = {e["name"]: e for e in c["env"]}
+    assert env["HIMO_GRPC_SESSIONS"]["value"] == "redis" and "HIMO_REDIS_URL" in env
+    assert "HIMO_REDIS_URL" not in _configmap()
+    for probe, path in {"livenessProbe": "/healthz", "readinessProbe": "/readyz", "startupProbe": "/healthz"}.items():
+        get = c[probe]["httpGet"]
+        assert get["path"] == path and _port_number(c, get["port"]) == OPS_PORT, probe
+    grace = float(_flag(argv, "--grace"))
+    assert d["spec"]["template"]["spec"]["terminationGracePeriodSeconds"] > grace + 5, "drain must finish"
+    assert "replicas" not in d["spec"], "the HPA owns the replica count"
+    pdb = _find("PodDisruptionBudget", "himo-grpc")
+    assert pdb["spec"]["selector"]["matchLabels"] == d["spec"]["selector"]["matchLabels"]
+    hpa = _find("HorizontalPodAutoscaler", "himo-grpc")
+    assert hpa["spec"]["scaleTargetRef"] == {"apiVersion": "apps/v1", "kind": "Deployment", "name": "himo-grpc"}
+    assert 2 <= hpa["spec"]["minReplicas"] <= hpa["spec"]["maxReplicas"], "a PDB of 1 needs 2 pods"
+    (metric,) = hpa["spec"]["metrics"]
+    name = metric["pods"]["metric"]["name"]
+    assert metric["type"] == "Pods" and name == "himo_grpc_active_streams"
+    assert f'"{name}"' in (ROOT / "services" / "grpc" / "ops.py").read_text(), "the ops port exports it"
+    assert d["spec"]["template"]["metadata"]["annotations"]["prometheus.io/port"] == str(OPS_PORT)
 
 
 def _ready_probe_code(container: dict, probe: str) -> tuple[str, str]:
@@ -783,15 +818,15 @@ def test_no_secret_in_configmap_compose_env_or_images():
 
 
 def test_grpc_tls_from_a_secret_volume_and_ops_settings():
-    api = _find("Deployment", "himo-api")
-    c = _container(api, "api")
+    api = _find("Deployment", "himo-grpc")
+    c = _container(api, "grpc")
     cm = _configmap()
     vols = {v["name"]: v for v in api["spec"]["template"]["spec"]["volumes"]}
     secret_mounts = {m["mountPath"]: vols[m["name"]]["secret"]["secretName"]
                      for m in c["volumeMounts"] if "secret" in vols[m["name"]]}
     for key in ("HIMO_GRPC_TLS_CERT", "HIMO_GRPC_TLS_KEY"):
         path = Path(cm[key])
-        assert str(path.parent) in secret_mounts, f"{key}={path} is not in a Secret volume of the API"
+        assert str(path.parent) in secret_mounts, f"{key}={path} is not in a Secret volume of the gRPC pods"
         secret = _example_secrets()[secret_mounts[str(path.parent)]]
         assert path.name in secret["stringData"], f"{key}: {path.name} is not a key of {secret['metadata']['name']}"
     assert next(m for m in c["volumeMounts"] if m["mountPath"] in secret_mounts).get("readOnly") is True
@@ -854,9 +889,14 @@ def test_network_policies_isolate_redis_api_and_workers():
     assert _ingress_sources(policies, redis, REDIS_PORT) == REDIS_CLIENTS, "who may reach Redis on 6379"
     assert _ingress_sources(policies, redis, 26379) == set(), "Redis: nothing but 6379"
     api = _find("Deployment", "himo-api")
-    for port in (API_PORT, GRPC_PORT):
-        assert _ingress_sources(policies, api, port) == {ANYONE}, f"clients must reach the API on {port}"
-    assert _ingress_sources(policies, api, REDIS_PORT) == set(), "the API accepts only its HTTP and gRPC ports"
+    assert _ingress_sources(policies, api, API_PORT) == {ANYONE}, "clients must reach the API"
+    for port in (GRPC_PORT, REDIS_PORT, OPS_PORT):
+        assert _ingress_sources(policies, api, port) == set(), f"the API accepts only its HTTP port, not {port}"
+    grpc_pods = _find("Deployment", "himo-grpc")
+    for port in (GRPC_PORT, OPS_PORT):
+        assert _ingress_sources(policies, grpc_pods, port) == {ANYONE}, f"the gRPC pods must be reachable on {port}"
+    for port in (API_PORT, REDIS_PORT):
+        assert _ingress_sources(policies, grpc_pods, port) == set(), f"the gRPC pods accept nothing on {port}"
     for name in ("himo-worker", "himo-worker-gpu"):
         w = _find("Deployment", name)
         assert _ingress_sources(policies, w, API_PORT) == set(), f"{name} needs no ingress"

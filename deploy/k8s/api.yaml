@@ -1,11 +1,10 @@
-# HiMo API: REST (FastAPI, :8000) and gRPC (:50051) in one process.
+# HiMo API: REST (FastAPI, :8000). gRPC is served by its own Deployment (grpc.yaml), so this
+# process only decodes, enqueues and answers (`--grpc-port -1`).
 #  - liveness  /healthz: the process only (never restart pods because Redis or a worker is down)
 #  - readiness /readyz:  503 unless Redis is reachable, a worker consumes each queue and the
 #    estimator is loaded; unready pods leave the Service endpoints.
-#  - gRPC implements grpc.health.v1 with service "" tied to readiness. It serves TLS here
-#    (HIMO_GRPC_TLS_*), which the kubelet's native gRPC probe cannot speak: keep the httpGet one.
-#  - Secrets: HIMO_API_KEYS (himo-api-keys), the Redis password (himo-redis) and the gRPC
-#    certificate (himo-grpc-tls, a volume): see secret-example.yaml. Ingress: networkpolicy.yaml.
+#  - Secrets: HIMO_API_KEYS (himo-api-keys) and the Redis password (himo-redis): see
+#    secret-example.yaml. Ingress: networkpolicy.yaml.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -62,12 +61,10 @@ spec:
           imagePullPolicy: IfNotPresent
           command: ["himo"]
           # Redis: HIMO_REDIS_URL from env (below), not --redis-url
-          args: ["serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "50051"]
+          args: ["serve", "--host", "0.0.0.0", "--port", "8000", "--grpc-port", "-1"]
           ports:
             - name: http
               containerPort: 8000
-            - name: grpc
-              containerPort: 50051
           envFrom:
             - configMapRef:
                 name: himo-config
@@ -126,22 +123,12 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
-            # HIMO_GRPC_TLS_CERT / _KEY (/ _CLIENT_CA) of configmap.yaml point into it
-            - name: grpc-tls
-              mountPath: /etc/himo/grpc-tls
-              readOnly: true
       volumes:
         - name: tmp
           emptyDir:
             sizeLimit: 2Gi
-        - name: grpc-tls
-          secret:
-            secretName: himo-grpc-tls      # see secret-example.yaml; required on purpose
-            defaultMode: 0440              # root:fsGroup 10001, readable by the himo user only
 ---
-# REST and gRPC. gRPC runs over long-lived HTTP/2 connections, which a ClusterIP Service balances
-# per connection, not per call: clients should open several channels or use an L7 proxy/mesh.
-# No appProtocol on the gRPC port: it is HTTP/2 over TLS (HIMO_GRPC_TLS_*), not h2c.
+# REST. (gRPC: the Service himo-grpc of grpc.yaml.)
 apiVersion: v1
 kind: Service
 metadata:
@@ -157,6 +144,3 @@ spec:
     - name: http
       port: 8000
       targetPort: http
-    - name: grpc
-      port: 50051
-      targetPort: grpc

@@ -27,7 +27,7 @@ data:
   HIMO_HEADER_TIMEOUT_S: "15"
   # /metrics, /docs and /openapi.json need an API key too (Prometheus: see api.yaml).
   HIMO_PROTECT_OPS: "1"
-  # gRPC over TLS with the certificate of the Secret himo-grpc-tls, mounted by api.yaml. Mutual
+  # gRPC over TLS with the certificate of the Secret himo-grpc-tls, mounted by grpc.yaml. Mutual
   # TLS: add ca.crt to that Secret and uncomment the next line.
   HIMO_GRPC_TLS_CERT: "/etc/himo/grpc-tls/tls.crt"
   HIMO_GRPC_TLS_KEY: "/etc/himo/grpc-tls/tls.key"

@@ -18,6 +18,7 @@ resources:
   - redis.yaml
   - api.yaml
   - api-pdb.yaml
+  - grpc.yaml
   - worker.yaml
   - worker-gpu.yaml
   - worker-hpa.yaml
