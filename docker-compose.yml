@@ -12,7 +12,7 @@
 # maxmemory + noeviction, as the recovery tests do. No secret is written in this file or in
 # deploy/compose.env. See deploy/README.md.
 # Only keys of the Compose specification that deploy/compose-spec/compose_spec.json knows are used
-# (tests/test_deploy.py validates this file against it).
+# (tests/deploy/test_deploy.py validates this file against it).
 
 services:
   redis:

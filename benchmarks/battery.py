@@ -1,4 +1,4 @@
-"""The hostile-input battery as a table: every case of tests/test_bad_input_corpus.py, sent
+"""The hostile-input battery as a table: every case of tests/service/test_bad_input_corpus.py, sent
 ``--rounds`` times to `himo serve` embedded and to Redis + 2 Celery workers, with the server's
 health and a good request checked after each case.
 

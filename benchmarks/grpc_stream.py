@@ -20,7 +20,11 @@ configuration it prints:
 A short unmeasured warm-up stream per mode runs first (connection set-up, server imports).
 
     python benchmarks/grpc_stream.py [--frames 10] [--streams 1,4] [--modes centred,causal]
-                                     [--estimator rigid] [--credit 4] [--markdown docs/grpc.md]
+                                     [--estimator rigid] [--credit 4] [--sessions memory,redis]
+                                     [--markdown docs/grpc.md]
+
+``--sessions memory,redis`` runs every configuration against a server whose sessions live in its
+memory and one whose sessions live in Redis (resumable on any replica), in the same run.
 """
 
 from __future__ import annotations
@@ -46,12 +50,16 @@ from himo_lib.types import Scene  # noqa: E402
 from services.grpc.client import stream_scene  # noqa: E402
 
 
-def start_server(estimator: str, credit: int, workers: int, streams: int) -> tuple[subprocess.Popen, str]:
+def start_server(estimator: str, credit: int, workers: int, streams: int,
+                 redis_url: str | None = None) -> tuple[subprocess.Popen, str]:
+    """A standalone server; with ``redis_url`` its sessions live in Redis (HIMO_GRPC_SESSIONS=redis)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("HIMO_")}
+    extra = ["--sessions", "redis", "--redis-url", redis_url] if redis_url else ["--sessions", "memory"]
     proc = subprocess.Popen(
         [sys.executable, "-m", "services.grpc.server", "--port", "0", "--host", "127.0.0.1",
          "--estimator", estimator, "--credit", str(credit), "--workers", str(workers),
-         "--max-streams", str(max(streams, 1))],
-        cwd=REPO, stdout=subprocess.PIPE, text=True)
+         "--max-streams", str(max(streams, 1)), *extra],
+        cwd=REPO, stdout=subprocess.PIPE, text=True, env=env)
     line = proc.stdout.readline()
     if "listening on port" not in line:
         proc.kill()
@@ -105,8 +113,12 @@ def main(argv=None) -> int:
     ap.add_argument("--credit", type=int, default=4)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 2, help="server compute threads")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sessions", default="memory",
+                    help="comma-separated session stores to compare in one run: memory, redis")
+    ap.add_argument("--redis-url", default="redis://127.0.0.1:6379/11", help="Redis of --sessions redis")
     ap.add_argument("--markdown", type=Path, default=None, help="append the table to this file")
     ns = ap.parse_args(argv)
+    stores = ns.sessions.split(",")
     streams = [int(s) for s in ns.streams.split(",")]
     modes = ns.modes.split(",")
 
@@ -123,20 +135,22 @@ def main(argv=None) -> int:
         solo.append(time.perf_counter() - t1)
     solo50 = float(np.median(solo))
 
-    proc, target = start_server(ns.estimator, ns.credit, ns.workers, max(streams))
     rows = []
-    try:
-        # warm-up (not measured): first connection, imports and estimator caches in the server
-        warm = Scene(frames=scene.frames[:2], sensor_period_s=scene.sensor_period_s)
-        for mode in modes:
-            list(stream_scene(warm, target, mode=mode, estimator=ns.estimator))
-        for mode in modes:
-            for n in streams:
-                print(f"running {mode} x{n} ...", file=sys.stderr)
-                rows.append(run_config(scene, target, mode, n, ns.estimator))
-    finally:
-        proc.terminate()
-        proc.wait(30)
+    for store in stores:
+        proc, target = start_server(ns.estimator, ns.credit, ns.workers, max(streams),
+                                    ns.redis_url if store == "redis" else None)
+        try:
+            # warm-up (not measured): first connection, imports and estimator caches in the server
+            warm = Scene(frames=scene.frames[:2], sensor_period_s=scene.sensor_period_s)
+            for mode in modes:
+                list(stream_scene(warm, target, mode=mode, estimator=ns.estimator))
+            for mode in modes:
+                for n in streams:
+                    print(f"running {store} {mode} x{n} ...", file=sys.stderr)
+                    rows.append({**run_config(scene, target, mode, n, ns.estimator), "store": store})
+        finally:
+            proc.terminate()
+            proc.wait(30)
 
     ms = lambda s: f"{s * 1e3:.0f}"  # noqa: E731
     lines = [
@@ -146,12 +160,12 @@ def main(argv=None) -> int:
         f"{os.cpu_count()} CPUs, Python {platform.python_version()}. Library compute solo "
         f"(same run, no contention): p50 {ms(solo50)} ms/frame.",
         "",
-        "| mode | streams | frames | sustained frames/s (all streams) | send→result p50 / p99 ms "
+        "| sessions | mode | streams | frames | sustained frames/s (all streams) | send→result p50 / p99 ms "
         "| capture→result p50 / p99 ms | server compute p50 ms | added latency p50 ms |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['mode']} | {r['streams']} | {r['frames']} | {r['fps']:.2f} "
+        lines.append(f"| {r['store']} | {r['mode']} | {r['streams']} | {r['frames']} | {r['fps']:.2f} "
                      f"| {ms(r['lat50'])} / {ms(r['lat99'])} | {ms(r['cap50'])} / {ms(r['cap99'])} "
                      f"| {ms(r['comp50'])} | {ms(r['added50'])} |")
     table = "\n".join(lines)

@@ -28,7 +28,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from himo_lib import wire  # noqa: E402
+from himo_lib.io import wire  # noqa: E402
 from himo_lib.metrics import evaluate_scene, get_preset  # noqa: E402
 from himo_lib.pipeline import undistort_scene  # noqa: E402
 from himo_lib.sim import simulate  # noqa: E402

@@ -56,7 +56,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import urllib3  # noqa: E402
 
-from himo_lib import wire  # noqa: E402
+from himo_lib.io import wire  # noqa: E402
 from himo_lib.pipeline import undistort_scene  # noqa: E402
 from himo_lib.sim import simulate  # noqa: E402
 from himo_lib.types import Scene  # noqa: E402

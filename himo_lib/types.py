@@ -43,7 +43,7 @@ SWEEP_TOLERANCE = 1.25
 MAX_COORD_M = 2000.0
 
 #: Accepted sensor period in seconds (rate 1..100 Hz) for every encoding that carries one (see
-#: :mod:`himo_lib.wire`; the HDF5 attribute ``sensor_period_s`` too).
+#: :mod:`himo_lib.io.wire`; the HDF5 attribute ``sensor_period_s`` too).
 SENSOR_PERIOD_RANGE_S = (0.01, 1.0)
 
 #: Largest accepted |translation| of a pose, metres. Poses are in a world/map frame whose origin

@@ -168,7 +168,7 @@ def submit(scene_path: Path, url: str, output: Optional[Path], estimator: Option
     """Send a scene to a HiMo server and write the result (the CLI's result HDF5)."""
     import time
 
-    from himo_lib import wire
+    from himo_lib.io import wire
     from services.client import HimoAPIError, HimoClient
 
     t0 = time.perf_counter()
@@ -221,7 +221,7 @@ def demo(ctx, output: Path, rig: str, frames: int, seed: int, estimator: str, in
 
     import uvicorn
 
-    from himo_lib import wire
+    from himo_lib.io import wire
     from himo_lib.io.h5 import write_scene
     from himo_lib.sim import simulate
     from himo_lib.types import FrameResult, SceneResult

@@ -19,7 +19,7 @@ from urllib.parse import urlencode
 
 import urllib3
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.types import FrameResult, Scene, SceneResult
 
 

@@ -6,11 +6,11 @@ the API's event loop, its thread pool or the lock down with it. Each upload in t
 is decoded by one of a few long-lived child processes (``python -m services.decode``) with an
 address-space limit (``RLIMIT_AS``) and a wall-clock deadline; a child that overruns is killed and
 replaced, and the request gets a 422 naming ``body``. The child returns the scene in HiMo's own
-binary arrays form (:data:`himo_lib.wire.ARRAYS`: JSON header + raw little-endian arrays, no
-pickle), which the parent validates again with :func:`himo_lib.wire.decode_scene`.
+binary arrays form (:data:`himo_lib.io.wire.ARRAYS`: JSON header + raw little-endian arrays, no
+pickle), which the parent validates again with :func:`himo_lib.io.wire.decode_scene`.
 
 The arrays and JSON encodings are decoded in-process: pure Python/NumPy whose work is bounded by
-the body limit and validated before allocation (see :mod:`himo_lib.wire`).
+the body limit and validated before allocation (see :mod:`himo_lib.io.wire`).
 
 Protocol on the child's stdin/stdout (little-endian u64 lengths)::
 
@@ -33,7 +33,7 @@ import threading
 import time
 from typing import Optional
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.errors import FormatError, HimoError, InputError
 from himo_lib.types import Scene
 

@@ -1,5 +1,5 @@
 """A local HiMo stack from real processes: redis-server (AOF on), `himo worker` Celery workers and
-`himo serve` (uvicorn), all on loopback. Used by tests/test_service_cluster.py and
+`himo serve` (uvicorn), all on loopback. Used by tests/e2e/test_service_cluster.py and
 benchmarks/service.py, and handy by hand::
 
     python -m services.devcluster --workers 2      # prints the URL; Ctrl-C or SIGTERM stops everything

@@ -1,6 +1,6 @@
 # Settings shared by the API and the workers (envFrom). Editing it does not restart pods:
 #   kubectl apply -k deploy/k8s && kubectl rollout restart deployment/himo-api deployment/himo-worker
-# Nothing secret here (tests/test_deploy.py checks it): the Redis URL carries the password, so the
+# Nothing secret here (tests/deploy/test_deploy.py checks it): the Redis URL carries the password, so the
 # pods build HIMO_REDIS_URL from the Secret himo-redis; HIMO_API_KEYS comes from himo-api-keys.
 apiVersion: v1
 kind: ConfigMap

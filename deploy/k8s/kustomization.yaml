@@ -1,7 +1,7 @@
 # kubectl apply -k deploy/k8s         (namespace: kubectl apply -k ... -n NS, or set `namespace:` below)
 # kubectl kustomize deploy/k8s        (render only)
 #
-# Deliberately NOT in resources (tests/test_deploy.py checks that every other file is listed):
+# Deliberately NOT in resources (tests/deploy/test_deploy.py checks that every other file is listed):
 #   secret-example.yaml      placeholder API keys, Redis password, gRPC certificate: create the
 #                            Secrets himo-api-keys, himo-redis, himo-grpc-tls yourself (README)
 #   keda-scaledobject.yaml   needs the KEDA CRDs

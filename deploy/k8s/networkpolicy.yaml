@@ -6,7 +6,7 @@
 #  - gRPC: 50051 from anywhere (fleet loggers), the ops port 9090 (probes, Prometheus) from anywhere.
 #  - Workers: no ingress at all (they only connect out, to Redis).
 # KEDA's operator needs Redis too: keda-scaledobject.yaml carries its own policy for that.
-# tests/test_deploy.py checks who can reach which pod on which port.
+# tests/deploy/test_deploy.py checks who can reach which pod on which port.
 apiVersion: networking.k8s.io/v1
 kind: NetworkPolicy
 metadata:

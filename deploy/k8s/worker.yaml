@@ -29,7 +29,7 @@ spec:
     spec:
       automountServiceAccountToken: false
       # SIGTERM = Celery warm shutdown: the running task finishes first. Must exceed
-      # HIMO_TASK_TIME_LIMIT_S (configmap.yaml); tests/test_deploy.py checks it.
+      # HIMO_TASK_TIME_LIMIT_S (configmap.yaml); tests/deploy/test_deploy.py checks it.
       terminationGracePeriodSeconds: 600
       securityContext:
         runAsNonRoot: true

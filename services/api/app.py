@@ -3,7 +3,7 @@
 Routes (OpenAPI at ``/docs``):
 
 * ``POST /v1/undistort`` — body: a scene (``application/x-hdf5``, ``application/vnd.himo.arrays`` or
-  small ``application/json``; see :mod:`himo_lib.wire`). Query: ``estimator``, ``sensor_hz``,
+  small ``application/json``; see :mod:`himo_lib.io.wire`). Query: ``estimator``, ``sensor_hz``,
   ``wait`` (s), ``eval_preset``. ``200`` with the result when it finishes within ``wait`` (in the
   ``Accept`` encoding, default the request's), else ``202`` + ``Location`` of the job. With ground
   truth in the input the CDE/MPE report (before/after, reference aggregation and per object) is

@@ -2,13 +2,13 @@
 
 FastAPI documents what a route's signature says; HiMo's routes read their bodies themselves (a
 scene in one of three encodings), so the bodies, the result encodings and the RFC 9457 problem
-responses are declared here. ``tests/test_schema_fuzz.py`` runs schemathesis (all phases)
+responses are declared here. ``tests/service/test_schema_fuzz.py`` runs schemathesis (all phases)
 against the server to keep the schema and the server in agreement.
 """
 
 from __future__ import annotations
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.autolabel import AUTOLABEL_PRESETS, LABEL_FUNCTIONS
 from himo_lib.estimators import REGISTRY
 from himo_lib.metrics import PRESETS
@@ -147,7 +147,7 @@ _BINARY = {"schema": {"type": "string", "format": "binary"}}
 
 def scene_body(with_source: bool) -> dict:
     json_schema = {"oneOf": [JSON_SCENE, SOURCE_JOB]} if with_source else JSON_SCENE
-    return {"requestBody": {"required": True, "description": "a scene (see himo_lib.wire for the encodings)",
+    return {"requestBody": {"required": True, "description": "a scene (see himo_lib.io.wire for the encodings)",
                             "content": {wire.HDF5: _BINARY, wire.ARRAYS: _BINARY,
                                         wire.JSON: {"schema": json_schema}}}}
 

@@ -29,7 +29,7 @@ from fastapi import Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.errors import ConfigError, HimoError, InputError
 from himo_lib.estimators import REGISTRY
 from himo_lib.estimators.options import parse_options

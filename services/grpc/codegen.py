@@ -8,7 +8,7 @@ protoc is run with ``-I proto`` so the descriptor keeps its canonical name ``him
 ``from himo.v1 import himo_pb2``, which would need ``_gen`` on ``sys.path``; instead that one line
 is rewritten to a relative import, so the stubs are an ordinary sub-package
 (``services.grpc._gen.himo.v1``) and no top-level ``himo`` package is ever importable.
-tests/test_grpc.py regenerates into a temp dir and compares byte for byte.
+tests/service/test_grpc.py regenerates into a temp dir and compares byte for byte.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Optional
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.errors import ConfigError, InputError
 from himo_lib.estimators import build_estimator
 from himo_lib.types import Scene

@@ -24,7 +24,7 @@ A job's ``params.task`` picks its pipeline: ``undistort`` (the default; the four
 
     autolabel   DUFOMap + clustering + NND labels (:func:`himo_lib.autolabel.autolabel_scene`), and
                 the labelled scene as HDF5 (:func:`himo_lib.autolabel.write_labeled_scene`): the
-                same file as ``himo autolabel SCENE -o OUT.h5`` (tests/test_service_autolabel.py)
+                same file as ``himo autolabel SCENE -o OUT.h5`` (tests/service/test_service_autolabel.py)
 
 It runs under the same lease, attempt counting and content-addressed result as the other stages,
 so a redelivered or duplicate autolabel task completes the job once.
@@ -47,7 +47,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.errors import HimoError
 from himo_lib.estimators.base import FlowEstimate, ObjectMotions
 from himo_lib.pipeline import ROTATION_AWARE, FrameFlow, compensate_frame, estimate_flows

@@ -18,7 +18,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
-from himo_lib import wire
+from himo_lib.io import wire
 from himo_lib.estimators import DESCRIPTIONS, REGISTRY
 
 from ...config import Settings

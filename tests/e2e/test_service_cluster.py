@@ -1,0 +1,221 @@
+"""The distributed service for real: our own redis-server (AOF on), real `himo worker` Celery
+processes and the API under uvicorn (`himo serve`), all as subprocesses on loopback.
+
+Shows: results equal the library (POST /v1/undistort and a batch job of several scenes); a worker
+SIGKILLed mid-job → the job completes on the other worker with one result; Redis down → /readyz
+503, API 503 + Retry-After, /healthz 200, and every accepted job completes once Redis returns.
+"""
+
+from __future__ import annotations
+
+
+import httpx
+import numpy as np
+import pytest
+
+from himo_lib.io import wire
+from himo_lib.io.h5 import write_scene
+from himo_lib.pipeline import undistort_scene
+from himo_lib.sim import simulate
+from services.devcluster import REDIS, Cluster, descendants, until
+
+pytestmark = pytest.mark.slow
+if REDIS is None:
+    pytest.skip("redis-server not installed", allow_module_level=True)
+
+#: a visibility timeout below the time limit: a SIGKILLed worker's tasks come back within seconds
+#: (the stage leases keep a duplicate from running twice); production configs may not do this
+ENV = {"HIMO_ALLOW_SHORT_VISIBILITY": "1", "HIMO_VISIBILITY_TIMEOUT_S": "6", "HIMO_RESTORE_INTERVAL_S": "1", "HIMO_ESTIMATOR": "rigid",
+       "HIMO_TASK_TIME_LIMIT_S": "300"}
+
+
+@pytest.fixture(autouse=True)
+def _dump_logs_on_failure(request):
+    """When a test fails, print the logs of every process (redis-server, API, workers) of every
+    cluster it used: those still running and those it started."""
+    before = len(Cluster.registry)
+    failed = request.session.testsfailed
+    yield
+    if request.session.testsfailed > failed:
+        for c in Cluster.registry:
+            if not c.stopped or Cluster.registry.index(c) >= before:
+                print(f"\n===== logs of the cluster in {c.tmp} =====\n{c.logs()}")
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    c = Cluster(tmp_path_factory.mktemp("cluster"), env=ENV)
+    c.redis.start()
+    c.start_api()
+    c.start_worker("a")
+    c.start_worker("b")
+    try:
+        c.ready(2)
+        yield c
+    finally:
+        c.stop()
+
+
+def _wait_job(url: str, jid: str, timeout: float = 180) -> dict:
+    return until(lambda: (lambda j: j if j["state"] in ("succeeded", "failed", "cancelled") else None)(
+        httpx.get(f"{url}/v1/jobs/{jid}", timeout=10).json()), timeout, f"job {jid}", every=0.2)
+
+
+def test_readyz_reports_redis_and_workers(cluster):
+    r = httpx.get(cluster.url + "/readyz").json()
+    assert r["mode"] == "celery" and r["checks"]["store"]["ok"] and r["checks"]["estimator"]["ok"]
+    assert r["checks"]["workers"]["detail"] == {"himo.cpu": 2, "himo.flow": 2}
+
+
+def test_undistort_through_celery_equals_library(cluster):
+    scene = simulate("av2", frames=3, seed=11, column_scale=0.3)
+    r = httpx.post(cluster.url + "/v1/undistort", params={"wait": 120}, content=wire.encode_scene(scene, wire.HDF5),
+                   headers={"content-type": wire.HDF5}, timeout=150)
+    assert r.status_code == 200, r.text
+    arrays, meta = wire.decode_result(r.content, wire.HDF5)
+    lib = undistort_scene(scene, "rigid")
+    for fr in lib.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+    assert meta["report"]["after"]["reference"]["Total"]["cde"] is not None
+    m = httpx.get(cluster.url + "/metrics").text
+    assert 'himo_frames_processed_total{stage="flow"}' in m and 'himo_workers_ready{queue="himo.flow"} 2.0' in m
+
+
+def test_batch_job_of_several_scenes(cluster):
+    scenes = [simulate("av2", frames=2, seed=20 + k, column_scale=0.15) for k in range(3)]
+    batch = cluster.tmp / "data" / "batch"
+    batch.mkdir()
+    for k, s in enumerate(scenes):
+        write_scene(s, batch / f"log{k}.h5")
+    r = httpx.post(cluster.url + "/v1/jobs", json={"source": str(batch)}, headers={"idempotency-key": "batch-1"})
+    assert r.status_code == 202, r.text
+    again = httpx.post(cluster.url + "/v1/jobs", json={"source": str(batch)}, headers={"idempotency-key": "batch-1"})
+    assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
+    j = _wait_job(cluster.url, r.json()["id"])
+    assert j["state"] == "succeeded", j
+    assert j["progress"]["items_done"] == 3 and j["progress"]["frames_done"] == 6
+    for k, s in enumerate(scenes):
+        res = httpx.get(f"{cluster.url}/v1/jobs/{j['id']}/result", params={"item": k})
+        arrays, _ = wire.decode_result(res.content, wire.HDF5)
+        for fr in undistort_scene(s, "rigid").frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+
+
+def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
+    scene = simulate("av2", frames=5, seed=31)  # ~100k points/frame: a flow stage of several seconds
+    r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
+                   headers={"content-type": wire.ARRAYS}, timeout=30)
+    jid = r.json()["id"]
+    job = until(lambda: (lambda j: j if j["stage"] == "flow" and j["progress"]["frames_done"] >= 1 else None)(
+        httpx.get(f"{cluster.url}/v1/jobs/{jid}").json()), 120, "flow stage running", every=0.1)
+    victim = job["worker"]
+    name = next(n for n, p in cluster.workers.items()
+                if any(victim.endswith(f":{d}") for d in descendants(p.pid)))
+    cluster.kill_worker(name)
+    survivor = next(iter(cluster.workers))
+    j = _wait_job(cluster.url, jid, timeout=240)
+    assert j["state"] == "succeeded", (j, cluster.logs())
+    assert j["items"][0]["attempts"]["flow"] == 2  # redelivered exactly once
+    assert j["progress"]["items_done"] == 1  # one result, counted once
+    assert j["worker"] != victim
+    arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+    for fr in undistort_scene(scene, "rigid").frames:
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
+    cluster.start_worker(name)  # back to two workers for the next test
+    cluster.ready(2)
+    assert survivor in cluster.workers
+
+
+def test_python_client_and_himo_submit(cluster, tmp_path):
+    """The shipped client and `himo submit` against the real server: same file as `himo undistort`."""
+    import subprocess
+
+    from himo_lib.io.h5 import read_result_arrays
+    from services.client import HimoAPIError, HimoClient
+    from services.devcluster import HIMO
+
+    scene = simulate("av2", frames=2, seed=50, column_scale=0.2)
+    src = tmp_path / "s.h5"
+    write_scene(scene, src)
+    lib = undistort_scene(scene, "rigid")
+    out = tmp_path / "r.h5"
+    p = subprocess.run([HIMO, "submit", str(src), "--url", cluster.url, "-o", str(out)], capture_output=True,
+                       text=True, timeout=180)
+    assert p.returncode == 0, p.stderr
+    assert "CDE" in p.stdout
+    got = read_result_arrays(out, "lidar_undistorted")
+    for fr in lib.frames:
+        np.testing.assert_array_equal(got[fr.key], fr.points_undistorted)
+    with HimoClient(cluster.url) as c:
+        assert c.ready()[0]
+        job = c.submit(scene, estimator="rigid", idempotency_key="client-1")
+        assert c.submit(scene, estimator="rigid", idempotency_key="client-1")["id"] == job["id"]
+        assert c.wait(job["id"])["state"] == "succeeded"
+        arrays, _ = wire.decode_result(c.result(job["id"]), wire.ARRAYS)
+        np.testing.assert_array_equal(arrays[lib.frames[0].key]["comp_dis"], lib.frames[0].comp_dis)
+        with pytest.raises(HimoAPIError) as err:
+            c.undistort(scene, estimator="magic")
+        assert err.value.status == 422 and err.value.problem["field"] == "estimator"
+    p = subprocess.run([HIMO, "submit", str(src), "--url", cluster.url, "--estimator", "magic"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "estimator" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
+    """service-notes test 11: Redis dies with one job mid-stage and others queued; once it is
+    back every accepted job completes, once."""
+    scenes = [simulate("av2", frames=4, seed=45, column_scale=0.8)]  # the one mid-flow
+    scenes += [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
+    ids = []
+    for s in scenes:
+        r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(s, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        assert r.status_code == 202
+        ids.append(r.json()["id"])
+        if len(ids) == 1:
+            until(lambda: (lambda j: j["stage"] == "flow" and j["progress"]["frames_done"] >= 1)(
+                httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").json()), 120, "first job mid-flow", every=0.1)
+    cluster.redis.kill()  # appendfsync always: everything acknowledged is on disk
+    r = until(lambda: (lambda r: r if r.status_code == 503 else None)(httpx.get(cluster.url + "/readyz", timeout=10)),
+              5, "readyz to fail")  # readiness is cached for 1 s
+    assert r.headers["retry-after"]
+    assert httpx.get(cluster.url + "/healthz").status_code == 200
+    r = httpx.post(cluster.url + "/v1/undistort", content=wire.encode_scene(scenes[0], wire.ARRAYS),
+                   headers={"content-type": wire.ARRAYS}, timeout=30)
+    assert r.status_code == 503 and r.headers["retry-after"], r.text
+    assert httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").status_code == 503
+    cluster.redis.start()
+    until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
+    for jid, s in zip(ids, scenes):
+        j = _wait_job(cluster.url, jid, timeout=240)
+        assert j["state"] == "succeeded", j
+        assert j["progress"]["items_done"] == 1
+        arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+        for fr in undistort_scene(s, "rigid").frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+
+
+
+def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
+    """service-notes test 15: past the soft limit the job fails `timeout`; the worker goes on."""
+    c = Cluster(tmp_path, env={**ENV, "HIMO_TASK_TIME_LIMIT_S": "3"})  # soft limit 2 s
+    c.redis.start()
+    c.start_api()
+    c.start_worker("slow")
+    try:
+        c.ready(1)
+        big = simulate("av2", frames=6, seed=60)  # flow takes several seconds here
+        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(big, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        j = _wait_job(c.url, r.json()["id"], timeout=120)
+        assert j["state"] == "failed" and j["error"]["code"] == "timeout", j
+        assert "time limit" in j["error"]["problem"]
+        # the worker goes on: a job far inside the limit on any machine load (`none` flow)
+        small = simulate("av2", frames=2, seed=61, column_scale=0.05)
+        r = httpx.post(c.url + "/v1/undistort", params={"wait": 60, "estimator": "none"},
+                       content=wire.encode_scene(small, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=90)
+        assert r.status_code == 200, r.text
+    finally:
+        c.stop()

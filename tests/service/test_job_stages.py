@@ -1,0 +1,133 @@
+"""The job engine's stages against the in-memory store, without HTTP or Celery: the result equals
+the library's, progress/timing/attempt fields are written through the job model, a redelivered
+stage is not run twice, cancellation stops the flow stage between frames, bad input fails the job
+naming the field."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from himo_lib.io import wire
+from himo_lib.estimators import build_estimator
+from himo_lib.pipeline import undistort_scene
+from himo_lib.types import Scene
+from services.config import Settings
+from services.jobs import STAGES, ItemView, WorkerEnv, digest, new_job, run_item, run_stage
+from services.store import MemoryStore
+from tests.lib.test_estimators import rigid_object_scene
+
+
+def _submit(store: MemoryStore, scene: Scene, estimator: str = "rigid") -> dict:
+    body = wire.encode_scene(scene, wire.ARRAYS)
+    key = digest(body)
+    store.put_blob(key, body, 600)
+    item = {"name": scene.scene_id or "s", "source": {"blob": key, "encoding": wire.ARRAYS},
+            "frames": len(scene), "points": int(sum(f.num_points for f in scene.frames)), "digest": key}
+    params = {"estimator": estimator, "sensor_period_s": None, "eval_preset": None,
+              "response_encoding": wire.ARRAYS, "metrics": True}
+    job, _ = store.create_job(new_job(kind="sync", items=[item], params=params, fingerprint=key), 600)
+    return job
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return rigid_object_scene((18.0, 1.0), n_frames=3)
+
+
+def test_the_stages_give_the_library_result_and_record_it_through_the_model(scene):
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    run_item(env, job["id"], 0)
+    j = store.get_job(job["id"])
+    assert j["state"] == "succeeded", j.get("error")
+    iv = ItemView(j, 0)
+    assert iv.done and iv.error is None
+    assert iv.progress == {"stage": "flow", "frames_done": 3, "frames_total": 3}
+    assert set(iv.timings()) == set(STAGES) and iv.attempts() == {s: 1 for s in STAGES}
+    assert iv.report is not None  # the scene has GT: CDE/MPE before and after
+    arrays, _ = wire.decode_result(store.get_blob(iv.result["key"]), wire.ARRAYS)
+    ref = undistort_scene(scene, "rigid")
+    for fr in ref.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+    assert np.abs(ref.frames[1].comp_dis).max() > 0.5  # the object moved: a real comparison
+
+
+def test_a_redelivered_stage_is_not_run_again(scene):
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    ctx = {"job_id": job["id"], "item": 0}
+    ctx = run_stage("ground", ctx, env)
+    ctx_flow = run_stage("flow", ctx, env)
+    assert ctx_flow is not None
+    run_stage("compensate", ctx_flow, env)
+    # a duplicate delivery of 'flow' after the chain went on: dropped, not counted
+    assert run_stage("flow", ctx, env) is None
+    assert ItemView(store.get_job(job["id"]), 0).attempts() == {"ground": 1, "flow": 1, "compensate": 1}
+
+
+class _CancelOnFirstFrame:
+    """An estimator whose first frame coincides with the client cancelling the job."""
+
+    name = "rigid"
+
+    def __init__(self, store, job_id):
+        self.store, self.job_id, self.frames = store, job_id, 0
+        self.inner = build_estimator("rigid")
+
+    def estimate(self, win):
+        self.frames += 1
+        if self.frames == 1:
+            self.store.set_state(self.job_id, "cancelled")
+        return self.inner.estimate(win)
+
+
+def test_cancellation_stops_the_flow_stage_between_frames(scene):
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    est = _CancelOnFirstFrame(store, job["id"])
+    env.estimator = lambda name, options=None: est  # the per-process estimator cache, replaced here
+    ctx = run_stage("ground", {"job_id": job["id"], "item": 0}, env)
+    assert run_stage("flow", ctx, env) is None
+    assert est.frames == 1  # frames 2 and 3 were never estimated
+    assert store.get_job(job["id"])["state"] == "cancelled"
+
+
+def test_bad_input_fails_the_job_naming_the_field():
+    one = rigid_object_scene((10.0, 0.0), n_frames=2)
+    one = Scene(frames=one.frames[:1], sensor_period_s=one.sensor_period_s, scene_id="one")
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, one)
+    run_item(env, job["id"], 0)
+    j = store.get_job(job["id"])
+    assert j["state"] == "failed" and j["error"]["code"] == "invalid_input"
+    assert j["error"]["field"] and j["error"]["fix"], j["error"]
+
+
+def test_a_scene_without_ground_masks_gives_the_library_result():
+    """Frames without a ground mask reach the estimator as they came (it fits its own ground, and
+    ``rigid`` moves the lowest slab of moving cars with them from that fit): the service's result is
+    the library's, point for point (a mask made by a service stage once broke this)."""
+    from himo_lib.sim import simulate
+
+    sim = simulate("av2", frames=3, seed=2, scenario="urban", column_scale=0.5)
+    scene = Scene(frames=tuple(f.with_(ground_mask=None) for f in sim.frames), sensor_period_s=sim.sensor_period_s,
+                  scene_id="no-ground", attrs=sim.attrs)
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    run_item(env, job["id"], 0)
+    j = store.get_job(job["id"])
+    assert j["state"] == "succeeded", j.get("error")
+    arrays, _ = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)
+    est = build_estimator("rigid")
+    ref = undistort_scene(scene, est)
+    assert est.stats.get("rescued", 0) > 0  # the case that differed
+    for fr in ref.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
