@@ -375,7 +375,18 @@ def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optiona
         write_scene(scene, tmp)
     else:
         raise ValueError("write_result needs the input scene or its source file")
-    with h5py.File(tmp, "r+") as f:
+    add_results(tmp, result)
+    os.replace(tmp, path)
+    return path
+
+
+def add_results(path: str | os.PathLike, result: SceneResult, *, attrs: Optional[dict] = None) -> None:
+    """Add (or replace) the result datasets of every frame of ``result`` in the scene file at
+    ``path``, in place (``write_result`` does it on a copy); ``attrs``: more root attributes."""
+    h5py = _h5py()
+    with h5py.File(path, "r+") as f:
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v
         f.attrs["himo_estimator"] = result.estimator
         f.attrs["sensor_period_s"] = result.sensor_period_s
         if result.scene_id:  # the scene's own id (an AV2 log's log_id): the leaderboard zip's folder
@@ -393,8 +404,6 @@ def write_result(result: SceneResult, path: str | os.PathLike, *, scene: Optiona
                     del g[name]
                 if arr is not None:
                     g.create_dataset(name, data=arr.astype(bool if name == "dynamic_est" else np.float32))
-    os.replace(tmp, path)
-    return path
 
 
 def result_scene_id(path: str | os.PathLike) -> str:

@@ -549,19 +549,21 @@ def encode_result(result: SceneResult, encoding: str, *, source: Optional[bytes]
         meta["warning"] = str(scene.attrs["himo_warning"])
     if encoding in (ARRAYS, JSON):
         return _encode_named(meta, [result_frame_arrays(fr) for fr in result.frames], encoding)
-    from .h5 import _h5py, write_result
+    from .h5 import add_results, write_scene
 
+    attrs = {"himo_report": json.dumps(report)} if report is not None else None
     with tempfile.TemporaryDirectory(prefix="himo-res-") as d:
-        src = None
+        out = os.path.join(d, "out.h5")
         if source is not None and source[:8] == b"\x89HDF\r\n\x1a\n":
-            src = os.path.join(d, "in.h5")
-            with open(src, "wb") as f:
+            with open(out, "wb") as f:  # the input, byte for byte, once; the results added in place
                 f.write(source)
-        out = write_result(result, os.path.join(d, "out.h5"), scene=scene, source=src)
-        if report is not None:
-            with _h5py().File(out, "r+") as f:
-                f.attrs["himo_report"] = json.dumps(report)
-        return out.read_bytes()
+        elif scene is not None:
+            write_scene(scene, out)
+        else:
+            raise ValueError("an HDF5 result needs the input scene or its source file")
+        add_results(out, result, attrs=attrs)
+        with open(out, "rb") as f:
+            return f.read()
 
 
 def decode_result(data: bytes, encoding: str) -> tuple[dict[str, dict[str, np.ndarray]], dict]:

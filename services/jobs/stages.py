@@ -111,13 +111,47 @@ def stage_keys(job: dict, i: int) -> dict[str, str]:
     return {"ground": g, "flow": f, "compensate": c, "result": r}
 
 
-def _arrays_blob(env: WorkerEnv, job: dict, i: int, key: str, scene: Scene, per_frame: list[dict]) -> None:
+#: context key of the stage arrays handed to the next stage in this process, not stored:
+#: {output key: per-frame arrays}. Never published (see :func:`_handover`).
+LOCAL = "_local_arrays"
+
+
+def _arrays_blob(env: WorkerEnv, job: dict, i: int, key: str, scene: Scene, per_frame: list[dict],
+                 ctx: dict) -> dict:
+    """A stage's per-frame arrays for the stages after it: in the context when the next stage
+    runs in this process (``ctx["_local_next"]``: no pack, no Redis round trip), else stored
+    (claim-check). Returns the context to go on with."""
+    if ctx.get("_local_next"):
+        return {**ctx, LOCAL: {**(ctx.get(LOCAL) or {}), key: per_frame}}
+    _store_arrays(env, job, i, key, scene, per_frame)
+    return ctx
+
+
+def _store_arrays(env: WorkerEnv, job: dict, i: int, key: str, scene: Scene, per_frame: list[dict]) -> None:
     header = {"kind": "arrays", "frames": [{"key": f.key} for f in scene.frames]}
     _put(env, job, i, key, wire.pack_arrays(header, per_frame))
     env.cached(key, per_frame)
 
 
-def _load_arrays(env: WorkerEnv, key: str) -> list[dict]:
+def _handover(env: WorkerEnv, job: dict, i: int, stage: str, out: Optional[dict], local_next: bool) -> Optional[dict]:
+    """The context a stage hands on: kept as it is for a next stage in this process; for one that
+    may run elsewhere (published), the arrays still held only here are stored first and dropped
+    from the context (which must then be plain JSON). After the last stage nothing is kept."""
+    if out is None or local_next:
+        return out
+    held = out.get(LOCAL) or {}
+    out = {k: v for k, v in out.items() if k not in (LOCAL, "_local_next")}
+    if held and NEXT_STAGE[stage] is not None:
+        scene = env.scene(job, i)
+        for key, per_frame in held.items():
+            _store_arrays(env, job, i, key, scene, per_frame)
+    return out
+
+
+def _load_arrays(env: WorkerEnv, key: str, ctx: Optional[dict] = None) -> list[dict]:
+    held = (ctx or {}).get(LOCAL) or {}
+    if key in held:
+        return held[key]
     hit = env.cached(key)
     if hit is not None:
         return hit
@@ -184,7 +218,7 @@ def _stage_flow(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         else:
             est = env.estimator(est_name, job["params"].get("estimator_options"))
         per_frame = [ff.seconds for ff in estimate_flows(scene, est, on_frame=on_frame)]
-        _arrays_blob(env, job, i, key, scene, out)
+        ctx = _arrays_blob(env, job, i, key, scene, out, ctx)
         ctx = {**ctx, "flow_per_frame_s": per_frame}
     return {**ctx, "flow": key}
 
@@ -193,7 +227,7 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     key = digest(ctx["flow"], "compensate", CODE_VERSION)
     if not ctx.get("reuse") and not _have(env, job, i, key):
         scene = env.scene(job, i)
-        flows = _load_arrays(env, ctx["flow"])
+        flows = _load_arrays(env, ctx["flow"], ctx)
         out = []
         for f, fl in zip(scene.frames, flows):
             motion = (ObjectMotions(fl["motion_cluster"], fl["motion_transforms"])
@@ -201,7 +235,7 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
             res = compensate_frame(f, FlowEstimate(fl["flow_est"], fl["dynamic_est"], motion),
                                    scene.sensor_period_s, rotation_aware=ROTATION_AWARE)
             out.append({"lidar_undistorted": res.points_undistorted, "comp_dis": res.comp_dis})
-        _arrays_blob(env, job, i, key, scene, out)
+        ctx = _arrays_blob(env, job, i, key, scene, out, ctx)
     return {**ctx, "compensate": key}
 
 
@@ -217,8 +251,8 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         report = json.loads(raw) if raw else None
     else:
         scene = env.scene(job, i)
-        flows = _load_arrays(env, ctx["flow"])
-        comps = _load_arrays(env, ctx["compensate"])
+        flows = _load_arrays(env, ctx["flow"], ctx)
+        comps = _load_arrays(env, ctx["compensate"], ctx)
         if params.get("metrics", True) and any(f.gt is not None and f.gt.flow is not None for f in scene.frames):
             from himo_lib.metrics import evaluate_scene, get_preset
 
@@ -377,7 +411,7 @@ class _Lease:
 
 
 def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[str] = None, *,
-              follow: bool = False) -> Optional[dict]:
+              follow: bool = False, local_next: bool = False) -> Optional[dict]:
     """Run one stage of one item. Returns the context for the next stage, or None to stop the chain.
 
     At most one execution of a (job, item, stage) runs at a time: it holds a lease with a
@@ -387,6 +421,10 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
     caller runs the next stages itself, see ``services.worker.tasks`` — it always continues, so a
     redelivered message resumes a chain whose worker died in a later stage). ``token`` identifies the
     delivery: a retry of the same delivery (transient store error) is not a new attempt.
+
+    ``local_next``: the caller runs the next stage itself, in this process (embedded mode, a fused
+    Celery chain): the stage hands its arrays over in the returned context instead of storing
+    them (a redelivery after a crash recomputes them: the outputs are deterministic).
 
     Input and configuration errors fail the job (never retried); transient store errors propagate
     so the caller retries; after ``max_attempts`` executions of the same stage (e.g. an input that
@@ -412,7 +450,8 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
         # the first execution may have died between finishing and sending the next stage: go on
         # (uncounted; the outputs exist, so this only looks them up)
         try:
-            return _STAGE_FNS[stage](env, job, i, ctx)
+            return _handover(env, job, i, stage, _STAGE_FNS[stage](env, job, i, {**ctx, "_local_next": local_next}),
+                             local_next)
         except (Stop, HimoError, Expired, BlobBudgetExceeded):
             return None
     attempts = n
@@ -435,7 +474,8 @@ def run_stage(stage: str, ctx: Optional[dict], env: WorkerEnv, token: Optional[s
     done, release = False, True
     try:
         with _Lease(store, job_id, i, stage, token):
-            out = _STAGE_FNS[stage](env, job, i, ctx)
+            out = _handover(env, job, i, stage, _STAGE_FNS[stage](env, job, i, {**ctx, "_local_next": local_next}),
+                            local_next)
         done = True
     except Stop:
         return None
@@ -490,8 +530,9 @@ def run_item(env: WorkerEnv, job_id: str, i: int) -> None:
     if job is None:
         return
     ctx: Optional[dict] = {"job_id": job_id, "item": i}
-    for stage in TASK_STAGES[task_of(job)]:
-        ctx = run_stage(stage, ctx, env)
+    stages = TASK_STAGES[task_of(job)]
+    for k, stage in enumerate(stages):
+        ctx = run_stage(stage, ctx, env, local_next=k + 1 < len(stages))  # arrays stay in memory
         if ctx is None:
             return
 

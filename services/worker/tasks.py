@@ -104,11 +104,13 @@ def _task(stage: str):
         cur, cur_ctx = stage, ctx
         try:
             while True:
-                out = _retrying(lambda: run_stage(cur, cur_ctx, e, token=token, follow=fuse), f"stage {cur}")
                 nxt = NEXT_STAGE[cur]
+                here = fuse and nxt is not None and STAGE_QUEUE[nxt] in consumed_queues()
+                out = _retrying(lambda: run_stage(cur, cur_ctx, e, token=token, follow=fuse, local_next=here),
+                                f"stage {cur}")
                 if out is None or nxt is None:
                     break
-                if fuse and STAGE_QUEUE[nxt] in consumed_queues():
+                if here:
                     # this worker takes the next stage's queue: run it here, on the arrays this
                     # process holds, instead of a publish and (on another worker) a Redis round
                     # trip and a second decode of the input

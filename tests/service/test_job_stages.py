@@ -131,3 +131,58 @@ def test_a_scene_without_ground_masks_gives_the_library_result():
     for fr in ref.frames:
         np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
         np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+
+
+def test_stage_arrays_stay_in_memory_when_the_next_stage_runs_here(scene):
+    """Embedded mode and a fused Celery chain hand the flow and compensation arrays to the next
+    stage in memory (no pack, no store round trip); a stage whose next one may run elsewhere
+    stores them (claim-check), including arrays an earlier stage handed it. Both give the same
+    result, equal to the library's; a redelivery that finds the stage done but its arrays gone
+    recomputes them."""
+    from services.jobs.stages import LOCAL, stage_keys
+
+    results = {}
+    for how in ("local", "stored", "mixed"):
+        store = MemoryStore()
+        env = WorkerEnv(Settings(estimator="rigid"), store)
+        job = _submit(store, scene)
+        keys = stage_keys(job, 0)
+        puts = []
+        real_put = store.put_job_blob
+        store.put_job_blob = lambda jid, i, key, data, *a, **k: (puts.append(key), real_put(jid, i, key, data, *a, **k))[1]
+        ctx = {"job_id": job["id"], "item": 0}
+        local = {"local": (True, True, True), "stored": (False, False, False), "mixed": (True, False, False)}[how]
+        for stage, here in zip(("ground", "flow", "compensate"), local):
+            ctx = run_stage(stage, ctx, env, local_next=here)
+            if not here:
+                assert LOCAL not in ctx and "_local_next" not in ctx  # what is published is plain JSON
+        run_stage("metrics", ctx, env)
+        j = store.get_job(job["id"])
+        assert j["state"] == "succeeded", j.get("error")
+        stored = {k for k in puts if k in (keys["flow"], keys["compensate"])}
+        want = {"local": set(), "stored": {keys["flow"], keys["compensate"]},
+                "mixed": {keys["flow"], keys["compensate"]}}[how]  # mixed: compensate stores flow's too
+        assert stored == want, how
+        results[how] = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)[0]
+    ref = undistort_scene(scene, "rigid")
+    for how, arrays in results.items():
+        for fr in ref.frames:
+            np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted, err_msg=how)
+    # a worker that died after a local hand-over: 'flow' is done but its arrays exist nowhere; the
+    # redelivered chain (follow) recomputes them and still finishes with the library's result
+    store = MemoryStore()
+    env = WorkerEnv(Settings(estimator="rigid"), store)
+    job = _submit(store, scene)
+    ctx0 = {"job_id": job["id"], "item": 0}
+    ctx = run_stage("ground", ctx0, env, local_next=True)
+    run_stage("flow", ctx, env, local_next=True)  # its hand-over is lost with the "process"
+    env2 = WorkerEnv(Settings(estimator="rigid"), store)
+    ctx = run_stage("ground", ctx0, env2, follow=True)
+    ctx = run_stage("flow", ctx, env2, follow=True)
+    ctx = run_stage("compensate", ctx, env2, follow=True)
+    run_stage("metrics", ctx, env2, follow=True)
+    j = store.get_job(job["id"])
+    assert j["state"] == "succeeded", j.get("error")
+    arrays = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)[0]
+    for fr in ref.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
