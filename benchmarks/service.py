@@ -10,6 +10,10 @@ Two parts, one run (all processes real, on loopback, on this machine):
 2. **Concurrency**: smaller scenes (``--small-frames`` frames at ``--small-scale`` of the columns)
    with 1, 4 and 16 concurrent clients; throughput (frames/s over the wall time) and p50/p99
    latency per request, for the embedded server and for Celery with 2 workers (1 process each).
+3. **Scaling** (``--throughput-scenes N``, 0 = skip): N distinct scenes posted at once to Redis +
+   1 Celery worker, then to Redis + 2 workers (each worker one process with
+   ``HIMO_ESTIMATOR_OPTIONS=threads=1``, one core each, so the two runs get the same CPU per
+   worker); frames/s over the wall time and the ratio 2 workers ÷ 1 worker (target ≥ 1.7).
 
     python benchmarks/service.py [--repeats 3] [--markdown docs/RESULTS.md]
 """
@@ -93,6 +97,10 @@ def main() -> None:
     ap.add_argument("--clients", default="1,4,16")
     ap.add_argument("--markdown", type=Path, default=None)
     ap.add_argument("--modes", default="embedded,celery-2-workers,celery-2-workers-unfused")
+    ap.add_argument("--throughput-scenes", type=int, default=8,
+                    help="scenes posted at once for the 1- vs 2-worker scaling (0 = skip)")
+    ap.add_argument("--throughput-frames", type=int, default=3)
+    ap.add_argument("--throughput-scale", type=float, default=0.5, help="column scale of those scenes")
     args = ap.parse_args()
     clients = [int(c) for c in args.clients.split(",")]
 
@@ -145,6 +153,30 @@ def main() -> None:
         finally:
             c.stop()
 
+    rows_tp = []
+    if args.throughput_scenes > 0:
+        mid = simulate("truck", frames=args.throughput_frames, seed=2, column_scale=args.throughput_scale)
+        mpts = int(np.mean([f.num_points for f in mid.frames]))
+        for nw in (1, 2):
+            c = Cluster(tmp / f"tp{nw}", env={"HIMO_ESTIMATOR": "rigid", "HIMO_ESTIMATOR_OPTIONS": "threads=1"})
+            try:
+                c.redis.start()
+                c.start_api()
+                for w in range(nw):
+                    c.start_worker("ab"[w])
+                c.ready(nw)
+                post(c.url, unique(small, f"warm-tp{nw}", wire.ARRAYS), wire.ARRAYS)
+                bodies = [unique(mid, f"tp{nw}-{k}", wire.ARRAYS) for k in range(args.throughput_scenes)]
+                t0 = time.perf_counter()
+                with ThreadPoolExecutor(len(bodies)) as ex:
+                    list(ex.map(lambda b: post(c.url, b, wire.ARRAYS, metrics=False), bodies))
+                wall = time.perf_counter() - t0
+                fps = len(bodies) * len(mid) / wall
+                rows_tp.append((nw, len(bodies), wall, fps))
+                print(f"  scaling: {nw} worker(s), {len(bodies)} scenes: {wall:.1f} s, {fps:.2f} frames/s", flush=True)
+            finally:
+                c.stop()
+
     lines = ["", f"### REST service (`python benchmarks/service.py --repeats {args.repeats}`), "
                  f"{time.strftime('%Y-%m-%d')}, 2-core CPU, estimator rigid", "",
              f"Overhead: 5-frame truck-rig scene, {npts} points/frame, HDF5 {len(big_h5) / 1e6:.1f} MB in; "
@@ -159,6 +191,14 @@ def main() -> None:
               "| server | clients | requests | frames/s | p50 latency (s) | p99 latency (s) |", "|---|---|---|---|---|---|"]
     for r in rows_conc:
         lines.append(f"| {r['mode']} | {r['clients']} | {r['requests']} | {r['fps']:.2f} | {r['p50']:.2f} | {r['p99']:.2f} |")
+    if rows_tp:
+        base = rows_tp[0][3]
+        lines += ["", f"Scaling: {args.throughput_scenes} distinct {args.throughput_frames}-frame truck scenes of "
+                      f"{mpts} points/frame (binary arrays) posted at once; each worker one process, "
+                      "`rigid` threads=1.", "",
+                  "| Celery workers | scenes | wall (s) | frames/s | ÷ 1 worker |", "|---|---|---|---|---|"]
+        for nw, n, wall, fps in rows_tp:
+            lines.append(f"| {nw} | {n} | {wall:.1f} | {fps:.2f} | **{fps / base:.2f}** |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.markdown:

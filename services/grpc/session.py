@@ -359,14 +359,14 @@ class SessionStore:
             return None
         held = (int(meta["mode"]), meta["estimator"], json.loads(meta["options"]), float(meta["period"]))
         self._check_same(sid, held, mode, name, options, period)  # before fencing its owner out
+        mine = s.epoch if s is not None and s.error is None else 0
         try:
-            snap = await self.durable.take_over(sid)
+            snap = await self.durable.take_over(sid, mine=mine)
         except Exception as exc:
             raise self.unavailable(exc) from None
         if snap is None:
             return None
-        if s is not None and s.epoch == snap.epoch - 1 and s.error is None:
-            s.epoch = snap.epoch  # nobody else held it since: keep the warm session (and estimator)
+        if snap == "kept":  # nobody else held it since: keep the warm session (and its estimator)
             return s
         if s is not None:
             self.drop(s)  # another replica held it meanwhile: what is here is stale

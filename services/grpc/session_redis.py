@@ -18,7 +18,8 @@ after the session's last write):
   (:class:`himo_lib.estimators.base.CarriesState`: ``rigid``'s motion priors), so that the next
   frame computed by another replica equals one uninterrupted run.
 
-**Fencing**: a replica that resumes a session increments its epoch; every write checks the epoch
+**Fencing**: a replica that resumes a session another replica owned increments its epoch (a
+resume on the owner itself keeps it, so the owner's writes in flight stay valid); every write checks the epoch
 in one Lua script, so a replica that lost a session (its connection only looked alive) can no
 longer write and stops computing it (``ABORTED``). A result is written **before** it is sent, so
 a client never holds a result that another replica does not know of.
@@ -43,7 +44,7 @@ from .chunks import decode_frame_bytes
 from .session import Job, Session
 from .wire import pb
 
-__all__ = ["RedisSessions", "Snapshot", "session_from_snapshot", "Fenced"]
+__all__ = ["RedisSessions", "Snapshot", "session_from_snapshot", "Fenced", "KEPT"]
 
 log = logging.getLogger("himo.grpc")
 
@@ -58,13 +59,19 @@ redis.call('PEXPIRE', KEYS[1], ARGV[1])
 return 1
 """
 
-# KEYS: meta, frames, results, carry. ARGV: ttl_ms → the new epoch, or false when there is none
+# KEYS: meta, frames, results, carry. ARGV: ttl_ms, the caller's own epoch (0: none) → {epoch,
+# 1 = taken over (epoch + 1) | 0 = the caller still owns it (unchanged)}, or false when there is none
 _TAKE = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return false end
-local e = redis.call('HINCRBY', KEYS[1], 'epoch', 1)
 for i = 1, #KEYS do redis.call('PEXPIRE', KEYS[i], ARGV[1]) end
-return e
+local cur = tonumber(redis.call('HGET', KEYS[1], 'epoch'))
+local mine = tonumber(ARGV[2])
+if mine > 0 and cur == mine then return {cur, 0} end
+return {redis.call('HINCRBY', KEYS[1], 'epoch', 1), 1}
 """
+
+#: :meth:`RedisSessions.take_over`'s answer when the caller still owns the session
+KEPT = "kept"
 
 # KEYS: meta, frames, results, carry. ARGV: epoch, ttl_ms, n_meta, (field, value) × n_meta, then
 # for frames, results, carry each: drop_below, n_set, (seq, blob) × n_set.
@@ -163,12 +170,18 @@ class RedisSessions:
         raw = await self.r.hgetall(_keys(sid)[0])
         return {k.decode(): v.decode() for k, v in raw.items()} if raw else None
 
-    async def take_over(self, sid: str) -> Optional[Snapshot]:
-        """Become the session's owner (its epoch + 1) and read it; None when Redis has no such session."""
+    async def take_over(self, sid: str, mine: int = 0):
+        """Become the session's owner and read it: its epoch + 1 and a :class:`Snapshot`; or
+        :data:`KEPT` when ``mine`` (this replica's epoch of the session it holds) is still the
+        owner's (nobody resumed it elsewhere: nothing changes, so this replica's own writes in
+        flight stay valid); None when Redis has no such session."""
         keys = _keys(sid)
-        epoch = await self._take(keys=keys, args=[self.ttl_ms])
-        if epoch is None:
+        got = await self._take(keys=keys, args=[self.ttl_ms, int(mine)])
+        if got is None:
             return None
+        epoch, taken = int(got[0]), int(got[1])
+        if not taken:
+            return KEPT
         async with self.r.pipeline(transaction=True) as p:
             for k in keys:
                 p.hgetall(k)

@@ -235,3 +235,29 @@ def test_the_old_replica_is_fenced_out_when_another_resumes(replicas, scene):
     t.join(timeout=120)
     assert err and err[0].code() == grpc.StatusCode.ABORTED, (err, a.logs())
     assert "another server" in err[0].details()
+
+
+def test_a_resume_on_the_same_replica_keeps_its_warm_session(replicas, scene):
+    """A client that drops its connection and comes back to the same replica continues the
+    session that replica still holds (no takeover, no recompute: its writes in flight stay
+    valid), every result once, equal to the library."""
+    a = replicas("replica-A")
+    sid = f"same-{uuid.uuid4().hex}"
+    want = _reference(scene, "causal")
+    first = client.stream_scene(scene, a.target, mode="causal", estimator="rigid", session_id=sid,
+                                max_reconnects=0)
+    got = []
+    for item in first:
+        got.append(item)
+        if item.seq == 2:
+            break
+    first.close()  # the generator's cleanup cancels the call: a dropped connection
+    rest = list(client.stream_scene(scene, a.target, mode="causal", estimator="rigid", session_id=sid,
+                                    resume=True, last_acked_seq=2))
+    got += rest
+    assert [i.seq for i in got] == list(range(len(scene)))
+    for it in got:
+        _assert_equal(it.result, want[it.seq], f"seq {it.seq}")
+    assert a.metric('himo_grpc_session_resumes_total{source="memory"}') == 1
+    assert a.metric('himo_grpc_session_resumes_total{source="redis"}') == 0
+    assert not any("resumed from Redis" in line for line in a.log)
