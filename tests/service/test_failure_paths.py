@@ -139,7 +139,9 @@ def test_a_finished_job_leaves_only_its_result_in_redis(stack):
 
 def test_a_job_over_its_blob_budget_fails_too_large(stack):
     _workers(stack, 2)
-    big = simulate("av2", frames=3, seed=84, column_scale=0.2)  # 3 MB in, ~8 MB with its intermediates
+    # 4.2 MB in, 3 MB of result: over the 5 MB budget with its result alone (a fused chain hands
+    # its flow and compensation arrays over in memory, so they no longer count)
+    big = simulate("av2", frames=3, seed=84, column_scale=0.3)
     assert len(wire.encode_scene(big, wire.ARRAYS)) < BUDGET
     j = _wait_job(stack, _post(stack, big).json()["id"])
     assert j["state"] == "failed" and j["error"]["code"] == "too_large", j
