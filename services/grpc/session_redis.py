@@ -73,14 +73,20 @@ return {redis.call('HINCRBY', KEYS[1], 'epoch', 1), 1}
 #: :meth:`RedisSessions.take_over`'s answer when the caller still owns the session
 KEPT = "kept"
 
-# KEYS: meta, frames, results, carry. ARGV: epoch, ttl_ms, n_meta, (field, value) × n_meta, then
+# KEYS: meta, frames, results, carry. ARGV: epoch, ttl_ms, n_meta, (counter, value) × n_meta, then
 # for frames, results, carry each: drop_below, n_set, (seq, blob) × n_set.
-# Fields of a blob hash below drop_below are deleted (-1: none). → 1 written, 0 fenced
+# Counters only grow (every one is monotonic): two writes of one replica that reach Redis out of
+# order cannot move one back. Fields of a blob hash below drop_below are deleted (-1: none).
+# → 1 written, 0 fenced
 _APPLY = """
 if redis.call('HGET', KEYS[1], 'epoch') ~= ARGV[1] then return 0 end
 local i = 3
 local n = tonumber(ARGV[i]); i = i + 1
-for _ = 1, n do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]); i = i + 2 end
+for _ = 1, n do
+  local old = tonumber(redis.call('HGET', KEYS[1], ARGV[i]))
+  if old == nil or tonumber(ARGV[i + 1]) > old then redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+  i = i + 2
+end
 for k = 2, 4 do
   local below = tonumber(ARGV[i]); i = i + 1
   if below >= 0 then
