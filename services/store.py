@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import uuid
 from typing import Any, Iterable, Optional
 
 from .jobs.model import Fields
@@ -182,13 +183,16 @@ return 1
 # ttl, [data]. put: returns -1 over budget (with the bytes held), -2 job final, 1 ok
 _PUT_BLOB = """
 local st = redis.call('HGET', KEYS[1], 'state')
-if (not st) or st == '"succeeded"' or st == '"failed"' or st == '"cancelled"' then return {-2, 0} end
-local size = string.len(ARGV[5])
+if (not st) or st == '"succeeded"' or st == '"failed"' or st == '"cancelled"' then
+  redis.call('DEL', KEYS[6]); return {-2, 0}
+end
+local size = redis.call('STRLEN', KEYS[6])
 local used = tonumber(redis.call('GET', KEYS[3]) or '0')
 local limit = tonumber(ARGV[3])
 local known = redis.call('SISMEMBER', KEYS[5], ARGV[1]) == 1
-if (not known) and limit > 0 and used + size > limit then return {-1, used} end
-redis.call('SET', KEYS[4], ARGV[5], 'EX', ARGV[4])
+if (not known) and limit > 0 and used + size > limit then redis.call('DEL', KEYS[6]); return {-1, used} end
+redis.call('RENAME', KEYS[6], KEYS[4])
+redis.call('EXPIRE', KEYS[4], ARGV[4])
 if not known then
   redis.call('SADD', KEYS[5], ARGV[1])
   redis.call('INCRBY', KEYS[3], size)
@@ -199,6 +203,9 @@ local ttl = redis.call('TTL', KEYS[1])
 if ttl > 0 then redis.call('EXPIRE', KEYS[2], ttl); redis.call('EXPIRE', KEYS[3], ttl) end
 return {1, used + size}
 """
+# (the data is written first with a plain SET to a staging key, KEYS[6], and renamed into place
+# here: a 50 MB blob passed as a script argument costs Redis a copy into Lua and the client a
+# slower packing — 0.16 s against 0.045 s for a SET of 52 MB, measured)
 
 # claim: the same without data; returns 0 when the blob does not exist
 _CLAIM_BLOB = """
@@ -272,8 +279,14 @@ class RedisStore(Store):
                 f"himo:blobrefs:{key}"]
 
     def put_job_blob(self, job_id, item, key, data, ttl_s, limit, kind="t"):
-        res = self._put_blob(keys=self._blob_keys(job_id, key),
-                             args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s), data])
+        staging = f"himo:blobstage:{key}:{uuid.uuid4().hex}"  # renamed into place by the script
+        self.r.set(staging, data, ex=600)  # a writer that dies before the rename leaves it 10 min at most
+        try:
+            res = self._put_blob(keys=[*self._blob_keys(job_id, key), staging],
+                                 args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s)])
+        except Exception:
+            self.r.delete(staging)  # best effort: it expires anyway
+            raise
         if res[0] == -2:
             raise JobFinished(job_id)
         if res[0] == -1:

@@ -742,22 +742,24 @@ class FrameGrid:
     """Gated nearest-neighbour queries against one whole frame's points, the index built once
     (numba backend: a sorted-cell hash with cell = gate; NumPy twin: the frame's KD-tree)."""
 
-    def __init__(self, points: np.ndarray, gate: float, tree: cKDTree | None = None) -> None:
+    def __init__(self, points: np.ndarray, gate: float, tree: cKDTree | None = None, threads: int = _THREADS) -> None:
         self.points = _f64(points)
         self.gate = float(gate)
         self._tree = tree
         self._grid = None
+        #: threads of a whole-frame query (1: the calling thread only — a worker given one core)
+        self.threads = max(1, min(int(threads), _THREADS))
 
     def _chunks(self, kernel, q, *outs) -> None:
-        """Run a nogil kernel over ``q`` in chunks on two threads when q is a whole frame."""
+        """Run a nogil kernel over ``q`` in chunks on ``threads`` threads when q is a whole frame."""
         if self._grid is None:
             self._grid = _grid_build(self.points, self.gate)
         args = (self.points, *self._grid, self.gate, self.gate)
         n = q.shape[0]
-        if n < _PARALLEL_MIN:
+        if n < _PARALLEL_MIN or self.threads == 1:
             kernel(q, *args, *outs)
             return
-        cuts = np.linspace(0, n, _THREADS + 1).astype(np.int64)
+        cuts = np.linspace(0, n, self.threads + 1).astype(np.int64)
         futures = [_pool().submit(kernel, q[a:b], *args, *(o[a:b] for o in outs))
                    for a, b in zip(cuts[:-1], cuts[1:])]
         for f in futures:
@@ -773,7 +775,7 @@ class FrameGrid:
             return d, j
         if self._tree is None:
             self._tree = cKDTree(self.points)
-        return self._tree.query(q, k=1, distance_upper_bound=self.gate, workers=-1)
+        return self._tree.query(q, k=1, distance_upper_bound=self.gate, workers=self.threads)
 
     def any_within(self, q: np.ndarray) -> np.ndarray:
         """Index of *a* point within the gate of each q (``len(points)`` where none): the first

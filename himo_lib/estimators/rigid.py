@@ -179,8 +179,9 @@ class RigidConfig:
     #: sills and bumpers of cars; only where this estimator fits the ground (not with an input mask)
     ground_rescue_m: float = 0.3
     ground_rescue_min_m: float = 0.06
-    #: threads that estimate a frame's clusters side by side (the kernels release the GIL); the
-    #: result is the same for any count (tests). 1 = all on the calling thread
+    #: threads that estimate a frame's clusters side by side and split its whole-frame
+    #: neighbour queries (the kernels release the GIL); the result is the same for any count
+    #: (tests). 1 = all on the calling thread: a worker given one core uses one
     threads: int = 2
     seed: int = 0
 
@@ -230,12 +231,14 @@ class _FrameData:
     objects: list | None = None
     #: gated nearest-neighbour indexes of ``points`` by gate (static screens, quick scores)
     grids: dict = None
+    #: threads of their whole-frame queries (the estimator's ``threads``)
+    threads: int = 2
 
     def grid(self, gate: float) -> _k.FrameGrid:
         if self.grids is None:
             self.grids = {}
         if gate not in self.grids:
-            self.grids[gate] = _k.FrameGrid(self.points, gate, self.tree)
+            self.grids[gate] = _k.FrameGrid(self.points, gate, self.tree, threads=self.threads)
         return self.grids[gate]
 
 
@@ -358,7 +361,8 @@ class RigidFlowEstimator:
                            & (np.abs(p[:, 2]) <= reach))[0]
         pts = p[index].astype(np.float64)
         data = _FrameData(frame=frame, points=pts, times=frame.lidar_dt_s[index].astype(np.float64),
-                          tree=cKDTree(pts), labels=self._clusters(pts), index=index, low=low)
+                          tree=cKDTree(pts), labels=self._clusters(pts), index=index, low=low,
+                          threads=cfg.threads)
         self._cache[id(frame)] = data
         while len(self._cache) > 4:
             self._cache.popitem(last=False)

@@ -275,6 +275,26 @@ def test_rigid_estimator_same_result_on_any_thread_count():
             assert np.array_equal(a.motion.transforms, b.motion.transforms)
 
 
+def test_one_thread_rigid_never_uses_the_kernel_pool(monkeypatch):
+    """``threads=1`` means one core: the whole-frame neighbour queries of a one-thread estimator
+    run on the calling thread (a Celery worker per core must not take two), with the same answer."""
+    scene = simulate(rig="av2", frames=3, seed=1)
+    ref = build_estimator("rigid", threads=2).estimate(window(scene, 1))
+
+    def no_pool():
+        raise AssertionError("a threads=1 estimator submitted work to the kernel pool")
+
+    monkeypatch.setattr(K, "_pool", no_pool)
+    got = build_estimator("rigid", threads=1).estimate(window(scene, 1))
+    assert np.array_equal(ref.residual_flow, got.residual_flow)
+    pts = np.random.default_rng(0).random((K._PARALLEL_MIN + 10, 3)) * 50
+    g1 = K.FrameGrid(pts, 0.5, threads=1)
+    d1, j1 = g1.query(pts + 0.01)
+    monkeypatch.undo()
+    d2, j2 = K.FrameGrid(pts, 0.5, threads=2).query(pts + 0.01)
+    assert np.array_equal(j1, j2) and np.array_equal(d1, d2)
+
+
 @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
 def test_cluster_pool_works_in_a_forked_child():
     """The cluster threads after a fork (Celery prefork children): a new pool, not the parent's

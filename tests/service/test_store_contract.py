@@ -175,3 +175,29 @@ def test_expire_and_delete(store):
     job2, _ = store.create_job(_job(), 600)
     store.delete_job(job2["id"])
     assert store.get_job(job2["id"]) is None and store.job_state(job2["id"]) is None
+
+
+def test_redis_blob_writes_leave_no_staging_key_and_keep_their_ttl():
+    """Blobs are SET to a staging key and renamed into place by the budget script (a 50 MB
+    script argument costs ~3× a SET): whatever the script decides, no staging key is left."""
+    try:
+        s = RedisStore(URL)
+        s.ping()
+    except Exception as exc:  # pragma: no cover - the machine has Redis
+        pytest.skip(f"no Redis at {URL}: {exc}")
+    s.r.flushdb()
+    try:
+        job, _ = s.create_job(_job(), 600)
+        s.put_job_blob(job["id"], 0, "ok", b"a" * 100, 300, 1000)
+        assert s.get_blob("ok") == b"a" * 100 and 0 < s.r.ttl("himo:blob:ok") <= 300
+        s.put_job_blob(job["id"], 0, "empty", b"", 300, 1000)
+        assert s.get_blob("empty") == b""
+        with pytest.raises(BlobBudgetExceeded):
+            s.put_job_blob(job["id"], 0, "big", b"b" * 2000, 300, 1000)
+        assert s.get_blob("big") is None
+        s.set_state(job["id"], "cancelled", finished_at=time.time())
+        with pytest.raises(JobFinished):
+            s.put_job_blob(job["id"], 0, "late", b"z", 300, 0)
+        assert list(s.r.scan_iter("himo:blobstage:*")) == []
+    finally:
+        s.r.flushdb()
