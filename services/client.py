@@ -20,7 +20,7 @@ from urllib.parse import urlencode
 import urllib3
 
 from himo_lib.io import wire
-from himo_lib.types import FrameResult, Scene, SceneResult
+from himo_lib.types import Scene, SceneResult
 
 
 class HimoAPIError(Exception):
@@ -48,18 +48,13 @@ class Response:
 
 
 def result_from_bytes(data: bytes, content_type: str = wire.ARRAYS) -> SceneResult:
-    """A result body of the API (binary arrays, JSON or HDF5) as a :class:`SceneResult`."""
-    per_frame, meta = wire.decode_result(data, wire.encoding_for(content_type))
-    order = [str(m["key"]) for m in meta.get("frames") or []] or sorted(per_frame)
-    frames = tuple(FrameResult(key=k, points_undistorted=per_frame[k]["lidar_undistorted"],
-                               comp_dis=per_frame[k]["comp_dis"], flow_est=per_frame[k]["flow_est"],
-                               dynamic=per_frame[k].get("dynamic_est")) for k in order)
-    timings = dict(meta.get("timings_s") or {})
-    if meta.get("report") is not None:
-        timings["report"] = meta["report"]
-    return SceneResult(scene_id=str(meta.get("scene_id") or meta.get("himo_scene_id") or "scene"),
-                       estimator=str(meta.get("estimator") or ""),
-                       sensor_period_s=float(meta.get("sensor_period_s") or 0.0), frames=frames, timings_s=timings)
+    """A result body of the API (binary arrays, JSON or HDF5) as a :class:`SceneResult` (its report,
+    when the server scored it, in ``timings_s["report"]``)."""
+    result, report = wire.result_from_bytes(data, wire.encoding_for(content_type))
+    if report is None:
+        return result
+    return SceneResult(scene_id=result.scene_id, estimator=result.estimator, sensor_period_s=result.sensor_period_s,
+                       frames=result.frames, timings_s={**result.timings_s, "report": report})
 
 
 class HimoClient:

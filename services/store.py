@@ -98,6 +98,10 @@ class Store:
     def claim_blob(self, job_id: str, item: int, key: str, limit: int, kind: str = "t") -> bool:
         raise NotImplementedError
     def release_blobs(self, job_id: str, item: Optional[int] = None) -> None: raise NotImplementedError
+    # a blob the job holds that must outlive its items (the input of a result stored as arrays,
+    # encoded with it at download): no longer released by the job, its TTL raised to ``ttl_s``
+    # (never shortened); False when the blob does not exist
+    def keep_blob(self, job_id: str, key: str, ttl_s: int) -> bool: raise NotImplementedError
     def job_blob_bytes(self, job_id: str) -> int: raise NotImplementedError
     # stage leases: one execution of (job, item, stage) at a time; ("run", attempts) | ("busy", ms
     # left) | ("done", 0) | ("gone", 0)
@@ -256,6 +260,38 @@ return 1
 """
 
 
+def _blob_io_options() -> dict:
+    """Client options for 30–50 MB blobs: replies parsed by ``hiredis`` (a dependency of the
+    service extra; a 45 MB GET took 0.12 s against 0.18 s with redis-py's Python parser), commands
+    packed by redis-py's Python serializer (hiredis' packer copies every argument: a 52 MB SET took
+    0.16 s against 0.045 s). Measured on the 2-core machine; without hiredis, the defaults."""
+    try:
+        from redis._parsers.encoders import Encoder
+        from redis.connection import PythonRespSerializer
+        from redis.utils import HIREDIS_AVAILABLE
+    except ImportError:  # pragma: no cover - another redis-py layout: its defaults
+        return {}
+    if not HIREDIS_AVAILABLE:
+        return {}
+    # redis-py's own argument encoding (the client's defaults: UTF-8, strict, bytes replies)
+    return {"command_packer": PythonRespSerializer(6000, Encoder("utf-8", "strict", False).encode)}
+
+
+# keep: the job stops releasing the blob (its entry in the job's held set goes, its reference
+# stays, so no other job's release shortens it either) and the blob lives at least ARGV[1] s
+_KEEP_BLOB = """
+if redis.call('EXISTS', KEYS[2]) == 0 then return 0 end
+redis.call('HDEL', KEYS[1], KEYS[2])
+redis.call('SADD', KEYS[3], ARGV[2])
+for _, k in ipairs({KEYS[2], KEYS[3]}) do
+  local t = redis.call('TTL', k)
+  if t >= 0 and t < tonumber(ARGV[1]) then redis.call('EXPIRE', k, ARGV[1]) end
+end
+return 1
+"""
+
+# a plain write of a blob that exists already (the same content: keys are content addresses)
+# never shortens its life (a kept input re-uploaded by a later request)
 class RedisStore(Store):
     kind = "redis"
 
@@ -264,7 +300,7 @@ class RedisStore(Store):
 
         self.url = url
         self.r = redis.Redis.from_url(url, socket_timeout=5, socket_connect_timeout=2,
-                                      health_check_interval=10, retry_on_timeout=True)
+                                      health_check_interval=10, retry_on_timeout=True, **_blob_io_options())
         self._set_state = self.r.register_script(_SET_STATE)
         self._acquire = self.r.register_script(_ACQUIRE)
         self._renew = self.r.register_script(_RENEW)
@@ -272,6 +308,7 @@ class RedisStore(Store):
         self._put_blob = self.r.register_script(_PUT_BLOB)
         self._claim_blob = self.r.register_script(_CLAIM_BLOB)
         self._release = self.r.register_script(_RELEASE)
+        self._keep_blob = self.r.register_script(_KEEP_BLOB)
 
     @staticmethod
     def _blob_keys(job_id: str, key: str) -> list[str]:
@@ -324,10 +361,18 @@ class RedisStore(Store):
                   args=[token, "1" if done else "0", Fields.stage_done(item, stage), json.dumps(time.time())])
 
     def put_blob(self, key, data, ttl_s):
-        self.r.set(f"himo:blob:{key}", data, ex=int(ttl_s))
+        k = f"himo:blob:{key}"
+        if self.r.ttl(k) > int(ttl_s):  # kept longer already (same content): keep its life
+            self.r.set(k, data, keepttl=True)
+        else:
+            self.r.set(k, data, ex=int(ttl_s))
 
     def get_blob(self, key):
         return self.r.get(f"himo:blob:{key}")
+
+    def keep_blob(self, job_id, key, ttl_s):
+        return bool(self._keep_blob(keys=[f"himo:jobblobs:{job_id}", f"himo:blob:{key}", f"himo:blobrefs:{key}"],
+                                    args=[int(ttl_s), job_id]))
 
     def has_blob(self, key):
         return bool(self.r.exists(f"himo:blob:{key}"))
@@ -629,7 +674,18 @@ class MemoryStore(Store):
     def put_blob(self, key, data, ttl_s):
         with self._lock:
             self._gc()
-            self._blobs[key] = (bytes(data), time.monotonic() + ttl_s)
+            old = self._blobs.get(key)
+            until = time.monotonic() + ttl_s
+            self._blobs[key] = (bytes(data), max(until, old[1]) if old else until)
+
+    def keep_blob(self, job_id, key, ttl_s):
+        with self._lock:
+            if self.get_blob(key) is None:
+                return False
+            self._jobblobs.get(job_id, {}).pop(key, None)
+            self._refs.setdefault(key, set()).add(job_id)
+            self._blobs[key] = (self._blobs[key][0], max(self._blobs[key][1], time.monotonic() + ttl_s))
+            return True
 
     def get_blob(self, key):
         with self._lock:

@@ -45,7 +45,7 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..errors import FormatError, HimoError, InputError
-from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, Scene, SceneResult, _key, _timestamp
+from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, FrameResult, Scene, SceneResult, _key, _timestamp
 
 __all__ = ["HDF5", "ARRAYS", "JSON", "CONTENT_TYPES", "encoding_for", "decode_scene",
            "encode_scene", "encode_result", "decode_result", "pack_arrays", "unpack_arrays",
@@ -593,6 +593,32 @@ def decode_result(data: bytes, encoding: str) -> tuple[dict[str, dict[str, np.nd
         meta["report"] = json.loads(meta.pop("himo_report"))
     meta["estimator"] = meta.get("himo_estimator")
     return out, meta
+
+
+def result_from_bytes(data: bytes, encoding: str) -> tuple[SceneResult, Optional[dict]]:
+    """An encoded result (any encoding) as a :class:`SceneResult` and its report (or None)."""
+    per_frame, meta = decode_result(data, encoding)
+    order = [str(m["key"]) for m in meta.get("frames") or []] or sorted(per_frame)
+    frames = tuple(FrameResult(key=k, points_undistorted=per_frame[k]["lidar_undistorted"],
+                               comp_dis=per_frame[k]["comp_dis"], flow_est=per_frame[k]["flow_est"],
+                               dynamic=per_frame[k].get("dynamic_est")) for k in order)
+    result = SceneResult(scene_id=str(meta.get("scene_id") or meta.get("himo_scene_id") or "scene"),
+                         estimator=str(meta.get("estimator") or ""),
+                         sensor_period_s=float(meta.get("sensor_period_s") or 0.0), frames=frames,
+                         timings_s=dict(meta.get("timings_s") or {}))
+    return result, meta.get("report")
+
+
+def transcode_result(data: bytes, stored: str, encoding: str, *, source: Optional[bytes] = None) -> bytes:
+    """A result stored in encoding ``stored``, in ``encoding``: the service stores an HDF5
+    request's result as binary arrays (a third of the bytes: the input is not copied into the
+    store) and writes the HDF5 file — the input ``source`` with the results added — when it is
+    downloaded. The same bytes as :func:`encode_result` given the result and the input."""
+    stored, encoding = encoding_for(stored), encoding_for(encoding)
+    if stored == encoding:
+        return data
+    result, report = result_from_bytes(data, stored)
+    return encode_result(result, encoding, source=source, report=report)
 
 
 def _decode_named_result(data: bytes, encoding: str):

@@ -464,10 +464,12 @@ def accepted(request: Request, job: dict, created: bool) -> JSONResponse:
                         headers={"Location": f"/v1/jobs/{job['id']}", "Retry-After": "1"})
 
 
-async def result_response(svc: Services, job: dict, item: int) -> Response:
+async def result_response(svc: Services, job: dict, item: int, source: Optional[bytes] = None) -> Response:
     """The result of item ``item`` of ``job`` with its headers (estimator, CDE/MPE totals,
     ``Content-Disposition``); a problem for a failed (422/500), cancelled (409), unfinished (409 +
-    Retry-After), missing (404) or expired (410) result."""
+    Retry-After), missing (404) or expired (410) result. A result stored in another encoding than
+    it is served in (an HDF5 result is stored as arrays) is written now, with the input: ``source``
+    when the caller holds it (the upload of this request), else the stored input."""
     if job["state"] == "failed":
         err = job.get("error") or {}
         status = 500 if err.get("code") == "internal" else 422
@@ -489,6 +491,15 @@ async def result_response(svc: Services, job: dict, item: int) -> Response:
     data = await run_in_threadpool(svc.store.get_blob, res["key"])
     if data is None:
         raise Problem(410, "Gone", "the result expired", fix=f"results are kept {svc.settings.result_ttl_s} s")
+    stored = res.get("stored") or res["content_type"]
+    if stored != res["content_type"]:
+        if source is None:
+            src = job["items"][item].get("source") or {}
+            source = await run_in_threadpool(svc.store.get_blob, src["blob"]) if "blob" in src else None
+        if source is None:
+            raise Problem(410, "Gone", "the result's input expired",
+                          fix=f"results are kept {svc.settings.result_ttl_s} s; submit the scene again")
+        data = await run_in_threadpool(wire.transcode_result, data, stored, res["content_type"], source=source)
     name = job["items"][item]["name"]
     if task_of(job) == TASK_AUTOLABEL:  # the labelled scene, as `himo autolabel` writes it
         al = iv.autolabel or {}

@@ -106,9 +106,30 @@ def stage_keys(job: dict, i: int) -> dict[str, str]:
     g = digest(job["items"][i]["digest"], "ground", CODE_VERSION)
     f = _flow_key(g, params)
     c = digest(f, "compensate", CODE_VERSION)
-    r = digest(c, "result", params["response_encoding"], params.get("eval_preset"), params.get("metrics", True),
-               CODE_VERSION)
-    return {"ground": g, "flow": f, "compensate": c, "result": r}
+    return {"ground": g, "flow": f, "compensate": c, "result": _result_key(job, i, c)}
+
+
+def stored_encoding(job: dict, i: int) -> str:
+    """The encoding item ``i``'s result is stored in. An HDF5 result of an uploaded scene is the
+    input file with the results added: stored as binary arrays (~21 MB against ~52 MB for 5 frames
+    of 117k points: the input is not copied into the store, nor written to Redis' AOF again) and
+    written as HDF5 with the input when downloaded (``wire.transcode_result``); the input is kept
+    as long as the result. Other results are stored as they are served."""
+    enc = job["params"]["response_encoding"]
+    src = job["items"][i].get("source") or {}
+    if enc == wire.HDF5 and "blob" in src and src.get("encoding") == wire.HDF5:
+        return wire.ARRAYS
+    return enc
+
+
+def _result_key(job: dict, i: int, compensate_key: str) -> str:
+    params = job["params"]
+    parts = [compensate_key, "result", params["response_encoding"], params.get("eval_preset"),
+             params.get("metrics", True), CODE_VERSION]
+    stored = stored_encoding(job, i)
+    if stored != params["response_encoding"]:
+        parts.append(("stored", stored))  # another blob than the one served as it is
+    return digest(*parts)
 
 
 #: context key of the stage arrays handed to the next stage in this process, not stored:
@@ -242,8 +263,8 @@ def _stage_compensate(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
 def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
     params = job["params"]
     enc = params["response_encoding"]
-    key = digest(ctx["compensate"], "result", enc, params.get("eval_preset"), params.get("metrics", True),
-                 CODE_VERSION)
+    stored = stored_encoding(job, i)
+    key = _result_key(job, i, ctx["compensate"])
     report_key = key + ".report"
     report, nbytes = None, None
     if _have(env, job, i, key, kind="k"):  # a redelivery, or the same request before: reuse both
@@ -270,11 +291,15 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         result = SceneResult(scene_id=scene.scene_id, estimator=params["estimator"],
                              sensor_period_s=scene.sensor_period_s, frames=frames,
                              timings_s={"flow_per_frame": per_frame, "flow_total": float(sum(per_frame))})
-        src = env.input_bytes(job["items"][i]) if enc == wire.HDF5 else None
-        data = wire.encode_result(result, enc, source=src, scene=scene, report=report)
+        src = env.input_bytes(job["items"][i]) if stored == wire.HDF5 else None
+        data = wire.encode_result(result, stored, source=src, scene=scene, report=report)
         _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
-    fields = {Fields.result(i): {"key": key, "content_type": enc, "bytes": nbytes}}
+    if stored != enc:  # the download writes the input into the result: it lives as long
+        src = job["items"][i]["source"]
+        if not env.store.keep_blob(job["id"], src["blob"], env.settings.result_ttl_s):
+            raise Expired(src["blob"])
+    fields = {Fields.result(i): {"key": key, "content_type": enc, "stored": stored, "bytes": nbytes}}
     if report is not None:
         fields[Fields.report(i)] = report
     env.store.update_job(job["id"], **fields)

@@ -8,6 +8,8 @@ SIGKILLed mid-job → the job completes on the other worker with one result; Red
 
 from __future__ import annotations
 
+import hashlib
+
 
 import httpx
 import numpy as np
@@ -69,7 +71,8 @@ def test_readyz_reports_redis_and_workers(cluster):
 
 def test_undistort_through_celery_equals_library(cluster):
     scene = simulate("av2", frames=3, seed=11, column_scale=0.3)
-    r = httpx.post(cluster.url + "/v1/undistort", params={"wait": 120}, content=wire.encode_scene(scene, wire.HDF5),
+    body = wire.encode_scene(scene, wire.HDF5)
+    r = httpx.post(cluster.url + "/v1/undistort", params={"wait": 120}, content=body,
                    headers={"content-type": wire.HDF5}, timeout=150)
     assert r.status_code == 200, r.text
     arrays, meta = wire.decode_result(r.content, wire.HDF5)
@@ -78,6 +81,16 @@ def test_undistort_through_celery_equals_library(cluster):
         np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
         np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
     assert meta["report"]["after"]["reference"]["Total"]["cde"] is not None
+    # the result is stored as arrays (the input is not copied into the store) and written as HDF5
+    # with the input at download: the input is kept as long as the result, a later download equals
+    rc = cluster.redis.client()
+    assert rc.ttl(f"himo:blob:{hashlib.sha256(body).hexdigest()}") > 3600
+    again = httpx.get(f"{cluster.url}/v1/jobs/{r.headers['x-himo-job-id']}/result", timeout=60)
+    assert again.status_code == 200 and again.headers["content-type"] == wire.HDF5
+    later, _ = wire.decode_result(again.content, wire.HDF5)
+    assert sorted(later) == sorted(arrays)
+    for k in arrays:
+        np.testing.assert_array_equal(later[k]["comp_dis"], arrays[k]["comp_dis"])
     m = httpx.get(cluster.url + "/metrics").text
     assert 'himo_frames_processed_total{stage="flow"}' in m and 'himo_workers_ready{queue="himo.flow"} 2.0' in m
 

@@ -145,6 +145,26 @@ def test_job_blobs_are_counted_against_the_budget_and_released_per_item(store):
     assert store.get_blob("shared") is None
 
 
+def test_a_kept_input_outlives_the_job_and_a_later_upload_does_not_shorten_it(store):
+    """The input of a result stored as arrays is encoded with it at download: kept as long as the
+    result, whatever the job's release, another job's release or a re-upload of the same bytes."""
+    store.put_blob("in", b"i" * 50, 600)
+    job, _ = store.create_job({**_job(), "items": [{"name": "a", "source": {"blob": "in", "encoding": "x"},
+                                                    "frames": 2, "points": 10, "digest": "da"}]}, 600)
+    jid = job["id"]
+    assert not store.keep_blob(jid, "no-such-blob", 5000)
+    assert store.keep_blob(jid, "in", 5000)
+    store.release_blobs(jid)  # the item ended: a kept input is not released
+    other, _ = store.create_job({**_job(), "items": job["items"]}, 600)
+    store.put_blob("in", b"i" * 50, 60)  # the same bytes again, with a short TTL
+    store.release_blobs(other["id"])
+    if isinstance(store, RedisStore):
+        assert store.r.ttl("himo:blob:in") > 4000
+    else:
+        assert store._blobs["in"][1] - time.monotonic() > 4000
+    assert store.get_blob("in") == b"i" * 50
+
+
 def test_no_blob_is_added_to_a_finished_job(store):
     job, _ = store.create_job(_job(), 600)
     store.set_state(job["id"], "cancelled", finished_at=time.time())

@@ -62,7 +62,7 @@ def build_router(settings: Settings) -> APIRouter:
         job, created = await accept_upload(request, svc, KIND_SYNC, params, body, enc)
         job = await _wait_done(svc, job["id"], wait)
         if job is not None and job["state"] in TERMINAL:
-            return await result_response(svc, job, 0)
+            return await result_response(svc, job, 0, source=body)  # the input in hand: no second read
         return accepted(request, job, True)
 
     return router
