@@ -102,6 +102,13 @@ class Store:
     # encoded with it at download): no longer released by the job, its TTL raised to ``ttl_s``
     # (never shortened); False when the blob does not exist
     def keep_blob(self, job_id: str, key: str, ttl_s: int) -> bool: raise NotImplementedError
+    # an upload written while it is being validated: ``stage_blob`` returns a token,
+    # ``commit_blob`` makes it blob ``key`` (never shortening the life of one that exists: same
+    # content), ``discard_blob`` drops it (a rejected upload leaves nothing, and no other job's blob
+    # of the same bytes is touched)
+    def stage_blob(self, data: bytes, ttl_s: int) -> str: raise NotImplementedError
+    def commit_blob(self, token: str, key: str, ttl_s: int) -> None: raise NotImplementedError
+    def discard_blob(self, token: str) -> None: raise NotImplementedError
     def job_blob_bytes(self, job_id: str) -> int: raise NotImplementedError
     # stage leases: one execution of (job, item, stage) at a time; ("run", attempts) | ("busy", ms
     # left) | ("done", 0) | ("gone", 0)
@@ -290,6 +297,15 @@ end
 return 1
 """
 
+_COMMIT_BLOB = """
+local old = redis.call('TTL', KEYS[2])
+redis.call('RENAME', KEYS[1], KEYS[2])
+local ttl = tonumber(ARGV[1])
+if old > ttl then ttl = old end
+redis.call('EXPIRE', KEYS[2], ttl)
+return 1
+"""
+
 # a plain write of a blob that exists already (the same content: keys are content addresses)
 # never shortens its life (a kept input re-uploaded by a later request)
 class RedisStore(Store):
@@ -309,6 +325,7 @@ class RedisStore(Store):
         self._claim_blob = self.r.register_script(_CLAIM_BLOB)
         self._release = self.r.register_script(_RELEASE)
         self._keep_blob = self.r.register_script(_KEEP_BLOB)
+        self._commit_blob = self.r.register_script(_COMMIT_BLOB)
 
     @staticmethod
     def _blob_keys(job_id: str, key: str) -> list[str]:
@@ -369,6 +386,17 @@ class RedisStore(Store):
 
     def get_blob(self, key):
         return self.r.get(f"himo:blob:{key}")
+
+    def stage_blob(self, data, ttl_s):
+        token = uuid.uuid4().hex
+        self.r.set(f"himo:blobstage:upload:{token}", data, ex=max(1, int(ttl_s)))
+        return token
+
+    def commit_blob(self, token, key, ttl_s):
+        self._commit_blob(keys=[f"himo:blobstage:upload:{token}", f"himo:blob:{key}"], args=[int(ttl_s)])
+
+    def discard_blob(self, token):
+        self.r.delete(f"himo:blobstage:upload:{token}")
 
     def keep_blob(self, job_id, key, ttl_s):
         return bool(self._keep_blob(keys=[f"himo:jobblobs:{job_id}", f"himo:blob:{key}", f"himo:blobrefs:{key}"],
@@ -554,6 +582,7 @@ class MemoryStore(Store):
 
     def __init__(self) -> None:
         self._lock = threading.RLock()
+        self._staged: dict[str, bytes] = {}
         self._blobs: dict[str, tuple[bytes, float]] = {}
         self._jobs: dict[str, tuple[dict, float]] = {}
         self._idem: dict[str, str] = {}
@@ -677,6 +706,20 @@ class MemoryStore(Store):
             old = self._blobs.get(key)
             until = time.monotonic() + ttl_s
             self._blobs[key] = (bytes(data), max(until, old[1]) if old else until)
+
+    def stage_blob(self, data, ttl_s):
+        token = uuid.uuid4().hex
+        with self._lock:
+            self._staged[token] = bytes(data)
+        return token
+
+    def commit_blob(self, token, key, ttl_s):
+        with self._lock:
+            self.put_blob(key, self._staged.pop(token), ttl_s)
+
+    def discard_blob(self, token):
+        with self._lock:
+            self._staged.pop(token, None)
 
     def keep_blob(self, job_id, key, ttl_s):
         with self._lock:

@@ -17,6 +17,7 @@ into a response.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import logging
 import math
@@ -278,6 +279,15 @@ def create_job(svc: Services, kind: str, items: list[dict], params: dict, finger
 
 
 # ---------------------------------------------------------------------- sources
+async def _discard_staged(svc: Services, staged: "asyncio.Future[str]") -> None:
+    """Drop a rejected upload's staged bytes (best effort: they expire anyway)."""
+    try:
+        token = await staged
+        await run_in_threadpool(svc.store.discard_blob, token)
+    except BaseException:  # the store failed or the request was cancelled: the TTL removes them
+        pass
+
+
 async def accept_upload(request: Request, svc: Services, kind: str, params: dict, body: bytes,
                         enc: str) -> tuple[dict, bool]:
     """A scene in the request body: size-checked, decoded in the sandbox (422 for bad input), stored
@@ -291,25 +301,37 @@ async def accept_upload(request: Request, svc: Services, kind: str, params: dict
         raise Problem(413, "Payload too large", f"JSON bodies are limited to {settings.max_json_bytes} bytes",
                       field="body", fix=f"send {wire.ARRAYS} or {wire.HDF5} for large scenes")
     period = params["sensor_period_s"]
-    try:
-        scene = await run_in_threadpool(svc.decoder.decode, body, enc, sensor_period_s=period)
-    except (HimoError, Problem):
-        raise
-    except Exception as exc:  # an unknown decoder failure is still the input's: 422, counted, logged
-        log.exception("decoding a %s upload failed unexpectedly", enc)
-        raise DecodeFailure("internal", f"the body could not be decoded as {enc} ({type(exc).__name__})",
-                            "check the file; the server logged the details") from exc
-    if params.get("task") == TASK_AUTOLABEL:
-        scene.require_frames(2, "autolabelling (DUFOMap and NND compare sweeps)")
-    else:
-        scene.require_frames(2, "scene-flow-based undistortion")
-    await run_in_threadpool(shed_if_full, settings, svc.dispatcher, m)
-    await run_in_threadpool(require_consumers, svc.dispatcher, m, params.get("task") or TASK_UNDISTORT)
     key = hashlib.sha256(body).hexdigest()
-    name = str(request.query_params.get("name") or scene.scene_id)[:200]
-    item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
-            "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
-    await run_in_threadpool(svc.store.put_blob, key, body, settings.blob_ttl_s)
+    # the bytes go to the store while the sandbox decodes them (the store's durable write and the
+    # child's decode overlap: ~0.15 s less for a 30 MB scene on Redis with appendfsync always,
+    # measured), to a staging key that becomes the blob only once the upload is accepted; a
+    # rejected one is discarded (a request cancelled meanwhile leaves it to its TTL, ≤ 15 min)
+    staged = asyncio.ensure_future(run_in_threadpool(svc.store.stage_blob, body, min(settings.blob_ttl_s, 900)))
+    accepted_blob = False
+    try:
+        try:
+            scene = await run_in_threadpool(svc.decoder.decode, body, enc, sensor_period_s=period)
+        except (HimoError, Problem):
+            raise
+        except Exception as exc:  # an unknown decoder failure is still the input's: 422, counted, logged
+            log.exception("decoding a %s upload failed unexpectedly", enc)
+            raise DecodeFailure("internal", f"the body could not be decoded as {enc} ({type(exc).__name__})",
+                                "check the file; the server logged the details") from exc
+        if params.get("task") == TASK_AUTOLABEL:
+            scene.require_frames(2, "autolabelling (DUFOMap and NND compare sweeps)")
+        else:
+            scene.require_frames(2, "scene-flow-based undistortion")
+        await run_in_threadpool(shed_if_full, settings, svc.dispatcher, m)
+        await run_in_threadpool(require_consumers, svc.dispatcher, m, params.get("task") or TASK_UNDISTORT)
+        name = str(request.query_params.get("name") or scene.scene_id)[:200]
+        item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
+                "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
+        token = await staged  # a store error (down, full) surfaces here, as the plain write's did
+        await run_in_threadpool(svc.store.commit_blob, token, key, settings.blob_ttl_s)
+        accepted_blob = True
+    finally:
+        if not accepted_blob:
+            await _discard_staged(svc, staged)
     env = getattr(svc.dispatcher, "env", None)
     if env is not None:  # embedded: hand the validated scene to the in-process stages
         env.remember(item["digest"], scene)

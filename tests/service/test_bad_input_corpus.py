@@ -9,6 +9,7 @@ Tenant isolation is checked in both modes too. The HDF5 cases are those of tests
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -337,6 +338,20 @@ def test_hdf5_that_crashed_the_process_five_rounds_then_good_requests(service, t
                        headers={**A, "Content-Type": wire.HDF5}, params={"sensor_hz": 10})
         assert r.status_code == 422 and r.json()["field"] == "@foo"
         _good_request(service.url)
+
+
+def test_rejected_uploads_leave_nothing_in_the_store(service, tmp_path):
+    """Uploads are written to the store while the sandbox decodes them: a rejected one (422 here)
+    is discarded, no staged key and no blob of its bytes stays behind."""
+    if service.embedded:
+        pytest.skip("the in-memory store: checked by the store contract tests")
+    bad = H5_CASES["array_attr"][0](tmp_path).read_bytes()
+    r = httpx.post(service.url + "/v1/undistort", content=bad, timeout=120,
+                   headers={**A, "Content-Type": wire.HDF5}, params={"sensor_hz": 10})
+    assert r.status_code == 422
+    rc = service.redis.client()
+    assert not rc.exists(f"himo:blob:{hashlib.sha256(bad).hexdigest()}")
+    assert until(lambda: not list(rc.scan_iter("himo:blobstage:*")), 60, "staged uploads discarded")
 
 
 def test_decode_failures_are_counted_in_metrics(service):

@@ -165,6 +165,27 @@ def test_a_kept_input_outlives_the_job_and_a_later_upload_does_not_shorten_it(st
     assert store.get_blob("in") == b"i" * 50
 
 
+def test_a_staged_upload_becomes_the_blob_only_when_committed(store):
+    """Uploads are written while the sandbox decodes them: a discarded one leaves nothing (and
+    never touches a blob of the same bytes another job holds); a committed one is the blob, its
+    life never shortened."""
+    store.put_blob("kept", b"k" * 10, 5000)
+    t = store.stage_blob(b"k" * 10, 60)
+    assert store.get_blob("kept") == b"k" * 10
+    store.discard_blob(t)  # rejected (e.g. 503, queue full): the existing blob stays as it was
+    assert store.get_blob("kept") == b"k" * 10
+    store.commit_blob(store.stage_blob(b"k" * 10, 60), "kept", 60)  # accepted: its life is not shortened
+    t2 = store.stage_blob(b"n" * 7, 60)
+    assert store.get_blob("new") is None  # not visible before the commit
+    store.commit_blob(t2, "new", 300)
+    assert store.get_blob("new") == b"n" * 7
+    if isinstance(store, RedisStore):
+        assert store.r.ttl("himo:blob:kept") > 4000 and 0 < store.r.ttl("himo:blob:new") <= 300
+        assert list(store.r.scan_iter("himo:blobstage:*")) == []
+    else:
+        assert store._blobs["kept"][1] - time.monotonic() > 4000 and not store._staged
+
+
 def test_no_blob_is_added_to_a_finished_job(store):
     job, _ = store.create_job(_job(), 600)
     store.set_state(job["id"], "cancelled", finished_at=time.time())
