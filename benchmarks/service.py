@@ -128,7 +128,9 @@ def main() -> None:
                 c.start_worker("a")
                 c.start_worker("b")
             c.ready(2)
-            post(c.url, unique(small, f"warm-{mode}", wire.ARRAYS), wire.ARRAYS)  # warm-up (imports, first-call caches)
+            with ThreadPoolExecutor(2) as ex:  # warm-up (imports, first-call caches), one per worker
+                list(ex.map(lambda k: post(c.url, unique(small, f"warm-{mode}-{k}", wire.ARRAYS), wire.ARRAYS),
+                            range(2)))
             rt, rtm, lu, lue = [], [], [], []
             for k in range(args.repeats):
                 u, ue = library_time(big)  # interleaved with the REST runs: same machine state

@@ -332,6 +332,12 @@ class RigidFlowEstimator:
         self.last_timings: dict = {}  # the last estimate()'s seconds per step (see estimate)
         self._stats_lock = threading.Lock()
 
+    def warmup(self) -> float:
+        """Load the compiled kernels (from numba's disk cache; compile them if it is cold) with
+        the argument types :meth:`estimate` uses, so that no request pays for it; seconds taken.
+        Services call it when they build the estimator, before they report ready."""
+        return _k.warmup()
+
     def _count(self, key: str, n: int = 1) -> None:
         with self._stats_lock:  # clusters may be estimated on several threads
             self.stats[key] = self.stats.get(key, 0) + n

@@ -187,7 +187,9 @@ async def start_grpc_server(port: int, *, host: str = "0.0.0.0",
         raise ConfigError(f"unknown gRPC server limit(s) {unknown}; valid: {sorted(known)}")
     lim = Limits(**limits)
     lim.check()
-    build_estimator(default_estimator)  # fail fast on a bad default
+    est = build_estimator(default_estimator)  # fail fast on a bad default
+    if callable(getattr(est, "warmup", None)):
+        est.warmup()  # its compiled kernels loaded before the first stream, not by it
     if isinstance(api_keys, (str, bytes)):
         raise ConfigError("api_keys must be a sequence of key strings, not one string")
     keys = tuple(k for k in (api_keys or ()) if k)

@@ -65,7 +65,11 @@ class WorkerEnv:
         key = (name, json.dumps(options or {}, sort_keys=True))
         est = ests.get(key)
         if est is None:
-            est = ests[key] = build_estimator(name, **served_options(self.settings, name, options))
+            est = build_estimator(name, **served_options(self.settings, name, options))
+            warm = getattr(est, "warmup", None)
+            if callable(warm):  # compiled kernels loaded now, not by the first request (~0.4 s)
+                warm()
+            ests[key] = est
             with self._lock:
                 self._loaded.add(name)
         return est
