@@ -94,6 +94,27 @@ def test_undistort_through_celery_equals_library(cluster):
     assert 'himo_frames_processed_total{stage="flow"}' in m and 'himo_workers_ready{queue="himo.flow"} 2.0' in m
 
 
+def test_real_av2_log_through_celery_equals_library(cluster):
+    """The real Argoverse 2 sweeps (two LiDARs, per-point offsets, annotated flow) as an HDF5
+    upload through Redis + 2 Celery workers: the library's result, scored."""
+    from himo_lib.io.av2 import read_av2_log
+    from tests.lib.test_av2 import _need_data
+
+    scene = read_av2_log(_need_data())
+    body = wire.encode_scene(scene, wire.HDF5)
+    r = httpx.post(cluster.url + "/v1/undistort", params={"wait": 300}, content=body,
+                   headers={"content-type": wire.HDF5}, timeout=330)
+    assert r.status_code == 200, r.text
+    arrays, meta = wire.decode_result(r.content, wire.HDF5)
+    lib = undistort_scene(wire.decode_scene(body, wire.HDF5), "rigid")  # the scene as the file holds it
+    for fr in lib.frames:
+        np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+    after = meta["report"]["after"]["reference"]["Total"]["cde"]
+    before = meta["report"]["before"]["reference"]["Total"]["cde"]
+    assert after < 0.5 * before, (after, before)
+
+
 def test_batch_job_of_several_scenes(cluster):
     scenes = [simulate("av2", frames=2, seed=20 + k, column_scale=0.15) for k in range(3)]
     batch = cluster.tmp / "data" / "batch"
