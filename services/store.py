@@ -190,12 +190,17 @@ if redis.call('GET', KEYS[2]) == ARGV[1] then redis.call('DEL', KEYS[2]) end
 return 1
 """
 
-# KEYS: job hash, jobblobs, jobbytes, blob, blobrefs; ARGV: jid, field value "{item}|{kind}", limit,
-# ttl, [data]. put: returns -1 over budget (with the bytes held), -2 job final, 1 ok
+# KEYS: job hash, jobblobs, jobbytes, blob, blobrefs (+ put: the staging key holding the data);
+# ARGV: jid, field value "{item}|{kind}", limit, ttl. put: returns -1 over budget (with the bytes
+# held), -2 job final, -3 the staged data is gone (its TTL passed), 1 ok
 _PUT_BLOB = """
 local st = redis.call('HGET', KEYS[1], 'state')
 if (not st) or st == '"succeeded"' or st == '"failed"' or st == '"cancelled"' then
   redis.call('DEL', KEYS[6]); return {-2, 0}
+end
+if redis.call('EXISTS', KEYS[6]) == 0 then  -- a retried call whose first run renamed it: done
+  if redis.call('EXISTS', KEYS[4]) == 1 then return {1, tonumber(redis.call('GET', KEYS[3]) or '0')} end
+  return {-3, 0}
 end
 local size = redis.call('STRLEN', KEYS[6])
 local used = tonumber(redis.call('GET', KEYS[3]) or '0')
@@ -298,6 +303,7 @@ return 1
 """
 
 _COMMIT_BLOB = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return redis.call('EXISTS', KEYS[2]) end  -- a retry: done
 local old = redis.call('TTL', KEYS[2])
 redis.call('RENAME', KEYS[1], KEYS[2])
 local ttl = tonumber(ARGV[1])
@@ -306,8 +312,6 @@ redis.call('EXPIRE', KEYS[2], ttl)
 return 1
 """
 
-# a plain write of a blob that exists already (the same content: keys are content addresses)
-# never shortens its life (a kept input re-uploaded by a later request)
 class RedisStore(Store):
     kind = "redis"
 
@@ -339,10 +343,15 @@ class RedisStore(Store):
             res = self._put_blob(keys=[*self._blob_keys(job_id, key), staging],
                                  args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s)])
         except Exception:
-            self.r.delete(staging)  # best effort: it expires anyway
+            try:
+                self.r.delete(staging)  # best effort: it expires anyway
+            except Exception:
+                pass
             raise
         if res[0] == -2:
             raise JobFinished(job_id)
+        if res[0] == -3:
+            raise RuntimeError(f"blob {key}: its staged data expired before it was stored; the stage is retried")
         if res[0] == -1:
             raise BlobBudgetExceeded(job_id, int(res[1]), len(data), int(limit))
 
@@ -378,6 +387,8 @@ class RedisStore(Store):
                   args=[token, "1" if done else "0", Fields.stage_done(item, stage), json.dumps(time.time())])
 
     def put_blob(self, key, data, ttl_s):
+        # a blob that exists already (the same content: keys are content addresses) keeps a
+        # longer life it has (a kept input uploaded again by a later request)
         k = f"himo:blob:{key}"
         if self.r.ttl(k) > int(ttl_s):  # kept longer already (same content): keep its life
             self.r.set(k, data, keepttl=True)
@@ -393,7 +404,8 @@ class RedisStore(Store):
         return token
 
     def commit_blob(self, token, key, ttl_s):
-        self._commit_blob(keys=[f"himo:blobstage:upload:{token}", f"himo:blob:{key}"], args=[int(ttl_s)])
+        if not self._commit_blob(keys=[f"himo:blobstage:upload:{token}", f"himo:blob:{key}"], args=[int(ttl_s)]):
+            raise RuntimeError(f"upload {key}: its staged bytes expired before the upload was accepted")
 
     def discard_blob(self, token):
         self.r.delete(f"himo:blobstage:upload:{token}")

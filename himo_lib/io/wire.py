@@ -48,7 +48,8 @@ from ..errors import FormatError, HimoError, InputError
 from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, FrameResult, Scene, SceneResult, _key, _timestamp
 
 __all__ = ["HDF5", "ARRAYS", "JSON", "CONTENT_TYPES", "encoding_for", "decode_scene",
-           "encode_scene", "encode_result", "decode_result", "pack_arrays", "unpack_arrays",
+           "encode_scene", "encode_result", "decode_result", "result_from_bytes", "transcode_result",
+           "pack_arrays", "unpack_arrays",
            "frame_from_arrays", "frame_arrays", "result_frame_arrays", "MAGIC"]
 
 HDF5 = "application/x-hdf5"

@@ -284,7 +284,7 @@ async def _discard_staged(svc: Services, staged: "asyncio.Future[str]") -> None:
     try:
         token = await staged
         await run_in_threadpool(svc.store.discard_blob, token)
-    except BaseException:  # the store failed or the request was cancelled: the TTL removes them
+    except (Exception, asyncio.CancelledError):  # the store failed or the request was cancelled: the TTL removes them
         pass
 
 

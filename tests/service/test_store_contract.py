@@ -240,5 +240,19 @@ def test_redis_blob_writes_leave_no_staging_key_and_keep_their_ttl():
         with pytest.raises(JobFinished):
             s.put_job_blob(job["id"], 0, "late", b"z", 300, 0)
         assert list(s.r.scan_iter("himo:blobstage:*")) == []
+        # a call retried after a timeout (its first run renamed the staged data) is a success
+        job2, _ = s.create_job(_job(), 600)
+        staging = "himo:blobstage:again:1"
+        s.r.set(staging, b"q" * 5)
+        keys = [*s._blob_keys(job2["id"], "again"), staging]
+        for _ in range(2):
+            assert s._put_blob(keys=keys, args=[job2["id"], "0|t", 1000, 300])[0] == 1
+        assert s.get_blob("again") == b"q" * 5 and s.job_blob_bytes(job2["id"]) == 5
+        s.r.set("himo:blobstage:upload:tok", b"u")
+        s.commit_blob("tok", "up", 300)
+        s.commit_blob("tok", "up", 300)  # the retry
+        assert s.get_blob("up") == b"u"
+        with pytest.raises(RuntimeError):
+            s.commit_blob("never-staged", "nothing", 300)
     finally:
         s.r.flushdb()
