@@ -168,6 +168,49 @@ class Cluster:
         if self.redis.proc is not None:
             self.redis.kill()
 
+    def broker_state(self) -> str:
+        """One line on what Redis holds for the workers: the length of each queue, the deliveries
+        in kombu's unacked set (with their age) and the live stage leases. A job-wait that times
+        out reports it, so a lost message (queues empty, nothing unacked) reads differently from a
+        stalled consumer (a message queued that no worker takes) or a stuck stage (a live lease)."""
+        if self.embedded or self.redis.proc is None or self.redis.proc.poll() is not None:
+            return "redis: not running"
+        try:
+            import json
+            import time as _t
+
+            r = self.redis.client()
+            qs = {k.decode(): r.llen(k) for k in r.scan_iter("himo.*") if r.type(k) == b"list"}
+            now = _t.time()
+            unacked = []
+            for tag, ts in r.zrange("unacked_index", 0, -1, withscores=True):
+                raw = r.hget("unacked", tag)
+                msg = json.loads(raw)[0] if raw else {}
+                msg = json.loads(msg) if isinstance(msg, (str, bytes)) else msg
+                task = msg.get("headers", {}).get("task", "?")
+                unacked.append(f"{task} {now - ts:.0f}s")
+            leases = sorted(k.decode().split(":", 2)[-1] for k in r.scan_iter("himo:lease:*"))
+            return f"redis: queues {qs or '{}'}; unacked [{', '.join(unacked)}]; leases {leases}"
+        except Exception as exc:  # a diagnostic must not hide the failure it describes
+            return f"redis: state not readable ({type(exc).__name__}: {exc})"
+
+    def wait_job(self, jid: str, timeout: float = 240) -> dict:
+        """The job once it is terminal; on timeout an AssertionError naming its last record and
+        :meth:`broker_state` (the logs are printed by the tests' failure hook)."""
+        last: dict = {}
+
+        def final():
+            last["job"] = httpx.get(f"{self.url}/v1/jobs/{jid}", timeout=10).json()
+            return last["job"] if last["job"].get("state") in ("succeeded", "failed", "cancelled") else None
+
+        try:
+            return until(final, timeout, f"job {jid}", every=0.2)
+        except AssertionError:
+            j = last.get("job", {})
+            brief = {k: j.get(k) for k in ("state", "stage", "progress", "worker", "updated_at") if k in j}
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for job {jid}: last {brief}; "
+                                 f"{self.broker_state()}") from None
+
     def logs(self, tail: int = 6000) -> str:
         """The end of every log of every process it started (API, workers, redis-server)."""
         files = sorted(self.tmp.glob("*.log")) + sorted((self.tmp / "redis").glob("*.log"))

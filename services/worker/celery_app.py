@@ -81,6 +81,13 @@ def configure(settings: Settings) -> Celery:
                                   # throttle of 10 would make it 10x slower)
                                   "unacked_restore_interval": settings.restore_interval_s,
                                   "unacked_restore_throttle": 1,
+                                  # the sweep holds a lock in Redis for its few milliseconds; a
+                                  # worker SIGKILLed (or Redis killed) while it holds it left it
+                                  # for kombu's 300 s, and no worker redelivered anything until then
+                                  # (seen: the SIGKILL cluster test timed out with the lock set by
+                                  # the killed worker). Restores are WATCH/MULTI transactions, so two
+                                  # sweeps at once cannot restore a task twice: a short lock is safe
+                                  "unacked_mutex_expire": max(5, 3 * settings.restore_interval_s),
                                   "socket_timeout": 5, "socket_connect_timeout": 2,
                                   "retry_on_timeout": True},
         broker_transport="services.worker.celery_app:Transport",
@@ -102,6 +109,15 @@ def configure(settings: Settings) -> Celery:
         # reports up; Celery's default of 4 s kills a child that imports torch on a busy machine
         worker_proc_alive_timeout=180.0,
         broker_heartbeat=0,
+        # no remote-control (pidbox) subscription. Its pub/sub read is the one blocking read in the
+        # consumer's event loop, and redis-py reconnects it transparently: when Redis restarts
+        # while its clients' sockets stay open (a SIGKILL during an AOF rewrite: the rewrite child
+        # holds them until it exits, by when the new Redis answers), the read reconnected to the
+        # new server and waited there for a control message for ever. The consumer never saw the
+        # connection loss and never took another task (reproduced: tests/e2e/test_service_cluster.py,
+        # the Redis-down test). Nothing here uses `celery inspect`/`control`: liveness and readiness
+        # come from the store heartbeats and the consumer watchdog (_ConsumerWatch).
+        worker_enable_remote_control=False,
         include=["services.worker.tasks"],  # the stage tasks, registered when a worker starts
     )
     return app
@@ -125,10 +141,93 @@ def env() -> WorkerEnv:
     return _env
 
 
+class ConsumerWatch:
+    """Whether this worker's Celery consumer still takes work, judged from a pool child.
+
+    A worker whose consumer stops taking tasks still looks alive: its process runs, its child's
+    heartbeat goes on (service-notes §5.1; celery#8030, #10205). With prefetch 1 an attached
+    consumer hands a waiting task to an idle child within a second, so a child that has been idle
+    for ``stall_s`` while every sample of the queues its worker consumes saw a task waiting is
+    looking at a detached consumer. :meth:`sample` says so; the heartbeat thread then restarts the
+    worker (:func:`_restart_worker`). A sample that cannot be taken (Redis down) or that finds the
+    queues empty starts the count again, and so does a running task.
+
+    Deferred tasks (a countdown re-check of a busy stage) are held by the consumer, not left in the
+    queue, so they never count as waiting."""
+
+    def __init__(self, stall_s: float, now: float) -> None:
+        self.stall_s = stall_s
+        self.running = 0
+        self.idle_since = now
+        self.waiting_since: Optional[float] = None
+
+    def task_started(self) -> None:
+        self.running += 1
+
+    def task_ended(self, now: float) -> None:
+        self.running = max(0, self.running - 1)
+        if not self.running:
+            self.idle_since = now
+
+    def sample(self, depths: Optional[dict], now: float) -> Optional[str]:
+        """The evidence of a stall (a sentence) when there is one, else None. ``depths``: queue →
+        tasks waiting, None when they could not be read."""
+        if self.stall_s <= 0 or self.running or not depths or not any(depths.values()):
+            self.waiting_since = None
+            return None
+        if self.waiting_since is None:
+            self.waiting_since = now
+        since = max(self.waiting_since, self.idle_since)
+        if now - since < self.stall_s:
+            return None
+        waiting = ", ".join(f"{q}: {n}" for q, n in sorted(depths.items()) if n)
+        return f"tasks waiting ({waiting}) while this worker has been idle for {now - since:.0f} s"
+
+
+_watch: Optional[ConsumerWatch] = None
+
+
+@signals.task_prerun.connect
+def _task_started(**_):
+    if _watch is not None:
+        _watch.task_started()
+
+
+@signals.task_postrun.connect
+def _task_ended(**_):
+    if _watch is not None:
+        _watch.task_ended(time.monotonic())
+
+
+def _restart_worker(grace_s: float) -> None:
+    """End the Celery worker process this pool child belongs to, so that its supervisor
+    (``himo worker``, :func:`run_worker`) or the pod starts a fresh one: SIGTERM (warm shutdown:
+    nothing runs here), SIGKILL if it is still there after ``grace_s`` (a consumer blocked in a
+    read does not act on SIGTERM), then this child exits too. Tasks are acknowledged late, so
+    nothing the worker held is lost."""
+    import signal
+
+    parent = os.getppid()
+    if parent <= 1:
+        os._exit(75)
+    try:
+        os.kill(parent, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        while time.monotonic() < deadline and os.getppid() == parent:
+            time.sleep(0.5)
+        if os.getppid() == parent:
+            log.error("celery worker %d did not stop within %.0f s; killing it", parent, grace_s)
+            os.kill(parent, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    os._exit(75)
+
+
 @signals.worker_process_init.connect
 def _child_start(**_):
-    """Each pool child: open its own Redis connections, load the estimator, start heartbeats."""
-    global _env
+    """Each pool child: open its own Redis connections, load the estimator, start heartbeats
+    and the consumer watch."""
+    global _env, _watch
     _env = None
     e = env()  # loads the served model (services.models.load_served), once per child
     try:
@@ -140,17 +239,32 @@ def _child_start(**_):
     queues = [q for q in os.environ.get("HIMO_WORKER_QUEUES", ",".join(WORKER_QUEUES)).split(",") if q]
     wid = f"{socket.gethostname()}:{os.getpid()}"
     ready_file = Path(e.settings.worker_ready_file)
+    stall_s = e.settings.consumer_stall_s
+    _watch = watch = ConsumerWatch(stall_s, time.monotonic())
+    period = min(5.0, max(1.0, stall_s / 4)) if stall_s > 0 else 5.0
 
     def beat():
         while True:
+            depths = None
             try:
                 e.store.heartbeat(wid, {"id": wid, "pid": os.getpid(), "queues": queues,
                                         "estimators": e.loaded_estimators, "models": models})
                 if e.settings.estimator in e.loaded_estimators and model_ok:
                     ready_file.touch()
-            except Exception as exc:  # Redis down: keep trying, the probe goes stale meanwhile
+                # judged only when Redis takes writes: out of memory, the consumer may be holding a
+                # popped task while it retries recording it (_QoS.append); a restart would lose it
+                if stall_s > 0:
+                    depths = e.store.queue_depths(queues)
+            except Exception as exc:  # Redis down or full: keep trying, the probe goes stale meanwhile
                 log.warning("heartbeat failed: %s: %s", type(exc).__name__, exc)
-            time.sleep(5)
+            stalled = watch.sample(depths, time.monotonic())
+            if stalled:
+                # not ready from now on (no heartbeat, no touch), then a fresh Celery process
+                log.error("the Celery consumer of this worker takes no tasks: %s (HIMO_CONSUMER_STALL_S=%d); "
+                          "restarting the worker", stalled, stall_s)
+                _restart_worker(grace_s=min(30.0, max(5.0, float(stall_s))))
+                return
+            time.sleep(period)
 
     threading.Thread(target=beat, name="himo-heartbeat", daemon=True).start()
 

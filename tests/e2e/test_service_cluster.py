@@ -9,6 +9,8 @@ SIGKILLed mid-job → the job completes on the other worker with one result; Red
 from __future__ import annotations
 
 import hashlib
+import os
+import signal
 
 import httpx
 import numpy as np
@@ -18,7 +20,7 @@ from himo_lib.io import wire
 from himo_lib.io.h5 import write_scene
 from himo_lib.pipeline import undistort_scene
 from himo_lib.sim import simulate
-from services.devcluster import REDIS, Cluster, descendants, until
+from services.devcluster import REDIS, Cluster, child_pid, descendants, until
 
 pytestmark = pytest.mark.slow
 if REDIS is None:
@@ -55,11 +57,6 @@ def cluster(tmp_path_factory):
         yield c
     finally:
         c.stop()
-
-
-def _wait_job(url: str, jid: str, timeout: float = 180) -> dict:
-    return until(lambda: (lambda j: j if j["state"] in ("succeeded", "failed", "cancelled") else None)(
-        httpx.get(f"{url}/v1/jobs/{jid}", timeout=10).json()), timeout, f"job {jid}", every=0.2)
 
 
 def test_readyz_reports_redis_and_workers(cluster):
@@ -125,7 +122,7 @@ def test_batch_job_of_several_scenes(cluster):
     assert r.status_code == 202, r.text
     again = httpx.post(cluster.url + "/v1/jobs", json={"source": str(batch)}, headers={"idempotency-key": "batch-1"})
     assert again.status_code == 200 and again.json()["id"] == r.json()["id"]
-    j = _wait_job(cluster.url, r.json()["id"])
+    j = cluster.wait_job(r.json()["id"], timeout=180)
     assert j["state"] == "succeeded", j
     assert j["progress"]["items_done"] == 3 and j["progress"]["frames_done"] == 6
     for k, s in enumerate(scenes):
@@ -147,7 +144,7 @@ def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
                 if any(victim.endswith(f":{d}") for d in descendants(p.pid)))
     cluster.kill_worker(name)
     survivor = next(iter(cluster.workers))
-    j = _wait_job(cluster.url, jid, timeout=240)
+    j = cluster.wait_job(jid, timeout=240)
     assert j["state"] == "succeeded", (j, cluster.logs())
     assert j["items"][0]["attempts"]["flow"] == 2  # redelivered exactly once
     assert j["progress"]["items_done"] == 1  # one result, counted once
@@ -197,7 +194,7 @@ def test_python_client_and_himo_submit(cluster, tmp_path):
 
 def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
     """service-notes test 11: Redis dies with one job mid-stage and others queued; once it is
-    back every accepted job completes, once."""
+    back every accepted job completes, once (also when it dies during an AOF rewrite)."""
     scenes = [simulate("av2", frames=4, seed=45, column_scale=0.8)]  # the one mid-flow
     scenes += [simulate("av2", frames=3, seed=40 + k, column_scale=0.4) for k in range(3)]
     ids = []
@@ -209,6 +206,10 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
         if len(ids) == 1:
             until(lambda: (lambda j: j["stage"] == "flow" and j["progress"]["frames_done"] >= 1)(
                 httpx.get(f"{cluster.url}/v1/jobs/{ids[0]}").json()), 120, "first job mid-flow", every=0.1)
+    # killed during an AOF rewrite: the rewrite child holds the clients' sockets until it exits, so
+    # the workers see the connection drop only once the new Redis answers. Their consumers used to
+    # reconnect their remote-control read to it and wait there for ever (taking no task again)
+    assert "rewriting" in cluster.redis.cli("bgrewriteaof")
     cluster.redis.kill()  # appendfsync always: everything acknowledged is on disk
     r = until(lambda: (lambda r: r if r.status_code == 503 else None)(httpx.get(cluster.url + "/readyz", timeout=10)),
               5, "readyz to fail")  # readiness is cached for 1 s
@@ -221,13 +222,48 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
     cluster.redis.start()
     until(lambda: httpx.get(cluster.url + "/readyz").status_code == 200, 60, "ready again", every=0.5)
     for jid, s in zip(ids, scenes):
-        j = _wait_job(cluster.url, jid, timeout=240)
+        j = cluster.wait_job(jid, timeout=240)
         assert j["state"] == "succeeded", j
         assert j["progress"]["items_done"] == 1
         arrays, _ = wire.decode_result(httpx.get(f"{cluster.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
         for fr in undistort_scene(s, "rigid").frames:
             np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
 
+
+
+def test_a_worker_whose_consumer_takes_no_tasks_restarts_itself(tmp_path):
+    """service-notes §5.1: a worker whose consumer stops consuming still looks alive (celery#8030).
+    The Celery process is frozen (SIGSTOP: its pool child and heartbeat run on) and a job waits in
+    the queue; the child sees tasks waiting while it idles, the worker is killed and started again
+    by its supervisor, and the job completes, equal to the library."""
+    c = Cluster(tmp_path, env={**ENV, "HIMO_CONSUMER_STALL_S": "5"})
+    c.redis.start()
+    c.start_api()
+    sup = c.start_worker("frozen")
+    frozen = -1
+    try:
+        c.ready(1)
+        frozen = child_pid(sup.pid)  # himo worker (supervisor) → the Celery worker process
+        assert frozen > 0
+        os.kill(frozen, signal.SIGSTOP)
+        scene = simulate("av2", frames=2, seed=71, column_scale=0.1)
+        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
+                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        assert r.status_code == 202, r.text
+        j = c.wait_job(r.json()["id"], timeout=240)
+        assert j["state"] == "succeeded", j
+        arrays, _ = wire.decode_result(httpx.get(f"{c.url}/v1/jobs/{j['id']}/result").content, wire.ARRAYS)
+        for fr in undistort_scene(scene, "rigid").frames:
+            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        log = (tmp_path / "worker-frozen.log").read_text()
+        assert "takes no tasks: tasks waiting (himo.cpu: 1)" in log, log[-3000:]
+        assert child_pid(sup.pid) not in (frozen, -1)  # a fresh Celery process under the same supervisor
+    finally:
+        try:
+            os.kill(frozen, signal.SIGCONT)
+        except (ProcessLookupError, OSError):
+            pass
+        c.stop()
 
 
 def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
@@ -241,7 +277,7 @@ def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
         big = simulate("av2", frames=6, seed=60)  # flow takes several seconds here
         r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(big, wire.ARRAYS),
                        headers={"content-type": wire.ARRAYS}, timeout=30)
-        j = _wait_job(c.url, r.json()["id"], timeout=120)
+        j = c.wait_job(r.json()["id"], timeout=120)
         assert j["state"] == "failed" and j["error"]["code"] == "timeout", j
         assert "time limit" in j["error"]["problem"]
         # the worker goes on: a job far inside the limit on any machine load (`none` flow)

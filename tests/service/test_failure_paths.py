@@ -62,8 +62,7 @@ def _job(c: Cluster, jid: str) -> dict:
 
 
 def _wait_job(c: Cluster, jid: str, timeout: float = 240) -> dict:
-    return until(lambda: (lambda j: j if j["state"] in FINAL else None)(_job(c, jid)), timeout, f"job {jid}",
-                 every=0.3)
+    return c.wait_job(jid, timeout)  # on timeout: the last record and what Redis holds
 
 
 @pytest.fixture(scope="module")

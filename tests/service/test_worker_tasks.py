@@ -28,3 +28,37 @@ def test_a_worker_consumes_every_queue_unless_told(monkeypatch):
     assert consumed_queues() == ("himo.cpu", "himo.flow", "himo.autolabel")
     monkeypatch.setenv("HIMO_WORKER_QUEUES", "himo.flow")
     assert consumed_queues() == ("himo.flow",)
+
+
+def test_the_consumer_watch_needs_idle_time_and_waiting_tasks_throughout():
+    """services.worker.celery_app.ConsumerWatch on hand-fed samples (stall after 10 s): it speaks
+    only when the child has idled for 10 s *and* every sample over those 10 s saw a task waiting;
+    a running task, an empty queue or an unreadable Redis starts the count again."""
+    from services.worker.celery_app import ConsumerWatch
+
+    w = ConsumerWatch(10, now=0.0)
+    waiting, empty = {"himo.cpu": 2, "himo.flow": 0}, {"himo.cpu": 0, "himo.flow": 0}
+    assert w.sample(waiting, 5.0) is None  # waiting since 5
+    assert w.sample(waiting, 14.0) is None  # 9 s < 10
+    said = w.sample(waiting, 15.0)
+    assert said is not None and "himo.cpu: 2" in said and "himo.flow" not in said and "10 s" in said
+
+    w = ConsumerWatch(10, now=0.0)
+    w.sample(waiting, 1.0)
+    w.task_started()
+    assert w.sample(waiting, 12.0) is None  # busy: nothing to judge
+    w.task_ended(13.0)
+    assert w.sample(waiting, 20.0) is None  # idle 7 s; waiting seen again from 20 only
+    assert w.sample(waiting, 29.0) is None
+    assert w.sample(waiting, 30.0) is not None
+
+    w = ConsumerWatch(10, now=0.0)
+    w.sample(waiting, 1.0)
+    assert w.sample(empty, 6.0) is None  # the queue drained: the consumer took them
+    assert w.sample(waiting, 7.0) is None
+    assert w.sample(None, 12.0) is None  # Redis unreadable: no judgement, count restarts
+    assert w.sample(waiting, 13.0) is None and w.sample(waiting, 22.0) is None
+    assert w.sample(waiting, 23.0) is not None
+
+    off = ConsumerWatch(0, now=0.0)  # HIMO_CONSUMER_STALL_S=0
+    assert all(off.sample(waiting, t) is None for t in (1.0, 100.0, 1e6))
