@@ -233,9 +233,12 @@ def test_redis_down_503_and_nothing_accepted_is_lost(cluster):
 
 def test_a_worker_whose_consumer_takes_no_tasks_restarts_itself(tmp_path):
     """service-notes §5.1: a worker whose consumer stops consuming still looks alive (celery#8030).
-    The Celery process is frozen (SIGSTOP: its pool child and heartbeat run on) and a job waits in
-    the queue; the child sees tasks waiting while it idles, the worker is killed and started again
-    by its supervisor, and the job completes, equal to the library."""
+    The Celery process is frozen (SIGSTOP) while its pool child runs a job, and a second job is
+    queued; the child finishes the first, then sees the second waiting while it idles: the worker
+    is killed and started again by its supervisor, and both jobs complete, equal to the library.
+
+    (Frozen while the child runs a task, because only then has the consumer no BRPOP pending: a
+    consumer frozen idle has one, and Redis hands the next task to that frozen socket.)"""
     c = Cluster(tmp_path, env={**ENV, "HIMO_CONSUMER_STALL_S": "5"})
     c.redis.start()
     c.start_api()
@@ -243,18 +246,23 @@ def test_a_worker_whose_consumer_takes_no_tasks_restarts_itself(tmp_path):
     frozen = -1
     try:
         c.ready(1)
+        scenes = [simulate("av2", frames=3, seed=71, column_scale=0.5), simulate("av2", frames=2, seed=72, column_scale=0.1)]
+        post = lambda s: httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(s, wire.ARRAYS),  # noqa: E731
+                                    headers={"content-type": wire.ARRAYS}, timeout=30)
+        first = post(scenes[0]).json()["id"]
+        until(lambda: httpx.get(f"{c.url}/v1/jobs/{first}").json()["stage"] == "flow", 120, "first job running",
+              every=0.05)
         frozen = child_pid(sup.pid)  # himo worker (supervisor) → the Celery worker process
         assert frozen > 0
         os.kill(frozen, signal.SIGSTOP)
-        scene = simulate("av2", frames=2, seed=71, column_scale=0.1)
-        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
-                       headers={"content-type": wire.ARRAYS}, timeout=30)
+        r = post(scenes[1])
         assert r.status_code == 202, r.text
-        j = c.wait_job(r.json()["id"], timeout=240)
-        assert j["state"] == "succeeded", j
-        arrays, _ = wire.decode_result(httpx.get(f"{c.url}/v1/jobs/{j['id']}/result").content, wire.ARRAYS)
-        for fr in undistort_scene(scene, "rigid").frames:
-            np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        for jid, scene in ((first, scenes[0]), (r.json()["id"], scenes[1])):
+            j = c.wait_job(jid, timeout=240)
+            assert j["state"] == "succeeded", j
+            arrays, _ = wire.decode_result(httpx.get(f"{c.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+            for fr in undistort_scene(scene, "rigid").frames:
+                np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
         log = (tmp_path / "worker-frozen.log").read_text()
         assert "takes no tasks: tasks waiting (himo.cpu: 1)" in log, log[-3000:]
         assert child_pid(sup.pid) not in (frozen, -1)  # a fresh Celery process under the same supervisor

@@ -62,3 +62,35 @@ def test_the_consumer_watch_needs_idle_time_and_waiting_tasks_throughout():
 
     off = ConsumerWatch(0, now=0.0)  # HIMO_CONSUMER_STALL_S=0
     assert all(off.sample(waiting, t) is None for t in (1.0, 100.0, 1e6))
+
+
+def test_kombu_takes_the_short_sweep_lock_and_no_remote_control(tmp_path):
+    """The unacked-sweep lock reaches kombu's channel as 3 restore intervals (kombu ignores unknown
+    transport options silently, so this reads the channel itself): a worker SIGKILLed while
+    holding it blocks redelivery for seconds, not kombu's 300 s. And the worker holds no
+    remote-control subscription (its pub/sub read hung after a Redis restart)."""
+    import pytest
+
+    from services.config import Settings
+    from services.devcluster import REDIS, Redis
+    from services.worker import celery_app
+    from services.worker.celery_app import app, configure
+
+    if REDIS is None:
+        pytest.skip("redis-server not installed")
+    r = Redis(tmp_path)
+    r.start()
+    before = celery_app._settings
+    try:
+        configure(Settings(redis_url=r.url, restore_interval_s=2))
+        assert app.conf.worker_enable_remote_control is False
+        with app.connection_for_write() as conn:
+            ch = conn.default_channel
+            assert ch.unacked_mutex_expire == 6
+            assert ch.unacked_restore_interval == 2 and ch.unacked_restore_throttle == 1
+    finally:
+        r.kill()
+        if before is not None:  # the process-wide app as the other tests found it
+            configure(before)
+        else:
+            celery_app._settings = None
