@@ -21,6 +21,7 @@ HIMO_VISIBILITY_TIMEOUT_S      7200            Redis redelivery of unacked tasks
 HIMO_ALLOW_SHORT_VISIBILITY    0               1 = allow a visibility timeout <= a time limit (tests' fast redelivery)
 HIMO_RESTORE_INTERVAL_S        10              how often workers sweep for unacked tasks to redeliver
 HIMO_CONSUMER_STALL_S          60              a worker idle this long while its queues hold tasks restarts its Celery process (0 = never)
+HIMO_RECONCILE_INTERVAL_S      60              API: how often to look for accepted items no task will run (sent again after 2 looks; 0 = never)
 HIMO_FUSE_STAGES               1               a worker runs the next stage itself when it consumes its queue
 HIMO_EMBEDDED_WORKERS          2               embedded mode: job threads
 HIMO_MAX_QUEUED                256             jobs waiting before new ones get 503 + Retry-After
@@ -127,6 +128,9 @@ class Settings:
     #: holds tasks concludes that the Celery consumer no longer takes work and restarts that worker
     #: (services.worker.celery_app.ConsumerWatch); 0 disables the check
     consumer_stall_s: int = 60
+    #: HIMO_RECONCILE_INTERVAL_S: the API's pass over active jobs that re-sends an item no queued
+    #: or unacknowledged task names and no stage runs (services.worker.dispatch.Reconciler); 0: off
+    reconcile_interval_s: int = 60
     embedded_workers: int = 2
     max_queued: int = 256
     wait_max_s: float = 600.0
@@ -172,6 +176,7 @@ class Settings:
                 visibility_timeout_s=_int("HIMO_VISIBILITY_TIMEOUT_S", cls.visibility_timeout_s),
                 restore_interval_s=_int("HIMO_RESTORE_INTERVAL_S", cls.restore_interval_s),
                 consumer_stall_s=_int("HIMO_CONSUMER_STALL_S", cls.consumer_stall_s),
+                reconcile_interval_s=_int("HIMO_RECONCILE_INTERVAL_S", cls.reconcile_interval_s),
                 embedded_workers=_int("HIMO_EMBEDDED_WORKERS", cls.embedded_workers),
                 max_queued=_int("HIMO_MAX_QUEUED", cls.max_queued),
                 wait_max_s=_float("HIMO_WAIT_MAX_S", cls.wait_max_s),
@@ -278,7 +283,7 @@ class Settings:
 #: the smallest usable value of each numeric setting
 _MINIMUM = {"max_body_bytes": 1, "max_json_bytes": 1, "blob_ttl_s": 1, "result_ttl_s": 1, "max_attempts": 1,
             "task_time_limit_s": 1, "autolabel_time_limit_s": 0, "visibility_timeout_s": 1,
-            "restore_interval_s": 1, "consumer_stall_s": 0, "embedded_workers": 1, "max_queued": 1, "wait_max_s": 0.0,
+            "restore_interval_s": 1, "consumer_stall_s": 0, "reconcile_interval_s": 0, "embedded_workers": 1, "max_queued": 1, "wait_max_s": 0.0,
             "rate_per_key": 0.0, "rate_burst": 1, "max_active_per_key": 0, "max_blob_bytes_per_job": 1,
             "decode_timeout_s": 0.001, "decode_memory_bytes": 1 << 20, "header_timeout_s": 0.001}
 

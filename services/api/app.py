@@ -95,6 +95,8 @@ def create_app(settings: Optional[Settings] = None, *, grpc_port: Optional[int] 
                                                   session_redis_url=settings.grpc_session_url())
             st.grpc = grpc_handle
             log.info("gRPC listening on %s:%s", grpc_host, grpc_handle.port)
+        if hasattr(dispatcher, "start_reconciler"):  # Celery mode: re-send items whose task was lost
+            dispatcher.start_reconciler()
         log.info("himo API ready (%s mode, store=%s)", dispatcher.mode, store.kind)
         try:
             yield

@@ -90,7 +90,8 @@ class _StoreCollector:
                     "frames_processed_total": ("himo_frames_processed", "frames through a stage", ["stage"]),
                     "points_processed_total": ("himo_points_processed", "points through a stage", ["stage"]),
                     "dead_letter_total": ("himo_dead_letter", "inputs quarantined", ["stage"]),
-                    "task_redeliveries_total": ("himo_task_redeliveries", "stage re-executions", ["stage"])}
+                    "task_redeliveries_total": ("himo_task_redeliveries", "stage re-executions", ["stage"]),
+                    "reconciled_total": ("himo_reconciled", "items whose lost task was sent again", ["stage"])}
         fams = {k: CounterMetricFamily(n, h, labels=lbl) for k, (n, h, lbl) in counters.items()}
         hist: dict[str, dict] = {}
         for field, v in stats.items():

@@ -274,6 +274,48 @@ def test_a_worker_whose_consumer_takes_no_tasks_restarts_itself(tmp_path):
         c.stop()
 
 
+def _reconciled(url: str) -> float:
+    m = [ln for ln in httpx.get(url + "/metrics", timeout=10).text.splitlines()
+         if ln.startswith('himo_reconciled_total{stage="ground"}')]
+    return float(m[0].split()[-1]) if m else 0.0
+
+
+def test_an_accepted_item_whose_task_was_lost_is_sent_again(tmp_path):
+    """No accepted job is lost, also when its task is: kombu pops a task before it records it as
+    unacknowledged, and a worker that dies in between takes it along (here: the task is popped
+    off the queue by hand, with no worker running). The API's reconciler finds an active item
+    that no queued or unacknowledged task names and no stage runs, twice, and sends it again;
+    a job whose task merely waits in the queue is never re-sent. Both complete once."""
+    c = Cluster(tmp_path, env={**ENV, "HIMO_RECONCILE_INTERVAL_S": "1"})
+    c.redis.start()
+    c.start_api()
+    try:
+        scenes = [simulate("av2", frames=2, seed=81 + k, column_scale=0.1) for k in range(2)]
+        ids = []
+        for s in scenes:
+            r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(s, wire.ARRAYS),
+                           headers={"content-type": wire.ARRAYS}, timeout=30)
+            assert r.status_code == 202, r.text
+            ids.append(r.json()["id"])
+        red = c.redis.client()
+        assert red.llen("himo.cpu") == 2
+        red.rpop("himo.cpu")  # the first job's task (LPUSH in, BRPOP out): gone, as with a dead consumer
+        until(lambda: _reconciled(c.url) >= 1, 120, "the lost task sent again", every=0.3)
+        assert "sending it again" in (tmp_path / "api.log").read_text()
+        c.start_worker("late")
+        c.ready(1)
+        for jid, s in zip(ids, scenes):
+            j = c.wait_job(jid, timeout=240)
+            assert j["state"] == "succeeded", j
+            assert j["items"][0]["attempts"]["ground"] == 1, j  # the lost task never ran, the re-sent one once
+            arrays, _ = wire.decode_result(httpx.get(f"{c.url}/v1/jobs/{jid}/result").content, wire.ARRAYS)
+            for fr in undistort_scene(s, "rigid").frames:
+                np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
+        assert _reconciled(c.url) == 1  # the job whose task waited in the queue was not re-sent
+    finally:
+        c.stop()
+
+
 def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
     """service-notes test 15: past the soft limit the job fails `timeout`; the worker goes on."""
     c = Cluster(tmp_path, env={**ENV, "HIMO_TASK_TIME_LIMIT_S": "3"})  # soft limit 2 s

@@ -94,3 +94,42 @@ def test_kombu_takes_the_short_sweep_lock_and_no_remote_control(tmp_path):
             configure(before)
         else:
             celery_app._settings = None
+
+
+def test_the_reconciler_reads_the_job_and_item_of_real_kombu_messages(tmp_path):
+    """services.worker.dispatch._message_item on what kombu really writes: a stage task published
+    through Celery (the queue's list entry) and the same message as kombu records it unacknowledged
+    ([message, exchange, routing key]); anything else (an errback, garbage) names no item."""
+    import json
+
+    import pytest
+
+    from services.config import Settings
+    from services.devcluster import REDIS, Redis
+    from services.worker import celery_app
+    from services.worker.celery_app import configure
+    from services.worker.dispatch import _message_item
+    from services.worker.tasks import chain_for, on_error
+
+    if REDIS is None:
+        pytest.skip("redis-server not installed")
+    r = Redis(tmp_path)
+    r.start()
+    before = celery_app._settings
+    try:
+        configure(Settings(redis_url=r.url))
+        chain_for("job-abc", 3).apply_async()
+        on_error.s("job-abc", 3).set(queue="himo.cpu").apply_async(args=({}, None, None))
+        red = r.client()
+        raws = red.lrange("himo.cpu", 0, -1)
+        got = [_message_item(x) for x in raws]
+        assert sorted(got, key=str) == sorted([("job-abc", 3), None], key=str)
+        stage_msg = next(x for x in raws if _message_item(x))
+        assert _message_item(json.dumps([json.loads(stage_msg), "himo.cpu", "himo.cpu"])) == ("job-abc", 3)
+        assert _message_item(b"not json") is None and _message_item(b"{}") is None
+    finally:
+        r.kill()
+        if before is not None:
+            configure(before)
+        else:
+            celery_app._settings = None
