@@ -116,7 +116,7 @@ def configure(settings: Settings) -> Celery:
         # new server and waited there for a control message for ever. The consumer never saw the
         # connection loss and never took another task (reproduced: tests/e2e/test_service_cluster.py,
         # the Redis-down test). Nothing here uses `celery inspect`/`control`: liveness and readiness
-        # come from the store heartbeats and the consumer watchdog (_ConsumerWatch).
+        # come from the store heartbeats and the consumer watch (ConsumerWatch).
         worker_enable_remote_control=False,
         include=["services.worker.tasks"],  # the stage tasks, registered when a worker starts
     )

@@ -1,6 +1,7 @@
 """How the API hands jobs to Celery: one task chain per item (``CeleryDispatcher``), and the choice
-between it and the embedded runner (:func:`make_dispatcher`). The engine (:mod:`services.jobs`)
-knows nothing of Celery; this is the one place the two meet."""
+between it and the embedded runner (:func:`make_dispatcher`), and the :class:`Reconciler` that sends
+again an accepted item whose task was lost. The engine (:mod:`services.jobs`) knows nothing of
+Celery; this is the one place the two meet."""
 
 from __future__ import annotations
 
