@@ -22,6 +22,11 @@ data:
   HIMO_TASK_TIME_LIMIT_S: "240"
   HIMO_VISIBILITY_TIMEOUT_S: "300"
   HIMO_RESTORE_INTERVAL_S: "10"
+  # A worker idle this long while its queues hold tasks restarts its Celery process (its consumer
+  # no longer takes work); the API sends again an accepted item that no queued or unacknowledged
+  # task names and no stage runs, after two looks this far apart (services/README.md).
+  HIMO_CONSUMER_STALL_S: "60"
+  HIMO_RECONCILE_INTERVAL_S: "60"
   HIMO_WORKER_READY_FILE: "/tmp/himo-worker-ready"
   # Slow clients: seconds to send the request headers / between body reads.
   HIMO_HEADER_TIMEOUT_S: "15"
