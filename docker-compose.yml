@@ -19,7 +19,7 @@ services:
     image: redis:7
     # no `ports:` on purpose: only the services of this project reach Redis
     command: ["redis-server", "--appendonly", "yes", "--appendfsync", "always",
-              "--maxmemory", "2gb", "--maxmemory-policy", "noeviction",
+              "--auto-aof-rewrite-min-size", "1gb", "--maxmemory", "2gb", "--maxmemory-policy", "noeviction",
               "--requirepass", "${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}"]
     environment:
       REDISCLI_AUTH: "${HIMO_REDIS_PASSWORD:?set HIMO_REDIS_PASSWORD - see deploy/README.md}"   # redis-cli in the health check

@@ -14,9 +14,19 @@ the body limit and validated before allocation (see :mod:`himo_lib.io.wire`).
 
 Protocol on the child's stdin/stdout (little-endian u64 lengths)::
 
-    request:  len(header) header-json  len(body) body        header = {"encoding", "sensor_period_s"}
+    request:  len(header) header-json  len(body) body        header = {"encoding", "sensor_period_s", "memfd"}
     reply:    status(1 byte: 0 ok, 1 error)  len(payload) payload
               ok -> the scene as ARRAYS bytes; error -> {"type","field","problem","fix"} JSON
+
+Where Linux offers ``memfd_create`` (``"memfd": true``), the bytes do not go through the pipes:
+the parent writes the upload into an anonymous memory file and passes its descriptor over a Unix
+socket (``SCM_RIGHTS``) with ``len(body) = 0``; the child's libhdf5 reads that file through h5py's
+file-object driver (no temporary file, no copy into the child; libhdf5's own path-based driver
+refuses ``/proc/self/fd/N``: it cannot resolve a memory file's real path) and returns an ok payload the
+same way (``len(payload) = 0`` on the pipe, the ARRAYS bytes in a memory file the parent maps and
+decodes in place). For a 30 MB, 5-frame upload this took the sandbox round trip from ~200 ms to
+~110 ms here (``benchmarks/service.py``; the pipes' 64 KiB turns and the copies were the rest).
+Errors are small and always travel on the pipe.
 """
 
 from __future__ import annotations
@@ -26,7 +36,9 @@ import logging
 import os
 import queue
 import select
+import mmap
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -72,13 +84,55 @@ def _read_exact(fd: int, n: int, deadline: float) -> bytes:
     return b"".join(chunks)
 
 
+#: memory files pass the bytes where the platform has them (Linux ≥ 3.17); else the pipes carry them
+MEMFD = hasattr(os, "memfd_create") and hasattr(socket, "send_fds") and sys.platform.startswith("linux")
+
+
+def _memfd_with(parts, name: str) -> int:
+    """An anonymous memory file holding the buffers ``parts`` end to end (its descriptor, at offset 0)."""
+    fd = os.memfd_create(name, os.MFD_CLOEXEC)
+    try:
+        for part in parts:
+            mv, off = memoryview(part).cast("B"), 0
+            while off < len(mv):
+                off += os.write(fd, mv[off:off + (1 << 26)])
+        os.lseek(fd, 0, os.SEEK_SET)  # the receiver shares this offset: it reads from the start
+        return fd
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _recv_fd(sock: socket.socket, deadline: float) -> int:
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise TimeoutError
+    r, _, _ = select.select([sock], [], [], left)
+    if not r:
+        raise TimeoutError
+    msg, fds, _flags, _addr = socket.recv_fds(sock, 16, 4)
+    if not fds:
+        raise EOFError
+    for extra in fds[1:]:  # never expected; never leaked
+        os.close(extra)
+    return fds[0]
+
+
 class _Child:
-    def __init__(self, memory_bytes: int) -> None:
+    def __init__(self, memory_bytes: int, memfd: bool = MEMFD) -> None:
         env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1",
                    HDF5_PLUGIN_PATH="/nonexistent")  # never load filter plugins
-        self.proc = subprocess.Popen([sys.executable, "-m", "services.decode", str(int(memory_bytes))],
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
-                                     start_new_session=True)
+        args = [sys.executable, "-m", "services.decode", str(int(memory_bytes))]
+        self.sock = theirs = None
+        if memfd:
+            self.sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+            args.append(str(theirs.fileno()))
+        try:
+            self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+                                         start_new_session=True, pass_fds=[theirs.fileno()] if theirs else ())
+        finally:
+            if theirs is not None:
+                theirs.close()
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -92,23 +146,44 @@ class _Child:
             self.proc.wait(timeout=10)
         except subprocess.TimeoutExpired:  # pragma: no cover - the kernel reaps it eventually
             pass
-        for s in (self.proc.stdin, self.proc.stdout):
+        for s in (self.proc.stdin, self.proc.stdout, self.sock):
             try:
-                s.close()
+                if s is not None:
+                    s.close()
             except OSError:
                 pass
 
-    def call(self, header: dict, body: bytes, timeout_s: float) -> tuple[int, bytes]:
+    def call(self, header: dict, body: bytes, timeout_s: float) -> tuple[int, bytes | memoryview]:
+        """One decode; an ok payload arrives as bytes, or (memory file) as a read-only view of a map."""
+        deadline = time.monotonic() + timeout_s
+        header = dict(header, memfd=self.sock is not None)
         head = json.dumps(header).encode()
         w = self.proc.stdin
-        w.write(len(head).to_bytes(_U64, "little") + head + len(body).to_bytes(_U64, "little"))
-        w.write(body)
+        if self.sock is not None:
+            fd = _memfd_with([body], "himo-upload")
+            try:
+                socket.send_fds(self.sock, [b"u"], [fd])
+            finally:
+                os.close(fd)  # the child holds its own copy of the descriptor now
+            w.write(len(head).to_bytes(_U64, "little") + head + (0).to_bytes(_U64, "little"))
+        else:
+            w.write(len(head).to_bytes(_U64, "little") + head + len(body).to_bytes(_U64, "little"))
+            w.write(body)
         w.flush()
-        deadline = time.monotonic() + timeout_s
-        fd = self.proc.stdout.fileno()
-        status = _read_exact(fd, 1, deadline)[0]
-        n = int.from_bytes(_read_exact(fd, _U64, deadline), "little")
-        return status, _read_exact(fd, n, deadline)
+        rfd = self.proc.stdout.fileno()
+        status = _read_exact(rfd, 1, deadline)[0]
+        n = int.from_bytes(_read_exact(rfd, _U64, deadline), "little")
+        if status != 0 or self.sock is None:
+            return status, _read_exact(rfd, n, deadline)
+        fd = _recv_fd(self.sock, deadline)  # sent before the reply: already here
+        try:
+            size = os.fstat(fd).st_size
+            if size == 0:
+                raise EOFError
+            m = mmap.mmap(fd, size, prot=mmap.PROT_READ)  # the arrays are views of it (no copy)
+        finally:
+            os.close(fd)
+        return status, memoryview(m)
 
 
 class DecodeSandbox:
@@ -188,12 +263,13 @@ class DecodeSandbox:
 
 
 # ----------------------------------------------------------------------------- the child process
-def _child_main(memory_bytes: int) -> int:  # pragma: no cover - runs in the child (tested end to end)
+def _child_main(memory_bytes: int, sock_fd: int = -1) -> int:  # pragma: no cover - runs in the child (tested end to end)
     import resource
 
     if memory_bytes > 0:
         resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when a child ends
+    sock = socket.socket(fileno=sock_fd) if sock_fd >= 0 else None
     rfd = sys.stdin.buffer
     out = os.fdopen(os.dup(1), "wb")  # the protocol channel; stray prints go to stderr instead
     os.dup2(2, 1)
@@ -204,11 +280,30 @@ def _child_main(memory_bytes: int) -> int:  # pragma: no cover - runs in the chi
             return 0
         header = json.loads(rfd.read(int.from_bytes(raw, "little")))
         body = rfd.read(int.from_bytes(rfd.read(_U64), "little"))
-        fatal = False
+        in_fd = -1
+        if header.get("memfd"):
+            _msg, fds, _f, _a = socket.recv_fds(sock, 16, 4)
+            in_fd = fds[0]
+            for extra in fds[1:]:
+                os.close(extra)
+        fatal, out_fd = False, -1
         try:
-            scene = wire.decode_scene(body, header["encoding"], sensor_period_s=header.get("sensor_period_s"))
+            period = header.get("sensor_period_s")
+            if in_fd >= 0 and wire.encoding_for(header["encoding"]) == wire.HDF5:
+                with os.fdopen(in_fd, "rb", buffering=0, closefd=False) as fobj:  # h5py reads the memory file
+                    scene = wire.decode_hdf5_file(fobj, os.fstat(in_fd).st_size, sensor_period_s=period)
+            else:
+                if in_fd >= 0:
+                    with open(f"/proc/self/fd/{in_fd}", "rb") as f:
+                        body = f.read()
+                scene = wire.decode_scene(body, header["encoding"], sensor_period_s=period)
             del body
-            status, payload = 0, wire.encode_scene(scene, wire.ARRAYS)
+            if in_fd >= 0:  # the arrays straight into a memory file; the pipe says only "ok"
+                out_fd = _memfd_with(wire.encode_scene_parts(scene), "himo-decoded")
+                socket.send_fds(sock, [b"d"], [out_fd])
+                status, payload = 0, b""
+            else:
+                status, payload = 0, wire.encode_scene(scene, wire.ARRAYS)
             del scene
         except HimoError as exc:
             status = 1
@@ -229,6 +324,10 @@ def _child_main(memory_bytes: int) -> int:  # pragma: no cover - runs in the chi
             payload = json.dumps({"type": "internal", "field": "body",
                                   "problem": f"the file could not be decoded ({type(exc).__name__})",
                                   "fix": "check the file with h5dump/h5py; re-export it with h5py"}).encode()
+        finally:
+            for fd in (in_fd, out_fd):
+                if fd >= 0:
+                    os.close(fd)
         out.write(bytes([status]) + len(payload).to_bytes(_U64, "little") + payload)
         out.flush()
         if fatal:
@@ -236,4 +335,5 @@ def _child_main(memory_bytes: int) -> int:  # pragma: no cover - runs in the chi
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(_child_main(int(sys.argv[1]) if len(sys.argv) > 1 else 0))
+    sys.exit(_child_main(int(sys.argv[1]) if len(sys.argv) > 1 else 0,
+                         int(sys.argv[2]) if len(sys.argv) > 2 else -1))

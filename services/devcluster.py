@@ -43,6 +43,7 @@ class Redis:
         log = open(self.dir / "redis.log", "a")
         self.proc = subprocess.Popen([REDIS, "--port", str(self.port), "--bind", "127.0.0.1", "--dir", str(self.dir),
                                       "--appendonly", "yes", "--appendfsync", "always", "--save", "",
+                                      "--auto-aof-rewrite-min-size", "1gb",
                                       "--maxmemory-policy", "noeviction", "--logfile", ""],
                                      stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
         until(lambda: self.cli("ping") == "PONG", 60, "redis up")

@@ -77,7 +77,7 @@ spec:
           # $(HIMO_REDIS_PASSWORD) is expanded by the kubelet from env below; Redis replaces its
           # process title, so the password does not show in `ps`.
           args: ["redis-server", "--appendonly", "yes", "--appendfsync", "always",
-                 "--maxmemory", "2gb", "--maxmemory-policy", "noeviction", "--dir", "/data",
+                 "--auto-aof-rewrite-min-size", "1gb", "--maxmemory", "2gb", "--maxmemory-policy", "noeviction", "--dir", "/data",
                  "--requirepass", "$(HIMO_REDIS_PASSWORD)"]
           env:
             - name: HIMO_REDIS_PASSWORD

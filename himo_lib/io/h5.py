@@ -245,23 +245,36 @@ def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
         FormatError: not an HDF5 file, truncated, or frames not keyed by integers.
         InputError: a frame violates the frame model (names the group and dataset).
     """
-    h5py = _h5py()
     path = Path(path)
     if not path.is_file():
         raise InputError(str(path), "file does not exist")
+    return _read_scene(path, str(path), path.stat().st_size, path.stem, sensor_period_s, with_gt, max_read_bytes)
+
+
+def read_scene_fileobj(fobj, size: int, *, label: str = "upload", sensor_period_s: Optional[float] = None,
+                       max_read_bytes: Optional[int] = -1) -> Scene:
+    """:func:`read_scene` of an open binary file object of ``size`` bytes (``io.BytesIO`` of an
+    upload, or an unbuffered ``FileIO`` of a memory file): libhdf5 reads it through h5py's
+    file-object driver, no temporary file; errors name ``label`` where they would name the path."""
+    return _read_scene(fobj, label, int(size), label, sensor_period_s, True, max_read_bytes)
+
+
+def _read_scene(src, label: str, size: int, stem: str, sensor_period_s: Optional[float], with_gt: bool,
+                max_read_bytes: Optional[int]) -> Scene:
+    h5py = _h5py()
     try:
-        f = h5py.File(path, "r")
+        f = h5py.File(src, "r")
     except Exception as exc:
-        raise FormatError(str(path), f"is not a readable HDF5 file ({exc})",
+        raise FormatError(label, f"is not a readable HDF5 file ({exc})",
                           "send an OpenSceneFlow .h5 scene; check the upload is complete") from exc
     if max_read_bytes == -1:
-        max_read_bytes = max(MIN_READ_BUDGET, MAX_EXPANSION * path.stat().st_size)
+        max_read_bytes = max(MIN_READ_BUDGET, MAX_EXPANSION * size)
     with f:
         check_file(f, budget=max_read_bytes)
         attrs = _scalar_attrs(f)
         keys = _frame_keys(f)
         if not keys:
-            raise FormatError(str(path), "has no frame groups",
+            raise FormatError(label, "has no frame groups",
                               "each frame must be a top-level group named by its timestamp")
         frames = []
         for key in keys:
@@ -307,8 +320,8 @@ def read_scene(path: str | os.PathLike, *, sensor_period_s: Optional[float] = No
         raise InputError("sensor_period_s", "cannot be inferred: the file has no 'sensor_period_s' "
                          "attribute and its frame keys are not nanosecond timestamps",
                          "pass the sensor rate (e.g. --sensor-hz 10)")
-    attrs.setdefault("source", str(path))
-    return Scene(frames=tuple(frames), sensor_period_s=float(period), scene_id=path.stem, attrs=attrs)
+    attrs.setdefault("source", label)
+    return Scene(frames=tuple(frames), sensor_period_s=float(period), scene_id=stem, attrs=attrs)
 
 
 def _write_frame(g, frame: Frame) -> None:

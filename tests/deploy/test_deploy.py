@@ -394,7 +394,7 @@ def _devcluster_redis_argv() -> list[str]:
     as an argv of "--opt", "value" pairs read from its source (each must appear with one value only)."""
     src = (ROOT / "services" / "devcluster.py").read_text()
     argv = []
-    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy"):
+    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy", "--auto-aof-rewrite-min-size"):
         values = set(re.findall(r'"' + opt + r'"\s*,\s*"([^"]*)"', src))
         assert len(values) == 1, f"services/devcluster.py: cannot tell its Redis {opt} ({values or 'none'})"
         argv += [opt, values.pop()]
@@ -741,7 +741,7 @@ def test_deployed_redis_durability_matches_the_recovery_tests():
     tested = _devcluster_redis_argv()
     deployed = {"compose": _compose()["services"]["redis"]["command"],
                 "k8s": _container(_find("StatefulSet", "redis"), "redis")["args"]}
-    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy"):
+    for opt in ("--appendonly", "--appendfsync", "--maxmemory-policy", "--auto-aof-rewrite-min-size"):
         for where, argv in deployed.items():
             assert _flag(argv, opt) == _flag(tested, opt), f"{where}: {opt} differs from services/devcluster.py"
     assert _flag(tested, "--appendfsync") == "always", "the recovery tests no longer fsync every write: revisit"

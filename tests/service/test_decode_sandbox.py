@@ -60,10 +60,13 @@ def test_overrunning_the_deadline_kills_the_child_and_the_next_upload_works(sand
 
 
 def test_memory_limit_is_a_clean_422_and_the_child_is_replaced():
-    n = 2_000_000
+    # the decoded scene alone (3 × 4M points × ~17 bytes ≈ 200 MB) is more than the child has left
+    # under its 300 MB address space once Python, NumPy and h5py are loaded (~150 MB): the body
+    # itself no longer counts, it reaches the child as a memory file that h5py reads in place
+    n = 4_000_000
     rng = np.random.default_rng(0)
     frames = tuple(Frame.build(timestamp_ns=i * 100_000_000, points=rng.uniform(-50, 50, (n, 3)).astype(np.float32),
-                               lidar_dt_s=np.zeros(n, np.float32), world_T_ego=np.eye(4)) for i in range(2))
+                               lidar_dt_s=np.zeros(n, np.float32), world_T_ego=np.eye(4)) for i in range(3))
     big = wire.encode_scene(Scene(frames=frames, sensor_period_s=0.1), wire.HDF5)
     small = wire.encode_scene(moving_car_scene(), wire.HDF5)
     sb = DecodeSandbox(1, timeout_s=120, memory_bytes=300 << 20)
@@ -85,3 +88,26 @@ def test_a_killed_child_is_replaced(sandbox):
     child.proc.wait(10)
     sandbox._idle.put(child)
     assert len(sandbox.decode(data, wire.HDF5)) == 2
+
+
+@pytest.mark.parametrize("memfd", [True, False], ids=["memory-file", "pipes"])
+def test_both_transports_give_the_same_scene_and_the_same_errors(memfd, tmp_path):
+    """The memory-file transport (Linux) and the pipes (elsewhere) answer alike, ok and error."""
+    from services import decode
+
+    if memfd and not decode.MEMFD:
+        pytest.skip("this platform has no memfd_create / SCM_RIGHTS")
+    child = decode._Child(2 << 30, memfd=memfd)
+    try:
+        data = wire.encode_scene(moving_car_scene(), wire.HDF5)
+        for _ in range(2):  # the child serves one request after another on either transport
+            status, payload = child.call({"encoding": wire.HDF5, "sensor_period_s": None}, data, 120)
+            assert status == 0
+            _same(wire.decode_scene(payload, wire.ARRAYS), wire.decode_scene(data, wire.HDF5))
+        status, payload = child.call({"encoding": wire.HDF5, "sensor_period_s": 0.1},
+                                     _external_storage(tmp_path).read_bytes(), 120)
+        assert status == 1 and "external storage" in payload.decode()
+        status, payload = child.call({"encoding": wire.HDF5, "sensor_period_s": None}, b"not hdf5 at all", 120)
+        assert status == 1 and b"bad signature" in payload
+    finally:
+        child.kill()
