@@ -16,7 +16,7 @@ from typing import Callable, Mapping, Optional, Sequence, Union
 
 from .compensation import compensate_points
 from .estimators import DEFAULT_ESTIMATOR, Estimator, build_estimator, window
-from .estimators.base import FlowEstimate
+from .estimators.base import FlowEstimate, neighbour_stride
 from .types import Frame, FrameResult, Scene, SceneResult
 
 __all__ = ["undistort_scene", "undistort_frame", "estimate_flows", "compensate_frame", "compensate_scene",
@@ -50,9 +50,10 @@ def estimate_flows(scene: Scene, estimator: Estimator, *,
     (cancellation, a deadline) stops the loop before the next frame and propagates.
     """
     out = []
+    stride = neighbour_stride(estimator, scene.sensor_period_s)
     for i in (range(len(scene)) if frames is None else frames):
         t0 = time.perf_counter()
-        est = estimator.estimate(window(scene, i))
+        est = estimator.estimate(window(scene, i, stride))
         ff = FrameFlow(i, est, time.perf_counter() - t0)
         out.append(ff)
         if on_frame is not None:

@@ -17,7 +17,8 @@ from ..motion import next_T_cur
 from ..geometry import relative_pose
 from ..types import Frame, Scene
 
-__all__ = ["FrameWindow", "FlowEstimate", "ObjectMotions", "Estimator", "CarriesState", "window"]
+__all__ = ["FrameWindow", "FlowEstimate", "ObjectMotions", "Estimator", "CarriesState", "window",
+           "neighbour_stride"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,11 +110,25 @@ class CarriesState(Protocol):
         ...
 
 
-def window(scene: Scene, index: int) -> FrameWindow:
-    """The window of frame ``index`` of ``scene``."""
+def window(scene: Scene, index: int, stride: int = 1) -> FrameWindow:
+    """The window of frame ``index`` of ``scene``: its neighbours ``stride`` frames away (nearer at
+    the scene's ends), so that an estimator can ask for neighbours a minimum time apart at high
+    frame rates (:func:`neighbour_stride`). ``stride=1`` is the paper's (t−1, t, t+1)."""
     frames = scene.frames
-    prev = frames[index - 1] if index > 0 else None
-    nxt = frames[index + 1] if index + 1 < len(frames) else None
+    stride = max(1, int(stride))
+    prev = frames[max(0, index - stride)] if index > 0 else None
+    j = min(len(frames) - 1, index + stride)
+    nxt = frames[j] if j > index else None
     cur_T_prev = relative_pose(prev.world_T_ego, frames[index].world_T_ego) if prev is not None else None
-    return FrameWindow(cur=frames[index], prev=prev, next=nxt, next_T_cur=next_T_cur(scene, index),
+    fwd = next_T_cur(scene, index)
+    for k in range(index + 1, j):  # ego(j) <- ego(t): the steps composed, as next_T_cur takes each
+        fwd = next_T_cur(scene, k) @ fwd
+    return FrameWindow(cur=frames[index], prev=prev, next=nxt, next_T_cur=fwd,
                        cur_T_prev=cur_T_prev, sensor_period_s=scene.sensor_period_s, index=index)
+
+
+def neighbour_stride(estimator, sensor_period_s: float) -> int:
+    """How many frames apart ``estimator`` wants its neighbours at this sensor period: its
+    ``neighbour_stride(period)`` when it has one (``rigid`` with ``min_baseline_s``), else 1."""
+    f = getattr(estimator, "neighbour_stride", None)
+    return max(1, int(f(sensor_period_s))) if callable(f) else 1

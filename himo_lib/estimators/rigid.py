@@ -70,6 +70,15 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     −85/−89 % → −89/−93 %, highway a little better; still true at 5 cm range noise (31 of 6,851
     added points were road). The real AV2 log with its ground withheld: 66 points, no change
     (real cars stand on wheels, not on their whole length; the simulator's boxes reach the road).
+15. **Neighbours ~0.1 s apart** (``min_baseline_s``, :meth:`RigidFlowEstimator.neighbour_stride`):
+    the paper's window compares adjacent sweeps, 0.1 s apart at 10 Hz. At 20 Hz a 4.5 m/s car
+    moves 0.22 m between adjacent sweeps, below ``inlier_m``, so "static" explains it as well as
+    its motion and it stays uncorrected; the scene loop (:func:`himo_lib.pipeline.estimate_flows`)
+    therefore hands this estimator t±2 at 15–20 Hz (t±3 at 25–30 Hz), and the motion priors come
+    from that t−s frame. 20 Hz simulation, 3 seeds × 4 scenes: urban CDE −49…−89 % → −77…−94 %,
+    highway unchanged or better, ~20 % more time in cities (more movers found); 10 Hz and below:
+    bit for bit the same. The scale of the flow is unaffected: neighbours' real time offsets
+    enter the votes, scores and ICP (step 4), and the flow is reported over one period T.
 
 Speed (issue 10: ≤ 1 s/frame end to end at ~120k points on 2 CPU cores; docs/RESULTS.md "Speed"):
 the inner loops — the exact score of step 5, the ICP of steps 6/8, gated nearest neighbours, the
@@ -85,6 +94,7 @@ their results put back in the single-thread order, so the output is the same bit
 from __future__ import annotations
 
 import logging
+import math
 import os
 import threading
 import time
@@ -184,6 +194,13 @@ class RigidConfig:
     #: (tests). 1 = all on the calling thread: a worker given one core uses one
     threads: int = 2
     seed: int = 0
+    #: neighbour frames about this far apart in time (t±s with s = round(min_baseline_s / T), at
+    #: least 1; 0 = the adjacent ones). At 10 Hz and below nothing changes; at 20 Hz it takes t±2,
+    #: so that a slow mover's motion between the frames compared exceeds ``inlier_m`` (4.5 m/s:
+    #: 0.22 m in 0.05 s, 0.45 m in 0.1 s): 20 Hz urban CDE −49 % → −88 % (truck rig, seed 3),
+    #: no 20 Hz row worse (docs/RESULTS.md). Streams do the same: a centred result waits for t+s
+    #: (docs/grpc.md "Modes")
+    min_baseline_s: float = 0.1
 
     def __post_init__(self) -> None:
         """Every number finite and not negative; sizes, counts and rates that divide or bound a
@@ -198,6 +215,9 @@ class RigidConfig:
                                   f"(default {f.default})")
         if self.threads > _MAX_THREADS:
             raise ConfigError(f"rigid: option threads={self.threads} must be at most {_MAX_THREADS}")
+        if self.min_baseline_s > 0.5:
+            raise ConfigError(f"rigid: option min_baseline_s={self.min_baseline_s} must be at most 0.5 s "
+                              "(neighbours farther apart leave too little of a moving object in common)")
         if self.min_speed_mps >= self.max_speed_mps:
             raise ConfigError(f"rigid: min_speed_mps={self.min_speed_mps} must be below "
                               f"max_speed_mps={self.max_speed_mps}")
@@ -328,9 +348,16 @@ class RigidFlowEstimator:
         self.cfg = cfg
         self.name = name
         self._cache: OrderedDict[int, _FrameData] = OrderedDict()
+        self._stride_seen = 1
         self.stats = {"clusters": 0, "estimated": 0, "moving": 0}
         self.last_timings: dict = {}  # the last estimate()'s seconds per step (see estimate)
         self._stats_lock = threading.Lock()
+
+    def neighbour_stride(self, sensor_period_s: float) -> int:
+        """Frames between t and the neighbours it is compared with (``min_baseline_s``): 1 at
+        10 Hz and below, 2 at 15–20 Hz, 3 at 25–30 Hz."""
+        b = self.cfg.min_baseline_s
+        return max(1, int(math.floor(b / sensor_period_s + 0.5))) if b > 0 and sensor_period_s > 0 else 1
 
     def warmup(self) -> float:
         """Load the compiled kernels (from numba's disk cache; compile them if it is cold) with
@@ -370,7 +397,9 @@ class RigidFlowEstimator:
                           tree=cKDTree(pts), labels=self._clusters(pts), index=index, low=low,
                           threads=cfg.threads)
         self._cache[id(frame)] = data
-        while len(self._cache) > 4:
+        # frame t−s (its objects are t's priors) was last used by the job of t−s, as its frame t;
+        # the s − 1 jobs since then used at most 3s − 2 other frames (estimate() touches t−s first)
+        while len(self._cache) > max(4, 3 * self._stride_seen):
             self._cache.popitem(last=False)
         return data
 
@@ -408,6 +437,9 @@ class RigidFlowEstimator:
         cfg = self.cfg
         cur = window.cur
         T = window.sensor_period_s
+        self._stride_seen = max(self._stride_seen, self.neighbour_stride(T))
+        if window.prev is not None and id(window.prev) in self._cache:  # its objects: the priors; kept
+            self._cache.move_to_end(id(window.prev))                   # while cur and next come in
         residual = np.zeros((cur.num_points, 3), np.float32)
         dynamic = np.zeros(cur.num_points, bool)
         t_start = time.perf_counter()

@@ -261,7 +261,10 @@ class HimoServicer(himo_pb2_grpc.HimoServicer):
                 s, results={job.seq: res.SerializeToString()},
                 carry={job.seq: carry} if carry is not None else None,
                 counters={"highest_result": job.seq, "n_results": s.n_results + 1},
-                drop_frames_below=min(s.scheduled_upto, job.seq), drop_carry_below=job.seq)
+                # kept: the frames from the next job's previous neighbour on, and the estimator's
+                # state after each of the last s results (frame t's priors come from frame t−s)
+                drop_frames_below=min(s.scheduled_upto, job.seq) + 1 - s.stride,
+                drop_carry_below=job.seq + 1 - s.stride)
         except Abort as exc:
             s.error = exc
 

@@ -28,6 +28,7 @@ import grpc
 
 from himo_lib.errors import ConfigError, InputError
 from himo_lib.estimators import REGISTRY
+from himo_lib.estimators.base import neighbour_stride
 from himo_lib.types import SWEEP_TOLERANCE, Frame
 
 from ..models import OptionRefused, build_served, request_options
@@ -45,7 +46,8 @@ SESSION_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 
 @dataclasses.dataclass
 class Job:
-    """One frame to compute: ``frames`` is its window (t-1, t[, t+1]), ``index`` where t is in it."""
+    """One frame to compute: ``frames`` are the frames its window spans, in order (t−s … t[+s],
+    s = the session's :attr:`Session.stride`), ``index`` where t is in them."""
 
     seq: int
     frames: tuple[Frame, ...]
@@ -82,8 +84,12 @@ class Session:
         self.frame_flows: dict = {}  # frame key → Frame.flow, for estimator 'file' (dropped once estimated)
         self.estimator = build_served(estimator_name, options=self.options, frame_flows=self.frame_flows)
         self.period = period
+        #: frames between t and the neighbours its window compares it with: the estimator's own
+        #: choice for this rate, as the library's scene loop takes it (rigid: 2 at 15–20 Hz, else 1),
+        #: so that a stream's result t equals ``undistort_scene`` frame t at every rate
+        self.stride = neighbour_stride(self.estimator, period)
         self.rig = rig
-        self.credit = credit
+        self.credit = max(int(credit), self.stride + 1)  # centred: t is answered once t+s is in
         self.frames: dict[int, Frame] = {}  # context: last frames still needed by a window
         self.received_at: dict[int, float] = {}
         self.highest_received = -1
@@ -189,9 +195,9 @@ class Session:
         self.highest_received = seq
         self.n_frames += 1
         if self.mode == pb.MODE_CAUSAL:
-            self._schedule(seq, with_next=False)
-        elif seq - 1 in self.frames and self.scheduled_upto < seq - 1:
-            self._schedule(seq - 1, with_next=True)
+            self._schedule(seq)
+        elif seq - self.stride in self.frames and self.scheduled_upto < seq - self.stride:
+            self._schedule(seq - self.stride)  # its next neighbour, t+s, is in
         self._prune()
 
     def close_input(self, att: Attachment) -> None:
@@ -199,24 +205,34 @@ class Session:
         if self.input_done:
             return
         self.input_done = True
-        if self.highest_received >= 0 and self.scheduled_upto < self.highest_received:
-            self._schedule(self.highest_received, with_next=False)
+        for seq in range(self.scheduled_upto + 1, self.highest_received + 1):  # the last s frames
+            self._schedule(seq)
         self._prune()
 
     # --- scheduling ----------------------------------------------------------------------
-    def _schedule(self, seq: int, with_next: bool) -> None:
-        prev = seq - 1 if seq - 1 in self.frames else -1
-        nxt = seq + 1 if with_next else -1
-        seqs = [s for s in (prev, seq, nxt) if s >= 0]
-        job = Job(seq=seq, frames=tuple(self.frames[s] for s in seqs), index=seqs.index(seq),
-                   prev_seq=prev, next_seq=nxt, ready_at=time.perf_counter())
+    def job_for(self, seq: int, ready_at: float) -> Job:
+        """Frame ``seq``'s job: the frames from its previous neighbour (t−s, nearer at the start)
+        to its next (t+s in centred mode, nearer at the end; none in causal mode), every frame
+        between included (the library composes the ego motion to t+s step by step), so that
+        ``undistort_frame`` on them equals the whole scene's frame t (docs/grpc.md "Modes")."""
+        lo = max(0, seq - self.stride)
+        hi = min(self.highest_received, seq + self.stride) if self.mode == pb.MODE_CENTRED else seq
+        seqs = list(range(lo, hi + 1))
+        missing = [q for q in seqs if q not in self.frames]
+        if missing:
+            raise RuntimeError(f"session {self.sid!r}: frames {missing} of job {seq} are not held")
+        return Job(seq=seq, frames=tuple(self.frames[q] for q in seqs), index=seq - lo,
+                   prev_seq=lo if seq > 0 else -1, next_seq=hi if hi > seq else -1, ready_at=ready_at)
+
+    def _schedule(self, seq: int) -> None:
+        job = self.job_for(seq, time.perf_counter())
         self.scheduled_upto = seq
         self.busy += 1
         self.jobs.put_nowait(job)
 
     def _prune(self) -> None:
-        # the next job needs frame scheduled_upto (as t-1) and everything after it
-        keep_from = self.scheduled_upto
+        # the next job (scheduled_upto + 1) needs its previous neighbour, s frames back, and on
+        keep_from = self.scheduled_upto + 1 - self.stride
         for s in [s for s in self.frames if s < keep_from]:
             del self.frames[s]
 

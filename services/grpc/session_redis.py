@@ -41,7 +41,7 @@ from typing import Optional
 from himo_lib.estimators.base import CarriesState
 
 from .chunks import decode_frame_bytes
-from .session import Job, Session
+from .session import Session
 from .wire import pb
 
 __all__ = ["RedisSessions", "Snapshot", "session_from_snapshot", "Fenced", "KEPT"]
@@ -257,17 +257,12 @@ def session_from_snapshot(sid: str, snap: Snapshot, attach_credit: Optional[int]
     for seq in range(s.acked + 1, s.highest_received + 1):
         s.received_at[seq] = now  # server_s of a resumed frame counts from the takeover
     last = s.highest_result
-    if last >= 0 and last in snap.carry and last in s.frames and isinstance(s.estimator, CarriesState):
-        s.estimator.restore_state(s.frames[last], snap.carry[last])
-    for seq in range(last + 1, s.scheduled_upto + 1):
-        with_next = s.mode == pb.MODE_CENTRED and seq < s.highest_received
-        seqs = [q for q in (seq - 1, seq, seq + 1 if with_next else -1) if q >= 0]
-        missing = [q for q in seqs if q not in s.frames]
-        if missing:
-            raise RuntimeError(f"session {sid!r}: frames {missing} of job {seq} are not in Redis")
-        s.jobs.put_nowait(Job(seq=seq, frames=tuple(s.frames[q] for q in seqs), index=seqs.index(seq),
-                              prev_seq=seq - 1 if seq >= 1 else -1, next_seq=seq + 1 if with_next else -1,
-                              ready_at=now))
+    if isinstance(s.estimator, CarriesState):  # the state after each of the last s results, in order:
+        for q in range(max(0, last - s.stride + 1), last + 1):  # frame t's priors come from t−s
+            if q in snap.carry and q in s.frames:
+                s.estimator.restore_state(s.frames[q], snap.carry[q])
+    for seq in range(last + 1, s.scheduled_upto + 1):  # the window each was scheduled with
+        s.jobs.put_nowait(s.job_for(seq, now))
         s.busy += 1
     s._prune()
     return s

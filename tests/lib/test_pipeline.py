@@ -63,3 +63,71 @@ def test_the_composition_equals_undistort_scene(rotation_aware):
     alone = compensate_frame(scene.frames[0], one, scene.sensor_period_s, rotation_aware=rotation_aware)
     np.testing.assert_array_equal(alone.comp_dis, ref.frames[0].comp_dis)
     assert np.abs(ref.frames[0].comp_dis).max() > 0.1  # the object was moved: not a trivial test
+
+
+# --------------------------------------------------------------------------- neighbour stride
+class _Strided(_Recording):
+    """Records each window's (prev, cur, next) keys; asks for neighbours ``stride`` frames away."""
+
+    def __init__(self, stride):
+        super().__init__()
+        self.stride, self.windows = stride, []
+
+    def neighbour_stride(self, period):
+        return self.stride
+
+    def estimate(self, win):
+        self.windows.append(tuple(None if f is None else f.key for f in (win.prev, win.cur, win.next)))
+        return super().estimate(win)
+
+
+def test_a_strided_estimator_gets_neighbours_that_far_apart_nearer_at_the_ends():
+    scene = rigid_object_scene((12.0, 0.0), n_frames=6)
+    k = [f.key for f in scene.frames]
+    est = _Strided(2)
+    estimate_flows(scene, est)
+    assert est.windows == [(None, k[0], k[2]), (k[0], k[1], k[3]), (k[0], k[2], k[4]), (k[1], k[3], k[5]),
+                           (k[2], k[4], k[5]), (k[3], k[5], None)]
+    one = _Strided(1)
+    estimate_flows(scene, one)
+    assert one.windows == [(k[i - 1] if i else None, k[i], k[i + 1] if i < 5 else None) for i in range(6)]
+
+
+@pytest.mark.parametrize("with_ego_motion", [True, False])
+def test_a_strided_window_composes_the_ego_motion_to_its_neighbour(with_ego_motion):
+    from himo_lib.geometry import relative_pose
+    from himo_lib.types import Scene
+
+    scene = rigid_object_scene((12.0, 0.0), n_frames=5)
+    if not with_ego_motion:
+        scene = Scene(frames=tuple(f.with_(ego_next_T_ego=None) for f in scene.frames),
+                      sensor_period_s=scene.sensor_period_s)
+    w = window(scene, 1, stride=3)
+    assert w.next is scene.frames[4] and w.prev is scene.frames[0]
+    want = relative_pose(scene.frames[1].world_T_ego, scene.frames[4].world_T_ego)
+    np.testing.assert_allclose(w.next_T_cur, want, atol=1e-9)
+    np.testing.assert_allclose(w.cur_T_prev, relative_pose(scene.frames[0].world_T_ego,
+                                                           scene.frames[1].world_T_ego), atol=1e-9)
+    w1 = window(scene, 1)  # stride 1 is the paper's window, unchanged
+    assert w1.prev is scene.frames[0] and w1.next is scene.frames[2]
+
+
+def test_rigid_compares_frames_about_0_1_s_apart_and_adjacent_ones_at_10_hz_and_below():
+    est = build_estimator("rigid")
+    assert [est.neighbour_stride(1 / hz) for hz in (5, 10, 12.5, 15, 20, 30)] == [1, 1, 1, 2, 2, 3]
+    assert build_estimator("rigid", min_baseline_s=0).neighbour_stride(0.05) == 1
+    from himo_lib.errors import ConfigError
+    with pytest.raises(ConfigError, match="min_baseline_s"):
+        build_estimator("rigid", min_baseline_s=2.0)
+
+
+def test_rigid_at_20_hz_on_strided_windows_equals_its_estimates_of_those_windows():
+    """The loop hands rigid the t±2 windows; each frame's flow is what rigid gives that window."""
+    from himo_lib.estimators.base import window as win_of
+
+    scene = rigid_object_scene((6.0, 0.0), n_frames=5, period=0.05)
+    got = estimate_flows(scene, build_estimator("rigid"))
+    ref = build_estimator("rigid")
+    for ff in got:
+        want = ref.estimate(win_of(scene, ff.index, stride=2))
+        np.testing.assert_array_equal(ff.estimate.residual_flow, want.residual_flow)

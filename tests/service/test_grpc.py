@@ -163,6 +163,23 @@ def test_stream_matches_library_rigid(target, scene, mode):
 
 
 @pytest.mark.parametrize("mode", ["centred", "causal"])
+def test_a_20_hz_stream_compares_frames_two_apart_as_the_library_does(target, mode):
+    """At 20 Hz rigid compares t with t±2 (min_baseline_s): a centred result waits for t+2, and
+    every result equals the library's on the whole (centred) or truncated (causal) scene."""
+    scene = simulate("av2", frames=7, seed=1, sensor_hz=20.0, column_scale=0.02)
+    assert build_estimator("rigid").neighbour_stride(scene.sensor_period_s) == 2
+    items = list(client.stream_scene(scene, target, mode=mode, estimator="rigid", chunk_bytes=64 * 1024))
+    assert [i.seq for i in items] == list(range(7))
+    ref = _centred_reference(scene, "rigid") if mode == "centred" else _causal_reference(scene, "rigid")
+    for it, r in zip(items, ref):
+        _assert_equal(it.result, r)
+    if mode == "centred":
+        assert [(i.prev_seq, i.next_seq) for i in items] == [(-1, 2), (0, 3), (0, 4), (1, 5), (2, 6), (3, 6), (4, -1)]
+    else:
+        assert [(i.prev_seq, i.next_seq) for i in items] == [(-1, -1), (0, -1)] + [(t - 2, -1) for t in range(2, 7)]
+
+
+@pytest.mark.parametrize("mode", ["centred", "causal"])
 def test_stream_gt_chunked_realtime(target, scene, mode):
     """Tiny chunks with crc32, paced at 20x the sensor rate; the oracle is exact."""
     short = Scene(frames=scene.frames[:8], sensor_period_s=scene.sensor_period_s)

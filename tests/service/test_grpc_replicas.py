@@ -132,9 +132,18 @@ def replicas():
         print(r.logs())
 
 
+_SCENES: dict[float, Scene] = {}
+
+
+def _scene_at(hz: float) -> Scene:
+    if hz not in _SCENES:
+        _SCENES[hz] = simulate("av2", frames=8, seed=1, scenario="urban", column_scale=0.02, sensor_hz=hz)
+    return _SCENES[hz]
+
+
 @pytest.fixture(scope="module")
 def scene() -> Scene:
-    return simulate("av2", frames=8, seed=1, scenario="urban", column_scale=0.02)
+    return _scene_at(10.0)
 
 
 def _assert_equal(got, ref, what: str) -> None:
@@ -152,8 +161,12 @@ def _reference(scene: Scene, mode: str) -> list:
             for t in range(len(scene))]
 
 
-@pytest.mark.parametrize("mode,cut", [("centred", "kill"), ("causal", "kill"), ("centred", "drain")])
-def test_a_stream_cut_from_one_replica_resumes_on_another(replicas, scene, mode, cut):
+@pytest.mark.parametrize("mode,cut,hz", [("centred", "kill", 10.0), ("causal", "kill", 10.0), ("centred", "drain", 10.0),
+                                         # rigid compares t with t±2 at 20 Hz: the new replica
+                                         # needs two frames back and the state after two results
+                                         ("centred", "kill", 20.0), ("causal", "kill", 20.0)])
+def test_a_stream_cut_from_one_replica_resumes_on_another(replicas, mode, cut, hz):
+    scene = _scene_at(hz)
     a, b = replicas("replica-A"), replicas("replica-B")
     want = _reference(scene, mode)
     cut_after = 2
