@@ -27,10 +27,11 @@ class FrameWindow:
 
     Attributes:
         cur: frame t.
-        prev: frame t−1 or None (first frame).
-        next: frame t+1 or None (last frame).
-        next_T_cur: (4, 4) float64 ego(t+1) ← ego(t); extrapolated on the last frame.
-        cur_T_prev: (4, 4) float64 ego(t) ← ego(t−1), or None on the first frame.
+        prev: frame t−1 or None (first frame); t−s when the estimator asks for neighbours s frames
+            apart (:func:`neighbour_stride`; nearer at the scene's start).
+        next: frame t+1 (or t+s, nearer at the end) or None (last frame).
+        next_T_cur: (4, 4) float64 ego(next) ← ego(t); extrapolated on the last frame.
+        cur_T_prev: (4, 4) float64 ego(t) ← ego(prev), or None on the first frame.
         sensor_period_s: T_sensor, seconds.
         index: t within the scene.
     """
