@@ -13,7 +13,8 @@ Two parts, one run (all processes real, on loopback, on this machine):
 3. **Scaling** (``--throughput-scenes N``, 0 = skip): N distinct scenes posted at once to Redis +
    1 Celery worker, then to Redis + 2 workers (each worker one process with
    ``HIMO_ESTIMATOR_OPTIONS=threads=1``, one core each, so the two runs get the same CPU per
-   worker); frames/s over the wall time and the ratio 2 workers ÷ 1 worker (target ≥ 1.7).
+   worker); frames/s over the wall time and the ratio 2 workers ÷ 1 worker (target ≥ 1.7),
+   the median over ``--throughput-rounds`` rounds that alternate 1 and 2 workers.
 
     python benchmarks/service.py [--repeats 3] [--markdown docs/RESULTS.md]
 """
@@ -101,6 +102,8 @@ def main() -> None:
                     help="scenes posted at once for the 1- vs 2-worker scaling (0 = skip)")
     ap.add_argument("--throughput-frames", type=int, default=3)
     ap.add_argument("--throughput-scale", type=float, default=0.5, help="column scale of those scenes")
+    ap.add_argument("--throughput-rounds", type=int, default=3,
+                    help="rounds of 1 then 2 workers; the ratio is the median of the rounds' ratios")
     args = ap.parse_args()
     clients = [int(c) for c in args.clients.split(",")]
 
@@ -155,29 +158,37 @@ def main() -> None:
         finally:
             c.stop()
 
-    rows_tp = []
+    rows_tp, pairs = [], []
     if args.throughput_scenes > 0:
         mid = simulate("truck", frames=args.throughput_frames, seed=2, column_scale=args.throughput_scale)
         mpts = int(np.mean([f.num_points for f in mid.frames]))
+        walls: dict[int, list[float]] = {1: [], 2: []}
+        # rounds alternate 1 and 2 workers (a fresh cluster each), and the ratio is the median of
+        # the rounds' paired ratios: one timing per worker count swung the ratio from 1.5 to 2.5
+        for rnd in range(args.throughput_rounds):
+            for nw in (1, 2):
+                c = Cluster(tmp / f"tp{nw}-{rnd}", env={"HIMO_ESTIMATOR": "rigid", "HIMO_ESTIMATOR_OPTIONS": "threads=1"})
+                try:
+                    c.redis.start()
+                    c.start_api()
+                    for w in range(nw):
+                        c.start_worker("ab"[w])
+                    c.ready(nw)
+                    post(c.url, unique(small, f"warm-tp{nw}-{rnd}", wire.ARRAYS), wire.ARRAYS)
+                    bodies = [unique(mid, f"tp{nw}-{rnd}-{k}", wire.ARRAYS) for k in range(args.throughput_scenes)]
+                    t0 = time.perf_counter()
+                    with ThreadPoolExecutor(len(bodies)) as ex:
+                        list(ex.map(lambda b: post(c.url, b, wire.ARRAYS, metrics=False), bodies))
+                    wall = time.perf_counter() - t0
+                    walls[nw].append(wall)
+                    print(f"  scaling round {rnd}: {nw} worker(s), {len(bodies)} scenes: {wall:.1f} s, "
+                          f"{len(bodies) * len(mid) / wall:.2f} frames/s", flush=True)
+                finally:
+                    c.stop()
+            pairs.append(walls[1][-1] / walls[2][-1])
         for nw in (1, 2):
-            c = Cluster(tmp / f"tp{nw}", env={"HIMO_ESTIMATOR": "rigid", "HIMO_ESTIMATOR_OPTIONS": "threads=1"})
-            try:
-                c.redis.start()
-                c.start_api()
-                for w in range(nw):
-                    c.start_worker("ab"[w])
-                c.ready(nw)
-                post(c.url, unique(small, f"warm-tp{nw}", wire.ARRAYS), wire.ARRAYS)
-                bodies = [unique(mid, f"tp{nw}-{k}", wire.ARRAYS) for k in range(args.throughput_scenes)]
-                t0 = time.perf_counter()
-                with ThreadPoolExecutor(len(bodies)) as ex:
-                    list(ex.map(lambda b: post(c.url, b, wire.ARRAYS, metrics=False), bodies))
-                wall = time.perf_counter() - t0
-                fps = len(bodies) * len(mid) / wall
-                rows_tp.append((nw, len(bodies), wall, fps))
-                print(f"  scaling: {nw} worker(s), {len(bodies)} scenes: {wall:.1f} s, {fps:.2f} frames/s", flush=True)
-            finally:
-                c.stop()
+            wall = statistics.median(walls[nw])
+            rows_tp.append((nw, args.throughput_scenes, wall, args.throughput_scenes * len(mid) / wall))
 
     lines = ["", f"### REST service (`python benchmarks/service.py --repeats {args.repeats}`), "
                  f"{time.strftime('%Y-%m-%d')}, 2-core CPU, estimator rigid", "",
@@ -197,10 +208,12 @@ def main() -> None:
         base = rows_tp[0][3]
         lines += ["", f"Scaling: {args.throughput_scenes} distinct {args.throughput_frames}-frame truck scenes of "
                       f"{mpts} points/frame (binary arrays) posted at once; each worker one process, "
-                      "`rigid` threads=1.", "",
-                  "| Celery workers | scenes | wall (s) | frames/s | ÷ 1 worker |", "|---|---|---|---|---|"]
+                      "`rigid` threads=1; medians over rounds.", "",
+                  "| Celery workers | scenes | wall (s) | frames/s | ÷ 1 worker (medians) |", "|---|---|---|---|---|"]
         for nw, n, wall, fps in rows_tp:
-            lines.append(f"| {nw} | {n} | {wall:.1f} | {fps:.2f} | **{fps / base:.2f}** |")
+            lines.append(f"| {nw} | {n} | {wall:.1f} | {fps:.2f} | {fps / base:.2f} |")
+        lines += ["", f"2 workers ÷ 1 worker, median of {len(pairs)} paired rounds: "
+                      f"**{statistics.median(pairs):.2f}** (rounds: {', '.join(f'{p:.2f}' for p in pairs)})"]
     text = "\n".join(lines) + "\n"
     print(text)
     if args.markdown:
