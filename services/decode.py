@@ -24,19 +24,19 @@ socket (``SCM_RIGHTS``) with ``len(body) = 0``; the child's libhdf5 reads that f
 file-object driver (no temporary file, no copy into the child; libhdf5's own path-based driver
 refuses ``/proc/self/fd/N``: it cannot resolve a memory file's real path) and returns an ok payload the
 same way (``len(payload) = 0`` on the pipe, the ARRAYS bytes in a memory file the parent maps and
-decodes in place). For a 30 MB, 5-frame upload this took the sandbox round trip from ~200 ms to
-~110 ms here (``benchmarks/service.py``; the pipes' 64 KiB turns and the copies were the rest).
-Errors are small and always travel on the pipe.
+decodes in place). For a 30 MB, 5-frame upload the round trip went from 169 to 146 ms (median of
+15, both transports in one run; the child's own decode is ~95 ms of it). Errors are small and
+always travel on the pipe.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import mmap
 import os
 import queue
 import select
-import mmap
 import signal
 import socket
 import subprocess
