@@ -210,13 +210,23 @@ class Session:
         self._prune()
 
     # --- scheduling ----------------------------------------------------------------------
-    def job_for(self, seq: int, ready_at: float) -> Job:
+    def job_for(self, seq: int, ready_at: float, *, rebuilt: bool = False) -> Job:
         """Frame ``seq``'s job: the frames from its previous neighbour (t−s, nearer at the start)
         to its next (t+s in centred mode, nearer at the end; none in causal mode), every frame
         between included (the library composes the ego motion to t+s step by step), so that
-        ``undistort_frame`` on them equals the whole scene's frame t (docs/grpc.md "Modes")."""
+        ``undistort_frame`` on them equals the whole scene's frame t (docs/grpc.md "Modes").
+
+        ``rebuilt``: a session rebuilt from Redis that an older server wrote may hold only t−1 of
+        the frames before t (it kept one frame back); the job then starts at the oldest frame held
+        (logged: its window is narrower than an uninterrupted run's)."""
         lo = max(0, seq - self.stride)
         hi = min(self.highest_received, seq + self.stride) if self.mode == pb.MODE_CENTRED else seq
+        if rebuilt and lo not in self.frames:
+            held = [q for q in range(lo, seq) if q in self.frames]
+            if held and all(q in self.frames for q in range(held[0], seq)):
+                log.warning("session %s: frame %d's window starts at frame %d, not %d (the frames before "
+                            "were not kept in Redis)", self.sid, seq, held[0], lo)
+                lo = held[0]
         seqs = list(range(lo, hi + 1))
         missing = [q for q in seqs if q not in self.frames]
         if missing:

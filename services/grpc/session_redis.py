@@ -262,7 +262,7 @@ def session_from_snapshot(sid: str, snap: Snapshot, attach_credit: Optional[int]
             if q in snap.carry and q in s.frames:
                 s.estimator.restore_state(s.frames[q], snap.carry[q])
     for seq in range(last + 1, s.scheduled_upto + 1):  # the window each was scheduled with
-        s.jobs.put_nowait(s.job_for(seq, now))
+        s.jobs.put_nowait(s.job_for(seq, now, rebuilt=True))
         s.busy += 1
     s._prune()
     return s

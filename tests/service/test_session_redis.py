@@ -90,3 +90,31 @@ def test_a_snapshot_rebuilds_the_session_and_its_pending_jobs():
         await st.close()
 
     asyncio.run(run())
+
+
+def test_a_20_hz_snapshot_rebuilds_windows_two_frames_wide_and_one_an_older_server_wrote():
+    """rigid at 20 Hz compares t with t±2: the rebuilt jobs span t−2 … t+2. A snapshot written by
+    a server that kept one frame back (no frame t−2 in Redis) still resumes, its first window
+    starting at the oldest frame held."""
+    scene = simulate("av2", frames=7, seed=3, column_scale=0.02, sensor_hz=20.0)
+
+    async def run():
+        st = RedisSessions(URL, 60)
+        for kept_from, want in ((1, [(3, 1, 5, 2), (4, 2, 6, 2)]), (2, [(3, 2, 5, 1), (4, 2, 6, 2)])):
+            sid = f"t20-{uuid.uuid4().hex}"
+            s = Session(sid, pb.MODE_CENTRED, "rigid", 0.05, "av2", 4, {})
+            assert s.stride == 2 and s.credit >= 3
+            assert await st.create(s)
+            s.highest_received, s.scheduled_upto, s.acked, s.highest_result = 6, 4, 2, 2
+            s.n_frames, s.n_results = 7, 3
+            frames = {q: wire.frame_to_proto(scene.frames[q], with_gt=True).SerializeToString()
+                      for q in range(kept_from, 7)}
+            await st.write(s, frames=frames)
+            r = session_from_snapshot(sid, await st.take_over(sid))
+            jobs = [r.jobs.get_nowait() for _ in range(r.jobs.qsize())]
+            assert [(j.seq, j.prev_seq, j.next_seq, j.index) for j in jobs] == want, kept_from
+            assert [f.key for f in jobs[1].frames] == [scene.frames[q].key for q in range(2, 7)]
+            await st.forget(sid)
+        await st.close()
+
+    asyncio.run(run())
