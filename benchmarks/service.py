@@ -40,6 +40,7 @@ from himo_lib.sim import simulate  # noqa: E402
 from himo_lib.types import Scene  # noqa: E402
 from services.client import HimoClient  # noqa: E402
 from services.devcluster import Cluster  # noqa: E402
+from services.malloc import tune  # noqa: E402
 
 
 def pct(xs, q):
@@ -106,6 +107,9 @@ def main() -> None:
                     help="rounds of 1 then 2 workers; the ratio is the median of the rounds' ratios")
     args = ap.parse_args()
     clients = [int(c) for c in args.clients.split(",")]
+    # the library's side runs with the allocator the servers use (services/malloc.py): the ratio is
+    # the service's overhead, not an allocator difference (the library's own time is the same either way)
+    tune(True)
 
     big = simulate("truck", frames=5, seed=0)
     big_h5 = wire.encode_scene(big, wire.HDF5)

@@ -33,6 +33,10 @@ def _settings_or_exit(command: str, check_model: bool = False, **overrides):
             from services.models import check_served
 
             check_served(settings)
+        if command in ("serve", "worker"):
+            from services.malloc import tune
+
+            tune(settings.malloc_tune)  # before the sandbox and the pool start: they inherit it
         return settings
     except ConfigError as exc:
         click.echo(f"himo {command}: configuration error: {exc}", err=True)

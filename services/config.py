@@ -40,6 +40,7 @@ HIMO_GRPC_TLS_KEY              (unset)         PEM private key of that certifica
 HIMO_GRPC_TLS_CLIENT_CA        (unset)         PEM CA bundle; set = mutual TLS (client certificates required)
 HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
 HIMO_GRPC_SESSIONS             auto            redis|memory|auto: stream sessions in Redis resume on any replica (auto: redis when HIMO_REDIS_URL is set)
+HIMO_MALLOC_TUNE               1               glibc keeps freed memory for the next request (services/malloc.py); 0 = glibc's defaults
 =============================  ==============  ==================================================
 
 :meth:`Settings.validate` checks every value (sizes and limits positive, the visibility timeout above
@@ -156,6 +157,9 @@ class Settings:
     #: (himo_lib/models/weights/seflowpp-compact.onnx) when it is there
     model: Optional[str] = None
     model_backend: str = "auto"  #: HIMO_MODEL_BACKEND
+    #: HIMO_MALLOC_TUNE: ``himo serve`` / ``himo worker`` tune glibc's allocator for large buffers
+    #: (services.malloc: no page faults on every 30-50 MB buffer of every request)
+    malloc_tune: bool = True
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -197,7 +201,8 @@ class Settings:
                 allow_short_visibility=_bool("HIMO_ALLOW_SHORT_VISIBILITY", cls.allow_short_visibility),
                 fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages),
                 model=os.environ.get("HIMO_MODEL") or None,
-                model_backend=(os.environ.get("HIMO_MODEL_BACKEND") or cls.model_backend).strip().lower())
+                model_backend=(os.environ.get("HIMO_MODEL_BACKEND") or cls.model_backend).strip().lower(),
+                malloc_tune=_bool("HIMO_MALLOC_TUNE", cls.malloc_tune))
         return replace(s, **{k: v for k, v in overrides.items() if v is not None}).validate()
 
     def validate(self) -> "Settings":

@@ -49,13 +49,25 @@ from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, FrameResult, Scene, S
 
 __all__ = ["HDF5", "ARRAYS", "JSON", "CONTENT_TYPES", "encoding_for", "decode_scene",
            "encode_scene", "encode_result", "decode_result", "result_from_bytes", "transcode_result",
-           "pack_arrays", "unpack_arrays",
+           "pack_arrays", "unpack_arrays", "STORED_RESULT", "encode_stored_result",
            "frame_from_arrays", "frame_arrays", "result_frame_arrays", "MAGIC"]
 
 HDF5 = "application/x-hdf5"
 ARRAYS = "application/vnd.himo.arrays"
 JSON = "application/json"
 CONTENT_TYPES = (HDF5, ARRAYS, JSON)
+#: The service's internal form of a result that is downloaded as HDF5 (never a request's or a
+#: response's Content-Type): the binary container of :func:`encode_result` **without**
+#: ``lidar_undistorted`` — it is ``float32(points) + comp_dis`` exactly (what
+#: :func:`himo_lib.compensation.compensate_points` returns), so it is recomputed from the input
+#: when the file is written — and LZ4-framed (flow and displacement are zero on static points)::
+#:
+#:     b"HIMORSZ1" | u64 LE length of the container | LZ4 frame of the container
+#:
+#: 5 frames × 117k points: 21.6 MB of arrays → ~1.5 MB stored (measured; docs/RESULTS.md): the
+#: durable (fsync'd) write and the read at download shrink by as much.
+STORED_RESULT = "application/x-himo-result+lz4"
+STORED_MAGIC = b"HIMORSZ1"
 _ALIASES = {"application/x-hdf": HDF5, "application/hdf5": HDF5, "application/octet-stream": ARRAYS,
             "application/vnd.himo.arrays+octet-stream": ARRAYS}
 MAGIC = b"HIMOARR1"
@@ -642,12 +654,96 @@ def result_from_bytes(data: bytes, encoding: str) -> tuple[SceneResult, Optional
     return result, meta.get("report")
 
 
+def encode_stored_result(result: SceneResult, *, report: Optional[dict] = None,
+                         scene: Optional[Scene] = None) -> bytes:
+    """``result`` in the service's stored form (:data:`STORED_RESULT`): what
+    :func:`transcode_result` turns into the HDF5 file given the input."""
+    import lz4.frame
+
+    meta = {"kind": "result", "scene_id": result.scene_id, "estimator": result.estimator,
+            "sensor_period_s": result.sensor_period_s, "timings_s": result.timings_s, "report": report,
+            "frames": [{"key": fr.key} for fr in result.frames], "undistorted": "points+comp_dis"}
+    if scene is not None and scene.attrs.get("himo_warning"):
+        meta["warning"] = str(scene.attrs["himo_warning"])
+    per_frame = []
+    for fr in result.frames:
+        a = {"comp_dis": np.asarray(fr.comp_dis, np.float32), "flow_est": fr.flow_est}
+        if fr.dynamic is not None:
+            a["dynamic_est"] = fr.dynamic
+        per_frame.append(a)
+    raw = pack_arrays(meta, per_frame)
+    # LZ4's fast mode over the joined buffers: 14 MB → 0.34 MB in ~3 ms, back in ~5 ms (measured;
+    # fed buffer by buffer it made many small blocks that took 6× longer to decompress)
+    return STORED_MAGIC + len(raw).to_bytes(8, "little") + lz4.frame.compress(raw, compression_level=0)
+
+
+def _decode_stored_result(data: bytes) -> tuple[dict, list[dict[str, np.ndarray]]]:
+    import lz4.frame
+
+    if len(data) < 16 or bytes(data[:8]) != STORED_MAGIC:
+        raise FormatError("result", f"is not a stored result (missing the {STORED_MAGIC!r} magic)",
+                          "the stored blob is corrupt: submit the scene again")
+    raw = int.from_bytes(data[8:16], "little")
+    try:
+        body = lz4.frame.decompress(memoryview(data)[16:])
+    except RuntimeError as exc:  # lz4's error for a corrupt frame or a failed checksum
+        raise FormatError("result", f"stored result does not decompress ({exc})",
+                          "the stored blob is corrupt: submit the scene again") from exc
+    if len(body) != raw:
+        raise FormatError("result", f"stored result is {len(body)} bytes, its header says {raw}",
+                          "the stored blob is corrupt: submit the scene again")
+    return unpack_arrays(body)
+
+
+def _source_points(source: bytes) -> dict[str, np.ndarray]:
+    """Each frame's points of an HDF5 input as the decoder makes them (``lidar``'s x, y, z as
+    float32), keyed by frame key: what ``lidar_undistorted`` is recomputed from."""
+    from .h5 import _h5py
+
+    h5py = _h5py()
+    out = {}
+    with h5py.File(io.BytesIO(source), "r") as f:
+        for key in f.keys():
+            g = f[key]
+            if isinstance(g, h5py.Group) and "lidar" in g:
+                lidar = g["lidar"][()]
+                out[key] = np.asarray(lidar[:, :3] if lidar.ndim == 2 and lidar.shape[1] == 4 else lidar,
+                                      dtype=np.float32)
+    return out
+
+
+def _stored_to_result(data: bytes, source: Optional[bytes]) -> tuple[SceneResult, Optional[dict]]:
+    header, arrays = _decode_stored_result(data)
+    if source is None or source[:8] != b"\x89HDF\r\n\x1a\n":
+        raise ValueError("a stored result is written with its HDF5 input (source)")
+    points = _source_points(source)
+    frames = []
+    for m, a in zip(header["frames"], arrays):
+        key = str(m["key"])
+        if key not in points or points[key].shape != a["comp_dis"].shape:
+            raise FormatError("result", f"frame {key} of the stored result does not match its input",
+                              "the stored blob or its input is corrupt: submit the scene again")
+        # the sum compensate_points forms: float32 + float32, bit for bit the computed points
+        frames.append(FrameResult(key=key, points_undistorted=(points[key] + a["comp_dis"]).astype(np.float32),
+                                  comp_dis=a["comp_dis"], flow_est=a["flow_est"], dynamic=a.get("dynamic_est")))
+    result = SceneResult(scene_id=str(header.get("scene_id") or "scene"), estimator=str(header.get("estimator") or ""),
+                         sensor_period_s=float(header.get("sensor_period_s") or 0.0), frames=tuple(frames),
+                         timings_s=dict(header.get("timings_s") or {}))
+    return result, header.get("report")
+
+
 def transcode_result(data: bytes, stored: str, encoding: str, *, source: Optional[bytes] = None) -> bytes:
     """A result stored in encoding ``stored``, in ``encoding``: the service stores an HDF5
-    request's result as binary arrays (a third of the bytes: the input is not copied into the
-    store) and writes the HDF5 file — the input ``source`` with the results added — when it is
-    downloaded. The same bytes as :func:`encode_result` given the result and the input."""
-    stored, encoding = encoding_for(stored), encoding_for(encoding)
+    request's result in :data:`STORED_RESULT` form (~7 % of the arrays' bytes: the input is not
+    copied into the store, ``lidar_undistorted`` is recomputed, the rest compressed) and writes the
+    HDF5 file — the input ``source`` with the results added — when it is downloaded. The same
+    bytes as :func:`encode_result` given the result and the input. (Results stored as binary
+    arrays by the previous release transcode the same way.)"""
+    encoding = encoding_for(encoding)
+    if stored == STORED_RESULT:
+        result, report = _stored_to_result(data, source)
+        return encode_result(result, encoding, source=source, report=report)
+    stored = encoding_for(stored)
     if stored == encoding:
         return data
     result, report = result_from_bytes(data, stored)

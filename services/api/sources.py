@@ -497,7 +497,7 @@ async def result_response(svc: Services, job: dict, item: int, source: Optional[
     """The result of item ``item`` of ``job`` with its headers (estimator, CDE/MPE totals,
     ``Content-Disposition``); a problem for a failed (422/500), cancelled (409), unfinished (409 +
     Retry-After), missing (404) or expired (410) result. A result stored in another encoding than
-    it is served in (an HDF5 result is stored as arrays) is written now, with the input: ``source``
+    it is served in (an HDF5 result is stored in ``wire.STORED_RESULT`` form) is written now, with the input: ``source``
     when the caller holds it (the upload of this request), else the stored input."""
     if job["state"] == "failed":
         err = job.get("error") or {}

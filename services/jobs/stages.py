@@ -111,14 +111,16 @@ def stage_keys(job: dict, i: int) -> dict[str, str]:
 
 def stored_encoding(job: dict, i: int) -> str:
     """The encoding item ``i``'s result is stored in. An HDF5 result of an uploaded scene is the
-    input file with the results added: stored as binary arrays (~21 MB against ~52 MB for 5 frames
-    of 117k points: the input is not copied into the store, nor written to Redis' AOF again) and
+    input file with the results added: stored in the compact form ``wire.STORED_RESULT`` (~1.5 MB
+    against ~52 MB for the file and ~21 MB for the plain arrays, 5 frames of 117k points: the input
+    is not copied into the store, ``lidar_undistorted`` is recomputed from it, the rest is
+    LZ4-compressed; every stored byte is an fsync'd write on Redis with ``appendfsync always``) and
     written as HDF5 with the input when downloaded (``wire.transcode_result``); the input is kept
     as long as the result. Other results are stored as they are served."""
     enc = job["params"]["response_encoding"]
     src = job["items"][i].get("source") or {}
     if enc == wire.HDF5 and "blob" in src and src.get("encoding") == wire.HDF5:
-        return wire.ARRAYS
+        return wire.STORED_RESULT
     return enc
 
 
@@ -291,8 +293,11 @@ def _stage_metrics(env: WorkerEnv, job: dict, i: int, ctx: dict) -> dict:
         result = SceneResult(scene_id=scene.scene_id, estimator=params["estimator"],
                              sensor_period_s=scene.sensor_period_s, frames=frames,
                              timings_s={"flow_per_frame": per_frame, "flow_total": float(sum(per_frame))})
-        src = env.input_bytes(job["items"][i]) if stored == wire.HDF5 else None
-        data = wire.encode_result(result, stored, source=src, scene=scene, report=report)
+        if stored == wire.STORED_RESULT:
+            data = wire.encode_stored_result(result, report=report, scene=scene)
+        else:
+            src = env.input_bytes(job["items"][i]) if stored == wire.HDF5 else None
+            data = wire.encode_result(result, stored, source=src, scene=scene, report=report)
         _put(env, job, i, key, data, kind="k")
         nbytes = len(data)
     if stored != enc:  # the download writes the input into the result: it lives as long

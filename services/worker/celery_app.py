@@ -383,10 +383,14 @@ def main(argv: Optional[list[str]] = None) -> None:
     try:  # a bad setting or model file is one line and status 2, not a child that crash-loops
         from ..models import check_served
 
-        check_served(Settings.from_env(redis_url=a.redis_url, estimator=a.estimator))
+        settings = Settings.from_env(redis_url=a.redis_url, estimator=a.estimator)
+        check_served(settings)
     except ConfigError as exc:
         print(f"himo worker: configuration error: {exc}", file=sys.stderr)
         sys.exit(2)
+    from ..malloc import tune
+
+    tune(settings.malloc_tune)  # the pool children fork from here: they inherit it
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     sys.exit(run_worker(a.redis_url, a.queues, a.concurrency, a.name, a.log_level, a.estimator))
 

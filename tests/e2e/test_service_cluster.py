@@ -9,6 +9,7 @@ SIGKILLed mid-job → the job completes on the other worker with one result; Red
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 
@@ -21,6 +22,7 @@ from himo_lib.io.h5 import write_scene
 from himo_lib.pipeline import undistort_scene
 from himo_lib.sim import simulate
 from services.devcluster import REDIS, Cluster, child_pid, descendants, until
+from services.jobs.model import Fields
 
 pytestmark = pytest.mark.slow
 if REDIS is None:
@@ -81,6 +83,10 @@ def test_undistort_through_celery_equals_library(cluster):
     # with the input at download: the input is kept as long as the result, a later download equals
     rc = cluster.redis.client()
     assert rc.ttl(f"himo:blob:{hashlib.sha256(body).hexdigest()}") > 3600
+    # ... and stored compactly: no lidar_undistorted (recomputed from the input, equal above), LZ4
+    rec = json.loads(rc.hget(f"himo:job:{r.headers['x-himo-job-id']}", Fields.result(0)))
+    assert rec["stored"] == wire.STORED_RESULT
+    assert rc.strlen(f"himo:blob:{rec['key']}") < len(body) / 4
     again = httpx.get(f"{cluster.url}/v1/jobs/{r.headers['x-himo-job-id']}/result", timeout=60)
     assert again.status_code == 200 and again.headers["content-type"] == wire.HDF5
     later, _ = wire.decode_result(again.content, wire.HDF5)
@@ -338,3 +344,21 @@ def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
         assert r.status_code == 200, r.text
     finally:
         c.stop()
+
+
+def test_workers_run_with_the_tuned_allocator(cluster):
+    """``himo worker`` tunes glibc's allocator before it starts Celery (services.malloc): the Celery
+    process and its pool children carry the settings (glibc reads them at start)."""
+    from services import malloc
+
+    if malloc._glibc() is None:
+        pytest.skip("glibc only (mallopt)")
+    want = {var: str(v) for _p, var, v in malloc.SETTINGS}
+    for name, proc in cluster.workers.items():
+        kids = descendants(proc.pid)
+        assert kids, f"worker {name} has no Celery process"
+        for pid in kids:
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                env = dict(kv.split(b"=", 1) for kv in f.read().split(b"\0") if b"=" in kv)
+            got = {k: env.get(k.encode(), b"").decode() for k in want}
+            assert got == want, (name, pid, got)
