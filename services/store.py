@@ -32,6 +32,49 @@ from typing import Any, Iterable, Optional
 
 from .jobs.model import Fields
 
+#: Blobs in Redis of at least this size are stored LZ4-framed when that saves ≥ 10 % (:func:`_pack`):
+#: with ``appendfsync always`` every stored byte is a synchronous disk write (~7.7 ms/MB on this
+#: machine), and a simulated 30 MB HDF5 upload packs to 23 MB in ~21 ms (its ground-truth flow is
+#: zero on static points); real sweeps compress less, and a blob that does not is stored as it is.
+PACK_MIN_BYTES = 1 << 20
+_PACKED = b"HIMOBZ1\0"  # u64 LE length, then an LZ4 frame of the blob
+_ESCAPED = b"HIMOBR1\0"  # the blob itself follows: only for one that starts like this or _PACKED
+
+
+def _pack(data) -> bytes:
+    """A blob as Redis stores it: LZ4-framed when large and compressible, else as it is (escaped
+    in the rare case it starts with one of the two markers, so :func:`_unpack` never mistakes
+    an upload for a packed blob). Blobs written before this existed read back unchanged."""
+    n = len(data)
+    if n >= PACK_MIN_BYTES:
+        import lz4.frame
+
+        z = lz4.frame.compress(data, compression_level=0)
+        if len(z) <= 0.9 * n:
+            return _PACKED + n.to_bytes(8, "little") + z
+    head = bytes(data[:8])
+    if head in (_PACKED, _ESCAPED):
+        return _ESCAPED + bytes(data)
+    return data
+
+
+def _unpack(raw: Optional[bytes]) -> Optional[bytes]:
+    if raw is None or len(raw) < 8:
+        return raw
+    head = raw[:8]
+    if head == _ESCAPED:
+        return raw[8:]
+    if head != _PACKED:
+        return raw
+    import lz4.frame
+
+    n = int.from_bytes(raw[8:16], "little")
+    data = lz4.frame.decompress(memoryview(raw)[16:])
+    if len(data) != n:
+        raise RuntimeError(f"a packed blob decompressed to {len(data)} bytes, its header says {n}")
+    return data
+
+
 TERMINAL = ("succeeded", "failed", "cancelled")
 ACTIVE = ("queued", "running")
 STAGE_BUCKETS = (0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0, 600.0)
@@ -338,7 +381,7 @@ class RedisStore(Store):
 
     def put_job_blob(self, job_id, item, key, data, ttl_s, limit, kind="t"):
         staging = f"himo:blobstage:{key}:{uuid.uuid4().hex}"  # renamed into place by the script
-        self.r.set(staging, data, ex=600)  # a writer that dies before the rename leaves it 10 min at most
+        self.r.set(staging, _pack(data), ex=600)  # a writer that dies before the rename leaves it 10 min at most
         try:
             res = self._put_blob(keys=[*self._blob_keys(job_id, key), staging],
                                  args=[job_id, f"{item}|{kind}", int(limit or 0), int(ttl_s)])
@@ -390,17 +433,18 @@ class RedisStore(Store):
         # a blob that exists already (the same content: keys are content addresses) keeps a
         # longer life it has (a kept input uploaded again by a later request)
         k = f"himo:blob:{key}"
+        data = _pack(data)
         if self.r.ttl(k) > int(ttl_s):  # kept longer already (same content): keep its life
             self.r.set(k, data, keepttl=True)
         else:
             self.r.set(k, data, ex=int(ttl_s))
 
     def get_blob(self, key):
-        return self.r.get(f"himo:blob:{key}")
+        return _unpack(self.r.get(f"himo:blob:{key}"))
 
     def stage_blob(self, data, ttl_s):
         token = uuid.uuid4().hex
-        self.r.set(f"himo:blobstage:upload:{token}", data, ex=max(1, int(ttl_s)))
+        self.r.set(f"himo:blobstage:upload:{token}", _pack(data), ex=max(1, int(ttl_s)))
         return token
 
     def commit_blob(self, token, key, ttl_s):

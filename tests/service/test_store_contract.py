@@ -186,6 +186,38 @@ def test_a_staged_upload_becomes_the_blob_only_when_committed(store):
         assert store._blobs["kept"][1] - time.monotonic() > 4000 and not store._staged
 
 
+def _blobs() -> dict[str, bytes]:
+    import os
+
+    import numpy as np
+
+    flow = np.zeros((300_000, 3), np.float32)
+    flow[::7] = np.random.default_rng(0).normal(size=(len(flow[::7]), 3))
+    return {"compressible": flow.tobytes(), "random": os.urandom(2 << 20), "empty": b"",
+            "small": b"\x89HDF\r\n\x1a\n" + b"x" * 100,
+            # uploads that begin like the Redis store's own markers come back as they went in
+            "marker-packed": b"HIMOBZ1\0" + b"\0" * 8 + os.urandom(64),
+            "marker-packed-big": b"HIMOBZ1\0" + (2 << 20).to_bytes(8, "little") + bytes(2 << 20),
+            "marker-escaped": b"HIMOBR1\0" + b"rest"}
+
+
+def test_blobs_read_back_as_written_whatever_their_bytes(store):
+    """Every write path gives back exactly the bytes written; Redis stores large compressible
+    blobs LZ4-framed (fewer bytes through its fsync'd AOF) and the rest as they are."""
+    job, _ = store.create_job(_job(), 600)
+    for name, data in _blobs().items():
+        store.put_blob(f"p-{name}", data, 300)
+        store.commit_blob(store.stage_blob(data, 60), f"s-{name}", 300)
+        store.put_job_blob(job["id"], 0, f"j-{name}", data, 300, 1 << 30)
+        for how in "psj":
+            assert store.get_blob(f"{how}-{name}") == data, (how, name)
+    if isinstance(store, RedisStore):
+        raw = len(_blobs()["compressible"])
+        for how in "psj":
+            assert store.r.strlen(f"himo:blob:{how}-compressible") < raw / 3
+            assert store.r.strlen(f"himo:blob:{how}-random") >= 2 << 20
+
+
 def test_no_blob_is_added_to_a_finished_job(store):
     job, _ = store.create_job(_job(), 600)
     store.set_state(job["id"], "cancelled", finished_at=time.time())
