@@ -31,7 +31,7 @@ HIMO_PROTECT_OPS               0               1 = /metrics, /docs, /openapi.jso
 HIMO_RATE_PER_KEY              0               requests per second per API key on /v1 (0 = unlimited)
 HIMO_RATE_BURST                20              token-bucket burst of the per-key rate limit
 HIMO_MAX_ACTIVE_PER_KEY        0               jobs a key may have queued/running at once (0 = unlimited)
-HIMO_MAX_BLOB_BYTES_PER_JOB    1073741824      claim-check bytes one job may hold in Redis (413 above it)
+HIMO_MAX_BLOB_BYTES_PER_JOB    1073741824      claim-check bytes one job may hold in Redis, as stored (large blobs LZ4-framed; 413 above it)
 HIMO_DECODE_TIMEOUT_S          60              wall-clock limit of one upload's decoding (sandbox process)
 HIMO_DECODE_MEMORY_BYTES       8589934592      address-space limit of the decoding sandbox process
 HIMO_HEADER_TIMEOUT_S          15              slow clients: seconds to send request headers / between body reads

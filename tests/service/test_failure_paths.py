@@ -138,10 +138,13 @@ def test_a_finished_job_leaves_only_its_result_in_redis(stack):
 
 def test_a_job_over_its_blob_budget_fails_too_large(stack):
     _workers(stack, 2)
-    # 4.2 MB in, 3 MB of result: over the 5 MB budget with its result alone (a fused chain hands
-    # its flow and compensation arrays over in memory, so they no longer count)
-    big = simulate("av2", frames=3, seed=84, column_scale=0.3)
-    assert len(wire.encode_scene(big, wire.ARRAYS)) < BUDGET
+    # the budget counts bytes as Redis stores them (large blobs LZ4-framed): 4.5 MB in (5.9 MB of
+    # arrays), 1.5 MB of result (4.2 MB): over the 5 MB budget with its result alone (a fused
+    # chain hands its flow and compensation arrays over in memory, so they no longer count)
+    from services.store import _pack
+
+    big = simulate("av2", frames=3, seed=84, column_scale=0.42)
+    assert len(_pack(wire.encode_scene(big, wire.ARRAYS))) < BUDGET - 400_000
     j = _wait_job(stack, _post(stack, big).json()["id"])
     assert j["state"] == "failed" and j["error"]["code"] == "too_large", j
     assert "HIMO_MAX_BLOB_BYTES_PER_JOB" in j["error"]["problem"] + j["error"]["fix"]
