@@ -64,7 +64,7 @@ CONTENT_TYPES = (HDF5, ARRAYS, JSON)
 #:
 #:     b"HIMORSZ1" | u64 LE length of the container | LZ4 frame of the container
 #:
-#: 5 frames × 117k points: 21.6 MB of arrays → ~1.5 MB stored (measured; docs/RESULTS.md): the
+#: 5 frames × 117k points: 21.6 MB of arrays → 0.34 MB stored (measured; docs/RESULTS.md): the
 #: durable (fsync'd) write and the read at download shrink by as much.
 STORED_RESULT = "application/x-himo-result+lz4"
 STORED_MAGIC = b"HIMORSZ1"

@@ -111,7 +111,7 @@ def stage_keys(job: dict, i: int) -> dict[str, str]:
 
 def stored_encoding(job: dict, i: int) -> str:
     """The encoding item ``i``'s result is stored in. An HDF5 result of an uploaded scene is the
-    input file with the results added: stored in the compact form ``wire.STORED_RESULT`` (~1.5 MB
+    input file with the results added: stored in the compact form ``wire.STORED_RESULT`` (0.34 MB
     against ~52 MB for the file and ~21 MB for the plain arrays, 5 frames of 117k points: the input
     is not copied into the store, ``lidar_undistorted`` is recomputed from it, the rest is
     LZ4-compressed; every stored byte is an fsync'd write on Redis with ``appendfsync always``) and
