@@ -113,6 +113,8 @@ def test_real_av2_log_through_celery_equals_library(cluster):
     for fr in lib.frames:
         np.testing.assert_array_equal(arrays[fr.key]["comp_dis"], fr.comp_dis)
         np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+        # recomputed at download from the real file's points (the stored result omits it)
+        np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
     after = meta["report"]["after"]["reference"]["Total"]["cde"]
     before = meta["report"]["before"]["reference"]["Total"]["cde"]
     assert after < 0.5 * before, (after, before)
