@@ -56,8 +56,8 @@ HDF5 = "application/x-hdf5"
 ARRAYS = "application/vnd.himo.arrays"
 JSON = "application/json"
 CONTENT_TYPES = (HDF5, ARRAYS, JSON)
-#: The service's internal form of a result that is downloaded as HDF5 (never a request's or a
-#: response's Content-Type): the binary container of :func:`encode_result` **without**
+#: The service's internal form of a result served in its input's encoding, HDF5 or binary arrays
+#: (never a request's or a response's Content-Type): the binary container of :func:`encode_result` **without**
 #: ``lidar_undistorted`` — it is ``float32(points) + comp_dis`` exactly (what
 #: :func:`himo_lib.compensation.compensate_points` returns), so it is recomputed from the input
 #: when the file is written — and LZ4-framed (flow and displacement are zero on static points)::
@@ -580,14 +580,18 @@ def result_frame_arrays(fr) -> dict[str, np.ndarray]:
 
 
 def encode_result(result: SceneResult, encoding: str, *, source: Optional[bytes] = None,
-                  scene: Optional[Scene] = None, report: Optional[dict] = None) -> bytes:
-    """Encode a result. HDF5 needs the input (``source`` bytes, else ``scene``) to copy into."""
+                  scene: Optional[Scene] = None, report: Optional[dict] = None,
+                  warning: Optional[str] = None) -> bytes:
+    """Encode a result. HDF5 needs the input (``source`` bytes, else ``scene``) to copy into.
+    ``warning`` (else the scene's ``himo_warning``): a note for the binary and JSON forms."""
     encoding = encoding_for(encoding)
     meta = {"kind": "result", "scene_id": result.scene_id, "estimator": result.estimator,
             "sensor_period_s": result.sensor_period_s, "timings_s": result.timings_s, "report": report,
             "frames": [{"key": fr.key} for fr in result.frames]}
-    if scene is not None and scene.attrs.get("himo_warning"):  # e.g. a raw recording without poses
-        meta["warning"] = str(scene.attrs["himo_warning"])
+    if warning is None and scene is not None and scene.attrs.get("himo_warning"):
+        warning = str(scene.attrs["himo_warning"])  # e.g. a raw recording without poses
+    if warning:
+        meta["warning"] = warning
     if encoding in (ARRAYS, JSON):
         return _encode_named(meta, [result_frame_arrays(fr) for fr in result.frames], encoding)
     from .h5 import add_results, write_scene
@@ -696,8 +700,12 @@ def _decode_stored_result(data: bytes) -> tuple[dict, list[dict[str, np.ndarray]
 
 
 def _source_points(source: bytes) -> dict[str, np.ndarray]:
-    """Each frame's points of an HDF5 input as the decoder makes them (``lidar``'s x, y, z as
-    float32), keyed by frame key: what ``lidar_undistorted`` is recomputed from."""
+    """Each frame's points of the input as the decoder makes them, keyed by frame key: what
+    ``lidar_undistorted`` is recomputed from. Binary arrays are decoded (~9 ms for 5 × 117k
+    points, views of ``source``); of an HDF5 file only ``lidar`` is read (x, y, z as float32, as
+    the decoder casts them; the full decode takes ~50 ms)."""
+    if bytes(source[:8]) == MAGIC:
+        return {f.key: f.points for f in _decode_arrays(source, None).frames}
     from .h5 import _h5py
 
     h5py = _h5py()
@@ -712,10 +720,10 @@ def _source_points(source: bytes) -> dict[str, np.ndarray]:
     return out
 
 
-def _stored_to_result(data: bytes, source: Optional[bytes]) -> tuple[SceneResult, Optional[dict]]:
+def _stored_to_result(data: bytes, source: Optional[bytes]) -> tuple[SceneResult, Optional[dict], Optional[str]]:
     header, arrays = _decode_stored_result(data)
-    if source is None or source[:8] != b"\x89HDF\r\n\x1a\n":
-        raise ValueError("a stored result is written with its HDF5 input (source)")
+    if source is None or bytes(source[:8]) not in (b"\x89HDF\r\n\x1a\n", MAGIC):
+        raise ValueError("a stored result is written with its input (source: the HDF5 file or binary arrays)")
     points = _source_points(source)
     frames = []
     for m, a in zip(header["frames"], arrays):
@@ -726,10 +734,10 @@ def _stored_to_result(data: bytes, source: Optional[bytes]) -> tuple[SceneResult
         # the sum compensate_points forms: float32 + float32, bit for bit the computed points
         frames.append(FrameResult(key=key, points_undistorted=(points[key] + a["comp_dis"]).astype(np.float32),
                                   comp_dis=a["comp_dis"], flow_est=a["flow_est"], dynamic=a.get("dynamic_est")))
-    result = SceneResult(scene_id=str(header.get("scene_id") or "scene"), estimator=str(header.get("estimator") or ""),
-                         sensor_period_s=float(header.get("sensor_period_s") or 0.0), frames=tuple(frames),
-                         timings_s=dict(header.get("timings_s") or {}))
-    return result, header.get("report")
+    result = SceneResult(scene_id=header["scene_id"], estimator=header["estimator"],
+                         sensor_period_s=header["sensor_period_s"], frames=tuple(frames),
+                         timings_s=header["timings_s"])
+    return result, header.get("report"), header.get("warning")
 
 
 def transcode_result(data: bytes, stored: str, encoding: str, *, source: Optional[bytes] = None) -> bytes:
@@ -741,8 +749,9 @@ def transcode_result(data: bytes, stored: str, encoding: str, *, source: Optiona
     arrays by the previous release transcode the same way.)"""
     encoding = encoding_for(encoding)
     if stored == STORED_RESULT:
-        result, report = _stored_to_result(data, source)
-        return encode_result(result, encoding, source=source, report=report)
+        result, report, warning = _stored_to_result(data, source)
+        return encode_result(result, encoding, source=source if encoding == HDF5 else None, report=report,
+                             warning=warning)
     stored = encoding_for(stored)
     if stored == encoding:
         return data

@@ -116,11 +116,13 @@ def stored_encoding(job: dict, i: int) -> str:
     is not copied into the store, ``lidar_undistorted`` is recomputed from it, the rest is
     LZ4-compressed; every stored byte is an fsync'd write on Redis with ``appendfsync always``) and
     written as HDF5 with the input when downloaded (``wire.transcode_result``); the input is kept
-    as long as the result. Other results are stored as they are served."""
+    as long as the result. A binary-arrays result of a binary-arrays upload is stored the same way
+    and its response written from both (21 MB of arrays served, 0.34 MB written durably). Other
+    results are stored as they are served."""
     enc = job["params"]["response_encoding"]
     src = job["items"][i].get("source") or {}
-    if enc == wire.HDF5 and "blob" in src and src.get("encoding") == wire.HDF5:
-        return wire.STORED_RESULT
+    if enc in (wire.HDF5, wire.ARRAYS) and "blob" in src and src.get("encoding") == enc:
+        return wire.STORED_RESULT  # binary arrays in and out: the same, the response written from both
     return enc
 
 

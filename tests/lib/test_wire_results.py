@@ -118,3 +118,21 @@ def test_stored_result_corrupt_or_mismatched_is_a_clear_error():
         assert "does not match its input" in str(exc)
     else:
         raise AssertionError("a stored result was written into another scene's file")
+
+
+def test_stored_result_writes_the_same_binary_arrays_with_the_warning():
+    """Binary arrays in and out: the served bytes equal the direct encoding, warning included."""
+    from himo_lib.types import Scene
+
+    sim = simulate("av2", frames=3, seed=6, column_scale=0.1)
+    scene = Scene(frames=sim.frames, sensor_period_s=sim.sensor_period_s, scene_id="",
+                  attrs={**sim.attrs, "himo_warning": "no poses: ego motion assumed zero"})
+    src = wire.encode_scene(scene, wire.ARRAYS)
+    res = undistort_scene(wire.decode_scene(src, wire.ARRAYS), "rigid")
+    report = {"after": {"reference": {"Total": {"cde": 0.3, "mpe": 0.1}}}}
+    direct = wire.encode_result(res, wire.ARRAYS, scene=scene, report=report)
+    stored = wire.encode_stored_result(res, report=report, scene=scene)
+    assert len(stored) < len(direct) / 3
+    assert wire.transcode_result(stored, wire.STORED_RESULT, wire.ARRAYS, source=src) == direct
+    back, rep = wire.result_from_bytes(direct, wire.ARRAYS)
+    assert rep == report and back.scene_id == res.scene_id

@@ -27,6 +27,7 @@ from himo_lib.pipeline import undistort_scene
 from himo_lib.sim import simulate
 from services.devcluster import REDIS, Cluster, descendants, until
 from services.jobs import stage_keys
+from services.jobs.model import Fields
 
 pytestmark = pytest.mark.slow
 if REDIS is None:
@@ -123,7 +124,10 @@ def test_a_finished_job_leaves_only_its_result_in_redis(stack):
     for stage in ("ground", "flow", "compensate"):
         assert not r.exists(f"himo:blob:{keys[stage]}"), f"{stage} output left behind"
     assert r.exists(f"himo:blob:{keys['result']}") and r.ttl(f"himo:blob:{keys['result']}") > 3600
-    assert r.ttl(f"himo:blob:{inp}") <= 60  # the upload: a short grace, then gone
+    # the upload is kept as long as its result: the response is written from both (binary arrays
+    # in and out are stored compactly, wire.STORED_RESULT)
+    assert rec[Fields.result(0)]["stored"] == wire.STORED_RESULT
+    assert r.ttl(f"himo:blob:{inp}") > 3600
     left = {k.decode() for k in set(r.scan_iter("himo:blob:*")) - before}
     assert left <= {f"himo:blob:{x}" for x in (keys["result"], keys["result"] + ".report", inp)}, left
     # the result is still served, and an identical request is answered from it
@@ -138,14 +142,18 @@ def test_a_finished_job_leaves_only_its_result_in_redis(stack):
 
 def test_a_job_over_its_blob_budget_fails_too_large(stack):
     _workers(stack, 2)
-    # the budget counts bytes as Redis stores them (large blobs LZ4-framed): 4.5 MB in (5.9 MB of
-    # arrays), 1.5 MB of result (4.2 MB): over the 5 MB budget with its result alone (a fused
-    # chain hands its flow and compensation arrays over in memory, so they no longer count)
+    # the budget counts bytes as Redis stores them (large blobs LZ4-framed): 4.5 MB in (a 5.9 MB
+    # HDF5 file), 1.5 MB of result (4.2 MB of binary arrays: another encoding than the input's,
+    # so stored as it is served): over the 5 MB budget with its result alone (a fused chain hands
+    # its flow and compensation arrays over in memory, so they no longer count)
     from services.store import _pack
 
     big = simulate("av2", frames=3, seed=84, column_scale=0.42)
-    assert len(_pack(wire.encode_scene(big, wire.ARRAYS))) < BUDGET - 400_000
-    j = _wait_job(stack, _post(stack, big).json()["id"])
+    body = wire.encode_scene(big, wire.HDF5)
+    assert len(_pack(body)) < BUDGET - 400_000
+    resp = httpx.post(stack.url + "/v1/jobs", content=body, timeout=60,
+                      headers={"content-type": wire.HDF5, "accept": wire.ARRAYS})
+    j = _wait_job(stack, resp.json()["id"])
     assert j["state"] == "failed" and j["error"]["code"] == "too_large", j
     assert "HIMO_MAX_BLOB_BYTES_PER_JOB" in j["error"]["problem"] + j["error"]["fix"]
     r = stack.redis.client()

@@ -30,6 +30,17 @@ def _submit(store: MemoryStore, scene: Scene, estimator: str = "rigid") -> dict:
     return job
 
 
+def _served(store: MemoryStore, job: dict, i: int) -> tuple[dict, dict]:
+    """Item ``i``'s result arrays as the API serves them: the stored form, written with the
+    stored input where they differ (``wire.STORED_RESULT``)."""
+    res = ItemView(job, i).result
+    data = store.get_blob(res["key"])
+    if res["stored"] != res["content_type"]:
+        data = wire.transcode_result(data, res["stored"], res["content_type"],
+                                     source=store.get_blob(job["items"][i]["source"]["blob"]))
+    return wire.decode_result(data, res["content_type"])
+
+
 @pytest.fixture(scope="module")
 def scene():
     return rigid_object_scene((18.0, 1.0), n_frames=3)
@@ -47,7 +58,7 @@ def test_the_stages_give_the_library_result_and_record_it_through_the_model(scen
     assert iv.progress == {"stage": "flow", "frames_done": 3, "frames_total": 3}
     assert set(iv.timings()) == set(STAGES) and iv.attempts() == {s: 1 for s in STAGES}
     assert iv.report is not None  # the scene has GT: CDE/MPE before and after
-    arrays, _ = wire.decode_result(store.get_blob(iv.result["key"]), wire.ARRAYS)
+    arrays, _ = _served(store, j, 0)
     ref = undistort_scene(scene, "rigid")
     for fr in ref.frames:
         np.testing.assert_array_equal(arrays[fr.key]["lidar_undistorted"], fr.points_undistorted)
@@ -124,7 +135,7 @@ def test_a_scene_without_ground_masks_gives_the_library_result():
     run_item(env, job["id"], 0)
     j = store.get_job(job["id"])
     assert j["state"] == "succeeded", j.get("error")
-    arrays, _ = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)
+    arrays, _ = _served(store, j, 0)
     est = build_estimator("rigid")
     ref = undistort_scene(scene, est)
     assert est.stats.get("rescued", 0) > 0  # the case that differed
@@ -163,7 +174,7 @@ def test_stage_arrays_stay_in_memory_when_the_next_stage_runs_here(scene):
         want = {"local": set(), "stored": {keys["flow"], keys["compensate"]},
                 "mixed": {keys["flow"], keys["compensate"]}}[how]  # mixed: compensate stores flow's too
         assert stored == want, how
-        results[how] = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)[0]
+        results[how] = _served(store, j, 0)[0]
     ref = undistort_scene(scene, "rigid")
     for how, arrays in results.items():
         for fr in ref.frames:
@@ -183,6 +194,6 @@ def test_stage_arrays_stay_in_memory_when_the_next_stage_runs_here(scene):
     run_stage("metrics", ctx, env2, follow=True)
     j = store.get_job(job["id"])
     assert j["state"] == "succeeded", j.get("error")
-    arrays = wire.decode_result(store.get_blob(ItemView(j, 0).result["key"]), wire.ARRAYS)[0]
+    arrays = _served(store, j, 0)[0]
     for fr in ref.frames:
         np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
