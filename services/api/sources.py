@@ -44,6 +44,7 @@ from ..store import TERMINAL, BlobBudgetExceeded, IdempotencyConflict
 from .deps import ANONYMOUS, Dispatcher, Services, owner
 from .metrics import ApiMetrics
 from .problems import Problem
+from .responses import BlobResponse
 from .schema import AUTOLABEL_LABEL_FNS, AUTOLABEL_PRESET_NAMES
 
 log = logging.getLogger("himo.api")
@@ -537,7 +538,7 @@ async def result_response(svc: Services, job: dict, item: int, source: Optional[
         preset = al.get("preset") or job["params"].get("preset")
         if isinstance(preset, str):
             headers["X-Himo-Autolabel-Preset"] = content_disposition_token(preset)
-        return Response(data, media_type=res["content_type"], headers=headers)
+        return BlobResponse(data, media_type=res["content_type"], headers=headers)
     headers = {"X-Himo-Job-Id": job["id"], "X-Himo-Estimator": job["params"]["estimator"]}
     rep = iv.report
     if rep:
@@ -547,4 +548,4 @@ async def result_response(svc: Services, job: dict, item: int, source: Optional[
                 headers[f"X-Himo-{k.upper()}-Total"] = f"{tot[k]:.6f}"
     ext = {wire.HDF5: "h5", wire.ARRAYS: "himo", wire.JSON: "json"}[res["content_type"]]
     headers["Content-Disposition"] = content_disposition(f"{name}.result.{ext}")
-    return Response(data, media_type=res["content_type"], headers=headers)
+    return BlobResponse(data, media_type=res["content_type"], headers=headers)
