@@ -50,11 +50,15 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     half-voxel sub-clusters that "static" explains better than the motion are split off and the
     rest is fitted again; a cluster no motion explains is re-clustered at half the voxel size.
     A motion that leaves more than ``max_moving_cost`` of the cluster unexplained is refused.
+    A cluster of more than ``separate_max_points`` points votes with a sample of them (every k-th,
+    and every point of a part with few in the sample): the same CDE/MPE on every benchmark row.
 12. **Motion prior from the sequence**: the objects found on frame t−1 (when frames are estimated
     in order, as every path of this project does) are carried into frame t by their own motion;
     the cluster each lands on gets that motion as a candidate, and a motion that agrees with it is
     kept unless "static" explains the cluster clearly better — so an object is not lost in the
     frames where two sweeps alone are ambiguous. Frames estimated alone simply have no prior.
+    When the prior alone explains the cluster (exact score ≤ ``prior_shortcut_cost``, and better
+    than static by ``accept_margin``) it is refined and accepted without the velocity search.
 13. **Axis sweep** (``axis_sweep``): a car passing broadside close to the sensor slides along its
     own visible side, and each sweep samples a different part of it, so its point pairs vote along
     a ridge and its centre offsets are off; in the first frame of a scene no prior rescues it.
@@ -159,11 +163,18 @@ class RigidConfig:
     prior_reach_m: float = 2.0  #: a frame t−1 object claims the frame-t cluster this close
     prior_agree_mps: float = 1.5  #: a motion this close to the prior agrees with it
     prior_slack: float = 0.02  #: an agreeing motion may explain this much less than static
+    #: a cluster whose prior scores at most this (exact score; and beats static by
+    #: ``accept_margin``) is refined from the prior without the velocity search (0 = always search)
+    prior_shortcut_cost: float = 0.1
     match_candidates: int = 4  #: slowest centre-matching candidates per neighbour frame
     max_moving_cost: float = 0.5  #: a motion that leaves more of the cluster unexplained is no motion
     max_moving_cost_small: float = 0.3  #: the same for clusters of fewer than small_cluster_points
     small_cluster_points: int = 100  #: (a fragment of a car matches many wrong places)
     separate_margin_m: float = 0.05  #: distance gain that makes a point "static" or "moving"
+    #: the static/moving vote of a cluster's half-voxel parts (step 11) from at most about this
+    #: many of its points (every k-th; parts with few points in that sample: all of theirs): a
+    #: 35k-point truck beside the sensor cost 0.1 s there (0 = every point)
+    separate_max_points: int = 4000
     resplit_depth: int = 1  #: halve the voxel this often for clusters no motion explains
     #: motion evidence (points without a partner in a neighbour frame) a sub-cluster needs to be
     #: tried; 0.15 instead of 0.05: the same CDE/MPE on 4 seeds of every scene, 7–12 % faster
@@ -644,27 +655,29 @@ class RigidFlowEstimator:
         if not regions or a.shape[0] < 2 * cfg.min_cluster_points:
             return None
         g = cfg.inlier_m
-        d_static = np.full(a.shape[0], np.inf)
-        d_moving = np.full(a.shape[0], np.inf)
-        am = m.at0(a, ta)
+        sub = voxel_components(a, cfg.voxel_m / 2 ** (depth + 1))
+        n = int(sub.max()) + 1
+        rows = _vote_rows(sub, n, cfg.separate_max_points, cfg.min_cluster_points)
+        q, tq, sq = (a, ta, sub) if rows is None else (a[rows], ta[rows], sub[rows])
+        d_static = np.full(q.shape[0], np.inf)
+        d_moving = np.full(q.shape[0], np.inf)
+        qm = m.at0(q, tq)
         for r in regions:
-            # only region points that can be within 2·g of the cluster under either hypothesis
-            near = r.points[_box_mask(r.points, a, 2 * g)]
+            # only region points that can be within 2·g of the voters under either hypothesis
+            near = r.points[_box_mask(r.points, q, 2 * g)]
             if near.shape[0]:
-                d, _ = _k.gated_nn(a, near, 2 * g)
+                d, _ = _k.gated_nn(q, near, 2 * g)
                 d_static = np.minimum(d_static, d)
             bm = m.at0(r.points, r.times)
-            near = bm[_box_mask(bm, am, 2 * g)]
+            near = bm[_box_mask(bm, qm, 2 * g)]
             if near.shape[0]:
-                d, _ = _k.gated_nn(am, near, 2 * g)
+                d, _ = _k.gated_nn(qm, near, 2 * g)
                 d_moving = np.minimum(d_moving, d)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
         moving_better = d_moving + cfg.separate_margin_m < d_static
-        sub = voxel_components(a, cfg.voxel_m / 2 ** (depth + 1))
-        n = int(sub.max()) + 1
-        votes_static = np.bincount(sub, weights=static_better.astype(float), minlength=n)
-        votes_moving = np.bincount(sub, weights=moving_better.astype(float), minlength=n)
+        votes_static = np.bincount(sq, weights=static_better.astype(float), minlength=n)
+        votes_moving = np.bincount(sq, weights=moving_better.astype(float), minlength=n)
         static_sub = votes_static > votes_moving
         keep = ~static_sub[sub]
         if keep.all() or (~keep).sum() < cfg.min_cluster_points or keep.sum() < cfg.min_cluster_points:
@@ -738,17 +751,34 @@ class RigidFlowEstimator:
         split = self._time_split(ta, T) if cfg.distortion_aware else None
         if not regions and split is None:
             return None, regions
+        sub = rng.choice(a.shape[0], min(a.shape[0], cfg.cost_samples), replace=False)
+        # choose and accept on the inter-frame score when a neighbour frame exists: the intra-frame
+        # score cannot tell "static" from "sliding along itself" and would only dilute it
+        score_split = split if not regions or cfg.intra_in_score else None
+        centre = a.mean(axis=0)
+        agrees = lambda mm: prior is not None and float(np.linalg.norm(  # noqa: E731
+            mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
+        prior_here = None
+        if prior is not None:
+            # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
+            v_here = prior.velocity(centre[None])[0]
+            prior_here = Twist(np.array([v_here[0], v_here[1], 0.0]), prior.w if cfg.yaw_rate else 0.0, centre)
+            if cfg.prior_shortcut_cost > 0 and regions:
+                # a tracked object whose motion of frame t−1 already explains it: refined from
+                # there, without the search (step 12)
+                c_static, c_prior = self._costs([Twist(np.zeros(3), 0.0, centre), prior_here], a, ta, regions,
+                                                score_split, sub)
+                if c_prior <= cfg.prior_shortcut_cost and c_prior + cfg.accept_margin <= c_static:
+                    m = self._accept(prior_here, c_static, a, ta, n_all, regions, split, score_split, sub, agrees)
+                    if m is not None:
+                        self._count("prior_shortcuts")
+                        return m, regions
         # the cluster in each neighbour's own frame, to query its KD-tree without rebuilding one:
         # (tree, a in the neighbour frame, rotation cur→nb, cur_T_nb, times of its points, offset)
         views = [(dn.grid(cfg.inlier_m), transform_points(nb_T_cur, a).astype(np.float64), nb_T_cur[:3, :3],
                   cur_T_nb, dn, off) for dn, nb_T_cur, cur_T_nb, off in nbs]
-        sub = rng.choice(a.shape[0], min(a.shape[0], cfg.cost_samples), replace=False)
         cands = self._vote(a, ta, regions, split, rng) + self._match_candidates(a, ta, n_all, regions)
-        # choose and accept on the inter-frame score when a neighbour frame exists: the intra-frame
-        # score cannot tell "static" from "sliding along itself" and would only dilute it
-        score_split = split if not regions or cfg.intra_in_score else None
         swept = False  # the axis sweep (a fallback, only where static would win) has been run
-        centre = a.mean(axis=0)
         if len(cands) > cfg.exact_candidates + 1 and views:
             # cheap pre-selection: one-directional score on the neighbours' own KD-trees
             quick = self._quick_costs(cands, views, sub)
@@ -762,14 +792,10 @@ class RigidFlowEstimator:
                 keep = np.argsort(quick[1:])[: cfg.exact_candidates] + 1
                 cands = [cands[0]] + [cands[i] for i in keep]
         twists = [Twist(v, 0.0, centre) for v in cands]
-        if prior is not None:
-            # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
-            v_here = prior.velocity(centre[None])[0]
-            twists.append(Twist(np.array([v_here[0], v_here[1], 0.0]), prior.w if cfg.yaw_rate else 0.0, centre))
+        if prior_here is not None:
+            twists.append(prior_here)
         costs = self._costs(twists, a, ta, regions, score_split, sub)
         best = int(np.argmin(costs))
-        agrees = lambda mm: prior is not None and float(np.linalg.norm(  # noqa: E731
-            mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
         if best == 0 and prior is not None and costs[-1] <= costs[0] + cfg.prior_slack:
             best = len(costs) - 1  # static and the prior explain it equally: the sequence decides
         if best > 0:
@@ -1139,6 +1165,21 @@ def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
     graph = coo_matrix((np.ones(r.size, np.int8), (r, c)), shape=(occupied.size, occupied.size))
     _, labels = connected_components(graph.tocsr(), directed=False)
     return labels[inverse.reshape(-1)].astype(np.int64) + 1
+
+
+def _vote_rows(parts: np.ndarray, n_parts: int, cap: int, small: int) -> np.ndarray | None:
+    """Rows of a cluster that vote for its parts (labels ``parts`` in 0..n_parts−1) in
+    :meth:`RigidFlowEstimator._moving_part`: None (every row) up to ``cap`` rows (0 = no cap), else
+    every k-th row plus every row of a part with fewer than ``small`` rows in that sample, so a
+    small part is decided by all of its points and a large one by a sample of a few hundred or more."""
+    n = parts.shape[0]
+    if not cap or n <= cap:
+        return None
+    pick = np.zeros(n, bool)
+    pick[::-(-n // cap)] = True
+    sampled = np.bincount(parts[pick], minlength=n_parts)
+    pick |= sampled[parts] < small
+    return np.nonzero(pick)[0]
 
 
 def _box_mask(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:
