@@ -355,55 +355,6 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
 
 
 @_jit
-def _grid_ball(ref, lo, dims, order, skeys, cols, sref, cell, cx, cy, cz, r):
-    """Rows of ``ref`` within ``r`` of (cx, cy, cz) (any r; the cells of the ball's box are
-    scanned), in ascending order: hits are marked in a row mask that is then read in order, so no
-    sort is needed."""
-    n = ref.shape[0]
-    r2 = r * r
-    mode = _grid_mode(cols, dims)
-    n0, n1, n2 = dims[0], dims[1], dims[2]
-    lo_c = np.empty(3, np.int64)
-    hi_c = np.empty(3, np.int64)
-    cen = (cx, cy, cz)
-    for k in range(3):
-        a = (cen[k] - r - lo[k]) / cell
-        b = (cen[k] + r - lo[k]) / cell
-        if not (b >= 0.0 and a < dims[k]):  # the box misses every cell (NaN: nothing)
-            return np.empty(0, np.int64)
-        lo_c[k] = np.int64(np.floor(max(a, 0.0)))
-        hi_c[k] = np.int64(np.floor(min(b, dims[k] - 1.0)))
-    mark = np.zeros(n, np.bool_)
-    first, last, count = n, -1, 0
-    for x in range(lo_c[0], hi_c[0] + 1):
-        for y in range(lo_c[1], hi_c[1] + 1):
-            cs, ce = _column(cols, mode, n1, n2, x, y)
-            if cs == ce:
-                continue
-            for z in range(lo_c[2], hi_c[2] + 1):
-                s, e = _cell_in(skeys, cols, mode, cs, ce, (x * n1 + y) * n2 + z)
-                for p in range(s, e):
-                    dx = sref[p, 0] - cx
-                    dy = sref[p, 1] - cy
-                    dz = sref[p, 2] - cz
-                    if dx * dx + dy * dy + dz * dz <= r2:
-                        i = order[p]
-                        mark[i] = True
-                        count += 1
-                        if i < first:
-                            first = i
-                        if i > last:
-                            last = i
-    out = np.empty(count, np.int64)
-    k = 0
-    for i in range(first, last + 1):
-        if mark[i]:
-            out[k] = i
-            k += 1
-    return out
-
-
-@_jit
 def _grid_any(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, out):
     """out[i] = the index of *a* ``ref`` point closer than ``gate`` (≤ cell) to ``q[i]``, the
     first one found (own column first), or ``len(ref)`` when there is none."""
@@ -839,24 +790,6 @@ class FrameGrid:
     def has_near(self, q: np.ndarray) -> np.ndarray:
         """Whether each q has a point within the gate (stops at the first one found)."""
         return self.any_within(q) < self.points.shape[0]
-
-    def ball(self, c: np.ndarray, r: float) -> np.ndarray:
-        """Rows of the points within ``r`` of ``c`` (any r; best with the cell a few times smaller),
-        ascending, as an int64 array (the NumPy twin: ``cKDTree.query_ball_point``, sorted). A
-        15k-point region cost the KD-tree 0.4 ms to find and as much again to turn from its Python
-        list into an array; this scan takes ~0.1 ms. Ascending, not the tree's traversal order:
-        the order is part of the result (the vote samples region points by position)."""
-        c = np.asarray(c, np.float64)
-        if not (np.isfinite(c).all() and np.isfinite(r)) or not self.points.shape[0]:
-            return np.empty(0, np.int64)
-        if BACKEND == "numba":
-            if self._grid is None:
-                self._grid = _grid_build(self.points, self.gate)
-            return _grid_ball(self.points, *self._grid, self.gate, float(c[0]), float(c[1]), float(c[2]),
-                              float(r))
-        if self._tree is None:
-            self._tree = cKDTree(self.points)
-        return np.sort(np.asarray(self._tree.query_ball_point(c, r), np.int64))
 
 
 @_jit

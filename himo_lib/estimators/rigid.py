@@ -717,9 +717,10 @@ class RigidFlowEstimator:
             # the object's points in the neighbour sweep fire at about the same phase, so half a
             # period of phase drift on top of the frame offset bounds how far it can have moved
             reach = radius + cfg.max_speed_mps * (abs(offset) + 0.5 * T) + cfg.inlier_m
-            idx = dn.grid(_REGION_CELL_M).ball(transform_points(nb_T_cur, centre[None])[0], reach)
+            idx = dn.tree.query_ball_point(transform_points(nb_T_cur, centre[None])[0], reach)
             if len(idx) < cfg.min_cluster_points:
                 continue
+            idx = np.asarray(idx)
             pts = nb.pts_cur[idx]
             votable = None
             if own is not None:  # no frame-t point near, or only points of this very cluster
@@ -1089,11 +1090,6 @@ class RigidFlowEstimator:
                 break
         return m
 
-
-#: Cell edge of the index that finds a cluster's neighbour-frame region (a ball of ~10 m): the
-#: region query scans the ball's box cell by cell, so cells much smaller than the ball only add
-#: cells to visit, much larger ones only points to test
-_REGION_CELL_M = 2.0
 
 #: Ridge on ω in the ICP's normal equations, relative to the velocity terms' weight (m²·s² units
 #: of ``Σ w²`` vs ``Σ s²``): negligible for a vehicle seen over metres, decisive for a clump of points.

@@ -61,28 +61,6 @@ def test_frame_grid_queries_equal_kdtree_on_both_paths():
     assert np.array_equal(j2, j_ref[:700])
 
 
-@pytest.mark.parametrize("cell", [0.3, 2.0, 50.0])
-def test_frame_grid_ball_equals_the_sorted_kdtree_ball_on_both_paths(cell):
-    """The neighbour-frame region query: every row within r, ascending, whatever the cell edge
-    (a ball far larger or smaller than a cell, centres inside, beside and far outside the cloud)."""
-    rng = np.random.default_rng(5)
-    _, r = _clouds(rng, 10, 30000, 60.0, flat=0.1)
-    tree = cKDTree(r)
-    centres = np.concatenate([r[rng.integers(len(r), size=40)] + rng.normal(0, 2, (40, 3)),
-                              [[1e6, 0, 0], [-1e6, -1e6, 5], [np.nan, 0, 0]]])
-    for backend in ("numba", "numpy"):
-        with K.use_backend(backend):
-            grid = K.FrameGrid(r, cell, tree)
-            for k, c in enumerate(centres):
-                rad = [0.2, 1.0, 10.0, 200.0][k % 4]
-                want = np.sort(np.asarray(tree.query_ball_point(c, rad), np.int64)) if np.isfinite(c).all() \
-                    else np.empty(0, np.int64)
-                got = grid.ball(c, rad)
-                assert got.dtype == np.int64 and np.array_equal(got, want), (backend, k, rad)
-    with K.use_backend("numba"):
-        assert K.FrameGrid(np.empty((0, 3)), cell).ball(np.zeros(3), 5.0).shape == (0,)
-
-
 def _region(rng):
     a = rng.normal(size=(300, 3)) * [2.0, 0.8, 0.5] + [10, 5, 0.5]
     ta = rng.random(300) * 0.1
