@@ -17,7 +17,7 @@ _DEFAULTS = dict(epochs=9, batch_size=4, lr=2e-4, gamma=0.1, seed=42069)
 
 
 def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_step, seed, val, resume, max_windows,
-                  augment, device, threads) -> str:
+                  augment, device, threads, init=None) -> str:
     """The command with every setting spelled out (recorded in the model's meta)."""
     parts = ["himo", "train", *map(str, scenes), "-o", str(run_dir), "--preset", preset, "--epochs", str(epochs),
              "--batch-size", str(batch_size), "--lr", repr(lr), "--gamma", repr(gamma), "--seed", str(seed)]
@@ -29,6 +29,8 @@ def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_ste
         parts += ["--max-windows", str(max_windows)]
     if threads is not None:
         parts += ["--threads", str(threads)]
+    if init is not None:
+        parts += ["--init", str(init)]
     parts += ["--device", device] + (["--augment"] if augment else []) + (["--resume"] if resume else [])
     return shlex.join(parts)
 
@@ -54,6 +56,8 @@ def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_ste
 @click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR (its own settings; --epochs may extend it).")
 @click.option("--max-windows", type=click.IntRange(1, None), default=None,
               help="Use at most N training windows (evenly spaced over the scenes).")
+@click.option("--init", "init", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Start from this model's weights (.pt of the same preset: fine-tuning) instead of random ones.")
 @click.option("--augment", is_flag=True, help="The reference's augmentations (height shift, flip, jitter); off by default.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=click.IntRange(1, 1024), default=None, help="torch CPU threads.")
@@ -61,8 +65,8 @@ def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_ste
 @friendly
 def train_command(scenes: tuple[Path, ...], run_dir: Path, preset: str, epochs: int, batch_size: int, lr: float,
                   gamma: float, lr_step: Optional[int], seed: int, val: tuple[Path, ...], resume: bool,
-                  max_windows: Optional[int], augment: bool, device: str, threads: Optional[int],
-                  no_progress: bool) -> None:
+                  max_windows: Optional[int], init: Optional[Path], augment: bool, device: str,
+                  threads: Optional[int], no_progress: bool) -> None:
     """Train the SeFlow++ network on auto-labelled SCENES (himo autolabel SCENE -o LABELED.h5).
 
     Example: himo train a.h5 b.h5 --val sim.h5 -o runs/compact --epochs 9
@@ -76,9 +80,9 @@ def train_command(scenes: tuple[Path, ...], run_dir: Path, preset: str, epochs: 
     settings = TrainSettings(preset=preset, epochs=epochs, batch_size=batch_size, lr=lr, gamma=gamma,
                              step_size=lr_step, seed=seed, max_windows=max_windows, augment=augment)
     res = train(list(scenes), run_dir, settings, val=list(val), resume=resume, device=device, threads=threads,
-                progress=not no_progress, command=_command_line(scenes, run_dir, preset, epochs, batch_size, lr,
-                                                                 gamma, lr_step, seed, val, resume, max_windows,
-                                                                 augment, device, threads))
+                progress=not no_progress, init=init,
+                command=_command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_step, seed, val,
+                                      resume, max_windows, augment, device, threads, init))
     last = res.epochs[-1] if res.epochs else {}
     spi = f"{res.seconds_per_iteration:.2f} s/iteration" if res.seconds_per_iteration else "no iteration run"
     click.echo(f"trained {res.epochs_done} epoch(s), {res.iterations} iterations, {res.wall_time_s:.1f} s ({spi}); "

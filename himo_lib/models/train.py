@@ -328,7 +328,8 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
           resume: bool = False, device: str = "auto", threads: Optional[int] = None,
           progress: bool = True, command: str = "",
           on_iteration: Optional[Callable[[int, float], None]] = None,
-          model_config: Optional[ModelConfig] = None, plot: bool = True) -> TrainResult:
+          model_config: Optional[ModelConfig] = None, plot: bool = True,
+          init: Optional[Union[str, os.PathLike]] = None) -> TrainResult:
     """Train (or, with ``resume``, continue) a SeFlow++ run in ``run_dir`` (module doc).
 
     Args:
@@ -346,6 +347,10 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
         model_config: a network configuration instead of ``settings.preset``'s (small test
             networks); recorded in the model file, and a resumed run keeps its own.
         plot: write ``loss.png`` after each epoch (~1 s).
+        init: a model file (``.pt``, e.g. a shipped or earlier model) whose weights start the run
+            instead of the seeded random ones: fine-tuning. Its network configuration must be the
+            run's (the preset's, or ``model_config``); recorded in the model's meta (name, sha256,
+            epochs it had). Not with ``resume`` (a resumed run continues its own weights).
     Raises:
         InputError: no or unlabelled scenes, a scene without poses, a run folder holding another
             run, nothing to resume, scenes that differ from the resumed run's.
@@ -392,6 +397,22 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
         val_paths = _load_scenes(val, "validation")
 
         config = model_config if model_config is not None else get_preset(settings.preset)
+        init_model, init_info = None, None
+        if init is not None:
+            if resume:
+                raise InputError("init", "was given with resume",
+                                 "leave out --init: a resumed run continues from its own last.pt")
+            init_path = Path(init)
+            if not init_path.is_file():
+                raise InputError("init", f"{str(init_path)!r} is not a file",
+                                 "pass a .pt model written by himo train (its best.pt or last.pt)")
+            init_model, init_meta = load_model(init_path, map_location="cpu")
+            if init_model.config != config:
+                raise InputError("init", f"{init_path.name} is a {init_model.config.preset!r} network whose "
+                                 f"configuration differs from this run's ({config.preset!r})",
+                                 f"pass --preset {init_model.config.preset} or a model of preset {config.preset}")
+            init_info = {"name": init_path.name, "sha256": file_sha256(init_path),
+                         "trained_on": init_meta.get("trained_on"), "epochs_done": init_meta.get("epochs_done")}
         if resume:
             loaded, meta_prev = load_model(run_dir / "last.pt", map_location="cpu")
             config = loaded.config
@@ -403,6 +424,9 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
 
         torch.manual_seed(settings.seed)
         model = DeFlowPP(config).to(dev)
+        if init_model is not None:
+            model.load_state_dict(init_model.state_dict())
+            meta_prev = {"init": init_info}
         optimizer = torch.optim.Adam(model.parameters(), lr=settings.lr)
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=settings.scheduler_step, gamma=settings.gamma)
         loss_fn = SeFlowPPLoss()
@@ -493,9 +517,14 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
                      "val_cde": cde, "val_mpe": mpe}]
                 meta_prev = {**meta_prev, "history": history}
                 names = ", ".join(r["name"] for r in records[:4]) + (f" … ({len(records)} scenes)" if len(records) > 4 else "")
+                init_rec = meta_prev.get("init")
+                start = (f"; fine-tuned from {init_rec['name']} (sha256 {str(init_rec['sha256'])[:12]}…, "
+                         f"{init_rec.get('epochs_done')} epochs)") if init_rec else ""
                 meta = {"name": f"seflowpp-{config.preset}",
                         "trained_on": f"SeFlow++ self-supervised on {len(dataset)} windows of {names}; "
-                                      f"{epoch + 1} epochs, seed {settings.seed}",
+                                      f"{epoch + 1} epochs{' (augmented)' if settings.augment else ''}, "
+                                      f"seed {settings.seed}{start}",
+                        "init": init_rec,
                         "preset": config.preset, "seed": settings.seed, "command": command,
                         "training_scenes": records, "validation_scenes": _scene_records(val_paths),
                         "epochs_done": epoch + 1, "iterations": iteration, "wall_time_s": wall,

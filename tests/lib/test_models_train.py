@@ -259,6 +259,44 @@ def test_same_seed_same_weights_and_resume_equals_uninterrupted(labeled, tmp_pat
            [(r["kind"], r["epoch"], r["iteration"], r["loss"]) for r in rows_c]
 
 
+def test_init_starts_from_the_given_weights(labeled, tmp_path):
+    """``init``: the run starts from the model's weights (one step of fine-tuning differs from
+    one step of the seeded random start, and from the init itself), records where it came from,
+    and refuses another network configuration and ``resume``."""
+    from himo_lib.models.config import ModelConfig
+    from himo_lib.models.deflowpp import DeFlowPP
+    from himo_lib.models.files import file_sha256, save_model
+    from himo_lib.models.train import TrainSettings, train
+
+    torch.manual_seed(7)
+    start = DeFlowPP(tiny_config())
+    with torch.no_grad():
+        for prm in start.parameters():
+            prm.add_(0.01 * torch.randn_like(prm))
+    init = save_model(tmp_path / "start.pt", start, meta={"epochs_done": 3, "trained_on": "test"})
+    s = TrainSettings(epochs=1, batch_size=2, lr=1e-12, step_size=1, gamma=0.5)
+    kw = dict(device="cpu", threads=2, progress=False, model_config=tiny_config(), plot=False)
+    train([labeled], tmp_path / "ft", s, init=init, **kw)
+    tuned, meta = _state(tmp_path / "ft")
+    # a learning rate of 1e-12: the parameters stay (numerically) the init's (batch-norm running
+    # statistics do move in one training step; they are buffers, not parameters)
+    ref = dict(start.named_parameters())
+    assert all(torch.allclose(tuned[k], ref[k].detach(), atol=1e-6) for k in ref)
+    _tiny_run(labeled, tmp_path / "scratch", 1)
+    scratch, _ = _state(tmp_path / "scratch")
+    assert not _same(scratch, tuned)
+    assert meta["init"] == {"name": "start.pt", "sha256": file_sha256(init), "trained_on": "test", "epochs_done": 3}
+    assert "fine-tuned from start.pt" in meta["trained_on"]
+    other = ModelConfig(**{**tiny_config().__dict__, "feat_channels": 16})
+    save_model(tmp_path / "other.pt", DeFlowPP(other))
+    with pytest.raises(InputError, match="init"):
+        train([labeled], tmp_path / "bad", s, init=tmp_path / "other.pt", **kw)
+    with pytest.raises(InputError, match="init"):
+        train([labeled], tmp_path / "ft", s, init=init, resume=True, **kw)
+    with pytest.raises(InputError, match="init"):
+        train([labeled], tmp_path / "bad2", s, init=tmp_path / "missing.pt", **kw)
+
+
 def test_validation_and_best(labeled, val_scene, tmp_path):
     pytest.importorskip("himo_lib.estimators.seflowpp")
     r = _tiny_run(labeled, tmp_path / "v", 1, val=[val_scene])
