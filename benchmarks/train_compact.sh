@@ -6,14 +6,19 @@
 #
 #   bash benchmarks/train_compact.sh [DATA_DIR] [RUN_DIR]
 #
-# Cost on the 2-core development VM (2026-12-18): auto-labelling ~3 s/frame (160 frames), training
-# see docs/RESULTS.md ("SeFlow++").
+# Two stages (docs/RESULTS.md, "SeFlow++"):
+#   1. 8 epochs from random weights on 16 scenes (seeds 1000-1003) -> $RUN/stage1 (the first
+#      shipped model, 2026-12-18; sha256 of its .pt 1d13f25c66a0...);
+#   2. 10 epochs fine-tuning stage 1 (--init) on 24 scenes (seeds 1000-1005) with the reference's
+#      augmentations -> $RUN (the shipped model since 2026-12-22).
+# Cost on the 2-core development VM: auto-labelling ~4 s/frame (240 frames, two at a time: ~14 min),
+# stage 1 45 min, stage 2 ~40 min.
 set -euo pipefail
 HIMO=${HIMO:-.venv/bin/himo}
 D=${1:-train_data}
 RUN=${2:-runs/compact}
 mkdir -p "$D"
-for seed in 1000 1001 1002 1003; do
+for seed in 1000 1001 1002 1003 1004 1005; do
   for sc in highway urban; do
     for rig in av2 truck; do
       lab="$D/lab_${sc}_${rig}_${seed}.h5"
@@ -27,6 +32,9 @@ done
 for sc in highway urban; do
   [ -f "$D/val_${sc}_av2_2000.h5" ] || "$HIMO" simulate -o "$D/val_${sc}_av2_2000.h5" --rig av2 --frames 5 --seed 2000 --scenario "$sc"
 done
-"$HIMO" train "$D"/lab_*.h5 --val "$D/val_highway_av2_2000.h5" --val "$D/val_urban_av2_2000.h5" \
-  -o "$RUN" --preset compact --epochs 8 --batch-size 2 --lr 5e-4 --lr-step 3 --gamma 0.5 --threads 2 --seed 42069
+VAL=(--val "$D/val_highway_av2_2000.h5" --val "$D/val_urban_av2_2000.h5")
+[ -f "$RUN/stage1/best.pt" ] || "$HIMO" train "$D"/lab_*_100[0-3].h5 "${VAL[@]}" \
+  -o "$RUN/stage1" --preset compact --epochs 8 --batch-size 2 --lr 5e-4 --lr-step 3 --gamma 0.5 --threads 2 --seed 42069
+"$HIMO" train "$D"/lab_*.h5 "${VAL[@]}" -o "$RUN" --preset compact --epochs 10 --batch-size 2 --lr 3e-4 \
+  --lr-step 4 --gamma 0.5 --threads 2 --seed 42069 --augment --init "$RUN/stage1/best.pt"
 "$HIMO" export-onnx "$RUN/best.pt" -o "$RUN/best.onnx"

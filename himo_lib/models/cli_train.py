@@ -53,7 +53,7 @@ def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_ste
 @click.option("--seed", type=click.IntRange(0, 2**31 - 1), default=_DEFAULTS["seed"], show_default=True)
 @click.option("--val", "val", multiple=True, type=click.Path(dir_okay=False, path_type=Path),
               help="Validation scene with ground-truth flow (repeatable): CDE/MPE per epoch, best.pt by MPE.")
-@click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR (its own settings; --epochs may extend it).")
+@click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR (its own settings and validation scenes; --epochs may extend it).")
 @click.option("--max-windows", type=click.IntRange(1, None), default=None,
               help="Use at most N training windows (evenly spaced over the scenes).")
 @click.option("--init", "init", type=click.Path(dir_okay=False, path_type=Path), default=None,

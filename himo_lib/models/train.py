@@ -338,7 +338,8 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
         run_dir: the run folder; must not hold another run unless ``resume``.
         settings: hyper-parameters (None = defaults); with ``resume`` only ``epochs`` is taken
             from here (to extend a run), everything else from the run.
-        val: validation scenes with ground-truth flow (CDE/MPE per epoch).
+        val: validation scenes with ground-truth flow (CDE/MPE per epoch). With ``resume`` and none
+            given: the run's own (recorded in ``last.state.pt``).
         device: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
         threads: torch CPU threads (None = torch's default).
         progress: a tqdm bar on stderr.
@@ -394,6 +395,10 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
             paths = _load_scenes(scenes, "training")
             if not paths:
                 raise InputError("scenes", "no training scenes given", "pass at least one auto-labelled .h5 scene")
+        if resume and not val and state is not None and state.get("val_paths"):
+            # a resumed run keeps validating on its own scenes (and so keeps choosing best.pt by
+            # the same metric); --val replaces them
+            val = [Path(v) for v in json.loads(state["val_paths"])]
         val_paths = _load_scenes(val, "validation")
 
         config = model_config if model_config is not None else get_preset(settings.preset)
@@ -508,7 +513,11 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
                 _append_log(log_path, ep_row)
                 epochs_out.append(ep_row)
                 metric, value = ("val_mpe", mpe) if val_scenes else ("train_loss", means["loss"])
-                improved = value is not None and math.isfinite(value) and (best["value"] is None or value < best["value"])
+                # best.pt is chosen by one metric: a run that changes it (validation scenes
+                # dropped or added on resume) starts a new best rather than compare unlike numbers
+                same = best.get("metric") in (None, metric)
+                improved = value is not None and math.isfinite(value) and (
+                    not same or best["value"] is None or value < best["value"])
                 if improved:
                     best = {"metric": metric, "value": value, "epoch": epoch + 1}
                 wall = wall_before + time.perf_counter() - t_start
@@ -536,6 +545,7 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
                              "torch_rng": torch.get_rng_state(), "wall_time_s": wall,
                              "settings": json.dumps(settings.to_dict()), "scenes": json.dumps(records),
                              "scene_paths": json.dumps([str(p.resolve()) for p in paths]),
+                             "val_paths": json.dumps([str(p.resolve()) for p in val_paths]),
                              "best": json.dumps(best)}
                 tmp = run_dir / "last.state.pt.tmp"
                 torch.save(state_out, tmp)

@@ -305,6 +305,11 @@ def test_validation_and_best(labeled, val_scene, tmp_path):
         assert math.isfinite(float(row[k])) and float(row[k]) >= 0, k
     assert r.best_metric == "val_mpe" and r.best_epoch == 1
     assert (tmp_path / "v" / "best.pt").is_file()
+    # resumed without --val: still validated on the run's own scenes, best.pt still by val MPE
+    r2 = _tiny_run(labeled, tmp_path / "v", 2, resume=True)
+    row2 = r2.epochs[-1]
+    assert row2["epoch"] == 2 and math.isfinite(float(row2["val_mpe"]))
+    assert r2.best_metric == "val_mpe"
 
 
 def test_cli_errors(labeled, tmp_path, sim3):
