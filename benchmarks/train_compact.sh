@@ -9,10 +9,12 @@
 # Two stages (docs/RESULTS.md, "SeFlow++"):
 #   1. 8 epochs from random weights on 16 scenes (seeds 1000-1003) -> $RUN/stage1 (the first
 #      shipped model, 2026-12-18; sha256 of its .pt 1d13f25c66a0...);
-#   2. 10 epochs fine-tuning stage 1 (--init) on 24 scenes (seeds 1000-1005) with the reference's
-#      augmentations -> $RUN (the shipped model since 2026-12-22).
-# Cost on the 2-core development VM: auto-labelling ~4 s/frame (240 frames, two at a time: ~14 min),
-# stage 1 45 min, stage 2 ~40 min.
+#   2. 14 epochs fine-tuning stage 1 (--init) on 24 scenes (seeds 1000-1005) with the reference's
+#      augmentations -> $RUN; the shipped model since 2026-12-22 is its last.pt (epoch 14; it was
+#      run as 10 epochs, then --resume --epochs 14, which gives the same weights).
+# Cost on the 2-core development VM: auto-labelling 3.5-4.5 s/frame (240 frames: ~16 min here, ~10 min
+# when two scenes are labelled at a time),
+# stage 1 45 min, stage 2 58 min (2.3 s per iteration of 2 windows).
 set -euo pipefail
 HIMO=${HIMO:-.venv/bin/himo}
 D=${1:-train_data}
@@ -35,6 +37,6 @@ done
 VAL=(--val "$D/val_highway_av2_2000.h5" --val "$D/val_urban_av2_2000.h5")
 [ -f "$RUN/stage1/best.pt" ] || "$HIMO" train "$D"/lab_*_100[0-3].h5 "${VAL[@]}" \
   -o "$RUN/stage1" --preset compact --epochs 8 --batch-size 2 --lr 5e-4 --lr-step 3 --gamma 0.5 --threads 2 --seed 42069
-"$HIMO" train "$D"/lab_*.h5 "${VAL[@]}" -o "$RUN" --preset compact --epochs 10 --batch-size 2 --lr 3e-4 \
+"$HIMO" train "$D"/lab_*.h5 "${VAL[@]}" -o "$RUN" --preset compact --epochs 14 --batch-size 2 --lr 3e-4 \
   --lr-step 4 --gamma 0.5 --threads 2 --seed 42069 --augment --init "$RUN/stage1/best.pt"
-"$HIMO" export-onnx "$RUN/best.pt" -o "$RUN/best.onnx"
+"$HIMO" export-onnx "$RUN/last.pt" -o "$RUN/last.onnx"

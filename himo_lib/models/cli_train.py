@@ -18,7 +18,15 @@ _DEFAULTS = dict(epochs=9, batch_size=4, lr=2e-4, gamma=0.1, seed=42069)
 
 def _command_line(scenes, run_dir, preset, epochs, batch_size, lr, gamma, lr_step, seed, val, resume, max_windows,
                   augment, device, threads, init=None) -> str:
-    """The command with every setting spelled out (recorded in the model's meta)."""
+    """The command with every setting spelled out (recorded in the model's meta); for ``--resume``
+    only what it takes (the run keeps its own settings and scenes)."""
+    if resume:
+        parts = ["himo", "train", *map(str, scenes), "-o", str(run_dir), "--resume", "--epochs", str(epochs)]
+        for v in val:
+            parts += ["--val", str(v)]
+        if threads is not None:
+            parts += ["--threads", str(threads)]
+        return shlex.join(parts + ["--device", device])
     parts = ["himo", "train", *map(str, scenes), "-o", str(run_dir), "--preset", preset, "--epochs", str(epochs),
              "--batch-size", str(batch_size), "--lr", repr(lr), "--gamma", repr(gamma), "--seed", str(seed)]
     if lr_step is not None:

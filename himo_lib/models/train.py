@@ -534,7 +534,11 @@ def train(scenes: Sequence[Union[str, os.PathLike]], run_dir: Union[str, os.Path
                                       f"{epoch + 1} epochs{' (augmented)' if settings.augment else ''}, "
                                       f"seed {settings.seed}{start}",
                         "init": init_rec,
-                        "preset": config.preset, "seed": settings.seed, "command": command,
+                        "preset": config.preset, "seed": settings.seed,
+                        # a resumed run keeps the command that set it up (its settings are the
+                        # run's); the commands that extended it are listed after it
+                        "command": meta_prev.get("command") or command if resume else command,
+                        "resumed_with": list(meta_prev.get("resumed_with", [])) + ([command] if resume else []),
                         "training_scenes": records, "validation_scenes": _scene_records(val_paths),
                         "epochs_done": epoch + 1, "iterations": iteration, "wall_time_s": wall,
                         "settings": settings.to_dict(), "history": history,

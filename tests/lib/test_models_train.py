@@ -224,6 +224,14 @@ def test_cli_compact_run(labeled, tmp_path):
     # a second run into the same folder without --resume is refused
     res = CliRunner().invoke(main, ["train", str(labeled), "-o", str(run), "--no-progress"])
     assert res.exit_code == 2 and "--resume" in res.output
+    # extended with --resume: the meta keeps the command that set the run up (its settings are
+    # the run's, not the resume command's defaults) and lists the resume command after it
+    res = CliRunner().invoke(main, ["train", "-o", str(run), "--resume", "--epochs", "3", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    _, meta3 = _state(run)
+    assert meta3["epochs_done"] == 3 and meta3["command"] == meta["command"]
+    assert len(meta3["resumed_with"]) == 1 and "--resume --epochs 3" in meta3["resumed_with"][0]
+    assert "--lr" not in meta3["resumed_with"][0]
 
 
 def _tiny_run(labeled, run_dir, epochs, *, resume=False, val=()):
