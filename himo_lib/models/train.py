@@ -294,8 +294,13 @@ def plot_log(log_csv: Path, out_png: Path) -> Path:
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4.5))
     x = [int(r["iteration"]) for r in it]
-    for k in ("loss", *TERMS):
-        a.plot(x, [num(r, k) for r in it], label=k, lw=1.2 if k == "loss" else 0.8)
+    ex = [int(r["iteration"]) for r in ep]  # an epoch's mean, drawn at its last iteration
+    for i, k in enumerate(("loss", *TERMS)):
+        colour = f"C{i}"
+        # per iteration (one batch: noisy) faint; the epoch means, which show the trend, bold
+        a.plot(x, [num(r, k) for r in it], color=colour, lw=0.6, alpha=0.3)
+        a.plot(ex, [num(r, k) for r in ep], "-o", color=colour, ms=3, lw=1.8 if k == "loss" else 1.2,
+               label=f"{k} (epoch mean)")
     a.set_xlabel("iteration")
     a.set_ylabel("loss")
     a.set_yscale("symlog", linthresh=1e-2)
