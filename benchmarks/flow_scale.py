@@ -5,6 +5,10 @@ on the true residual flow, ``(f · g) / |g|²``, over moving points (|g| > 0.5 m
 per sweep, i.e. > 25 m/s at 10 Hz).
 
     python benchmarks/flow_scale.py MODEL.onnx [MODEL2.onnx ...] [--seeds 0,1] [--rigs av2,truck]
+                                    [--fill-outside-m 0.5,0]
+
+``--fill-outside-m``: the ``seflowpp`` option (0 = the reference's zero flow outside the network's
+range), one row per value.
 """
 
 from __future__ import annotations
@@ -28,14 +32,19 @@ def main() -> None:
     ap.add_argument("models", nargs="+", type=Path)
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--rigs", default="av2,truck")
+    ap.add_argument("--fill-outside-m", default=None,
+                    help="comma-separated values of the seflowpp option (default: the estimator's)")
     args = ap.parse_args()
-    print("| rig | seed | model | moving points | ratio p10 / p50 / p90 | fast points | fast median |")
-    print("|---|---|---|---|---|---|---|")
+    fills = [None] if args.fill_outside_m is None else [float(v) for v in args.fill_outside_m.split(",")]
+    print("| rig | seed | model | fill_outside_m | moving points | ratio p10 / p50 / p90 | fast points | fast median |")
+    print("|---|---|---|---|---|---|---|---|")
     for rig in args.rigs.split(","):
         for seed in (int(s) for s in args.seeds.split(",")):
             scene = simulate(rig, frames=5, seed=seed, scenario="highway")
-            for model in args.models:
-                res = undistort_scene(scene, build_estimator("seflowpp", model=str(model)))
+            for model, fill in ((m, fo) for m in args.models for fo in fills):
+                opts = {} if fill is None else {"fill_outside_m": fill}
+                est = build_estimator("seflowpp", model=str(model), **opts)
+                res = undistort_scene(scene, est)
                 ratios, fast = [], []
                 for i in (1, 2, 3):
                     f = scene.frames[i]
@@ -48,7 +57,7 @@ def main() -> None:
                     fast.append(r[n[m] > 2.5])
                 r, fr = np.concatenate(ratios), np.concatenate(fast)
                 p10, p50, p90 = np.percentile(r, [10, 50, 90]) if r.size else (np.nan,) * 3
-                print(f"| {rig} | {seed} | {model.name} | {r.size} | {p10:.2f} / {p50:.2f} / {p90:.2f} | {fr.size} | "
+                print(f"| {rig} | {seed} | {model.name} | {est.fill_outside_m:g} | {r.size} | {p10:.2f} / {p50:.2f} / {p90:.2f} | {fr.size} | "
                       f"{np.median(fr) if fr.size else float('nan'):.2f} |", flush=True)
 
 

@@ -77,12 +77,19 @@ def test_flow_for_every_point_in_frame_t_axes(model_files, scene):
     from himo_lib.models.inputs import network_inputs
 
     _, onnx = model_files
-    est = build_estimator("seflowpp", model=str(onnx), backend="onnx")
+    # fill_outside_m=0: the reference's zero flow on every row the network did not see (the
+    # default fill of out-of-range rows: tests/lib/test_seflowpp_fill.py; checked at the end)
+    est = build_estimator("seflowpp", model=str(onnx), backend="onnx", fill_outside_m=0.0)
+    filled = build_estimator("seflowpp", model=str(onnx), backend="onnx")
     assert est.name == "seflowpp"
     fm = est.flow_model
     for i in range(len(scene)):
         w = window(scene, i)
         out = est.estimate(w)
+        default = filled.estimate(w).residual_flow
+        np.testing.assert_array_equal(default[w.cur.ground_mask], 0)
+        seen = np.any(out.residual_flow != 0, axis=1)
+        np.testing.assert_array_equal(default[seen], out.residual_flow[seen])
         n = w.cur.num_points
         assert out.residual_flow.shape == (n, 3) and out.residual_flow.dtype == np.float32
         assert out.dynamic.shape == (n,) and out.dynamic.dtype == bool
