@@ -40,7 +40,7 @@ from himo_lib.sim import simulate  # noqa: E402
 from himo_lib.types import Scene  # noqa: E402
 from services.client import HimoClient  # noqa: E402
 from services.devcluster import Cluster  # noqa: E402
-from services.malloc import tune  # noqa: E402
+from services.malloc import pretouch, tune  # noqa: E402
 
 
 def pct(xs, q):
@@ -110,6 +110,7 @@ def main() -> None:
     # the library's side runs with the allocator the servers use (services/malloc.py): the ratio is
     # the service's overhead, not an allocator difference (the library's own time is the same either way)
     tune(True)
+    pretouch(256)  # as himo serve and each worker child do at start
 
     big = simulate("truck", frames=5, seed=0)
     big_h5 = wire.encode_scene(big, wire.HDF5)

@@ -37,6 +37,10 @@ def _settings_or_exit(command: str, check_model: bool = False, **overrides):
             from services.malloc import tune
 
             tune(settings.malloc_tune)  # before the sandbox and the pool start: they inherit it
+            if command == "serve" and settings.malloc_tune:
+                from services.malloc import pretouch
+
+                pretouch(settings.malloc_pretouch_mb)  # the worker's pool children do it after their fork
         return settings
     except ConfigError as exc:
         click.echo(f"himo {command}: configuration error: {exc}", err=True)

@@ -41,6 +41,7 @@ HIMO_GRPC_TLS_CLIENT_CA        (unset)         PEM CA bundle; set = mutual TLS (
 HIMO_GRPC_REFLECTION           0               1 = serve gRPC server reflection
 HIMO_GRPC_SESSIONS             auto            redis|memory|auto: stream sessions in Redis resume on any replica (auto: redis when HIMO_REDIS_URL is set)
 HIMO_MALLOC_TUNE               1               glibc keeps freed memory for the next request (services/malloc.py); 0 = glibc's defaults
+HIMO_MALLOC_PRETOUCH_MB        256             MiB of heap faulted in at start, so the first requests pay no first touch (services/malloc.py); 0 = off
 =============================  ==============  ==================================================
 
 :meth:`Settings.validate` checks every value (sizes and limits positive, the visibility timeout above
@@ -160,6 +161,8 @@ class Settings:
     #: HIMO_MALLOC_TUNE: ``himo serve`` / ``himo worker`` tune glibc's allocator for large buffers
     #: (services.malloc: no page faults on every 30-50 MB buffer of every request)
     malloc_tune: bool = True
+    #: HIMO_MALLOC_PRETOUCH_MB: MiB of heap faulted in at start (services.malloc.pretouch; 0 = off)
+    malloc_pretouch_mb: int = 256
     extra: dict = field(default_factory=dict)
 
     @classmethod
@@ -202,7 +205,8 @@ class Settings:
                 fuse_stages=_bool("HIMO_FUSE_STAGES", cls.fuse_stages),
                 model=os.environ.get("HIMO_MODEL") or None,
                 model_backend=(os.environ.get("HIMO_MODEL_BACKEND") or cls.model_backend).strip().lower(),
-                malloc_tune=_bool("HIMO_MALLOC_TUNE", cls.malloc_tune))
+                malloc_tune=_bool("HIMO_MALLOC_TUNE", cls.malloc_tune),
+                malloc_pretouch_mb=_int("HIMO_MALLOC_PRETOUCH_MB", cls.malloc_pretouch_mb))
         return replace(s, **{k: v for k, v in overrides.items() if v is not None}).validate()
 
     def validate(self) -> "Settings":
@@ -290,7 +294,8 @@ _MINIMUM = {"max_body_bytes": 1, "max_json_bytes": 1, "blob_ttl_s": 1, "result_t
             "task_time_limit_s": 1, "autolabel_time_limit_s": 0, "visibility_timeout_s": 1,
             "restore_interval_s": 1, "consumer_stall_s": 0, "reconcile_interval_s": 0, "embedded_workers": 1, "max_queued": 1, "wait_max_s": 0.0,
             "rate_per_key": 0.0, "rate_burst": 1, "max_active_per_key": 0, "max_blob_bytes_per_job": 1,
-            "decode_timeout_s": 0.001, "decode_memory_bytes": 1 << 20, "header_timeout_s": 0.001}
+            "decode_timeout_s": 0.001, "decode_memory_bytes": 1 << 20, "header_timeout_s": 0.001,
+            "malloc_pretouch_mb": 0}
 
 
 def _var(name: str) -> str:

@@ -5,18 +5,30 @@ makes it misbehave (a crash path, a huge allocation, a pathological chunk index)
 the API's event loop, its thread pool or the lock down with it. Each upload in the HDF5 encoding
 is decoded by one of a few long-lived child processes (``python -m services.decode``) with an
 address-space limit (``RLIMIT_AS``) and a wall-clock deadline; a child that overruns is killed and
-replaced, and the request gets a 422 naming ``body``. The child returns the scene in HiMo's own
-binary arrays form (:data:`himo_lib.io.wire.ARRAYS`: JSON header + raw little-endian arrays, no
-pickle), which the parent validates again with :func:`himo_lib.io.wire.decode_scene`.
+replaced, and the request gets a 422 naming ``body``.
+
+What the child returns for an HDF5 upload (``"layout": true``, what :class:`DecodeSandbox` asks):
+not the decoded arrays but the file's layout — every check of :func:`himo_lib.io.h5.check_file`
+and the frame groups done by libhdf5 in the child, then, per frame, where each dataset HiMo reads
+lies in the file when its bytes are its values (contiguous, unfiltered, little-endian; most files)
+and the values of the others (chunked, compressed, big-endian), in HiMo's own binary arrays form
+(:data:`himo_lib.io.wire.ARRAYS`: JSON header + raw little-endian arrays, no pickle). The parent
+checks every location against the upload it holds, takes the arrays as views of it and validates
+every frame exactly as the file read does (:func:`himo_lib.io.wire.decode_hdf5_layout`; tests
+compare scenes and errors with the in-process decode). For a 30 MB, 5-frame upload the round trip
+went from 91 to 33 ms (same script, same run): the child no longer reads ~30 MB of values, writes
+them into a memory file, nor does the parent map them. Without ``"layout"`` the child returns the
+decoded scene, as it did before.
 
 The arrays and JSON encodings are decoded in-process: pure Python/NumPy whose work is bounded by
 the body limit and validated before allocation (see :mod:`himo_lib.io.wire`).
 
 Protocol on the child's stdin/stdout (little-endian u64 lengths)::
 
-    request:  len(header) header-json  len(body) body        header = {"encoding", "sensor_period_s", "memfd"}
+    request:  len(header) header-json  len(body) body        header = {"encoding", "sensor_period_s", "memfd",
+                                                                       "size", "keep", "layout"}
     reply:    status(1 byte: 0 ok, 1 error)  len(payload) payload
-              ok -> the scene as ARRAYS bytes; error -> {"type","field","problem","fix"} JSON
+              ok -> the layout (or the scene) as ARRAYS bytes; error -> {"type","field","problem","fix"} JSON
 
 Where Linux offers ``memfd_create`` (``"memfd": true``), the bytes do not go through the pipes:
 the parent writes the upload into an anonymous memory file and passes its descriptor over a Unix
@@ -25,12 +37,15 @@ file-object driver (no temporary file, no copy into the child; libhdf5's own pat
 refuses ``/proc/self/fd/N``: it cannot resolve a memory file's real path) and returns an ok payload the
 same way (``len(payload) = 0`` on the pipe, the ARRAYS bytes in a memory file the parent maps and
 decodes in place). For a 30 MB, 5-frame upload the round trip went from 169 to 146 ms (median of
-15, both transports in one run; the child's own decode is ~95 ms of it). Errors are small and
-always travel on the pipe.
+15, both transports in one run; the child's own decode is ~95 ms of it). The parent keeps one
+upload memory file per child (``"keep": true`` when it is first sent; then ``"memfd": "kept"`` and
+the upload written over its start, ``"size"`` bytes of it valid): its pages are reused rather than
+allocated for each upload (33 → 26 ms for 30 MB). Errors are small and always travel on the pipe.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import logging
 import mmap
@@ -103,6 +118,53 @@ def _memfd_with(parts, name: str) -> int:
         raise
 
 
+#: uploads up to this size reuse one memory file per child (its pages are written over, not
+#: allocated again: a first touch costs 4–17 µs a page on the benchmark machine, ~15 ms for 30 MB);
+#: larger ones get a memory file of their own, freed after the decode
+KEEP_MAX_BYTES = 256 << 20
+
+
+def _write_at(fd: int, data) -> None:
+    """``data`` at the start of memory file ``fd`` (which may be longer: the header says the size)."""
+    mv, off = memoryview(data).cast("B"), 0
+    while off < len(mv):
+        off += os.pwrite(fd, mv[off:off + (1 << 26)], off)
+
+
+class _Window(io.RawIOBase):
+    """The first ``size`` bytes of file ``fd`` as a read-only binary file (what h5py reads): a kept
+    memory file is longer than the upload it holds now."""
+
+    def __init__(self, fd: int, size: int) -> None:
+        super().__init__()
+        self._fd, self._size, self._pos = fd, int(size), 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        mv = memoryview(b).cast("B")
+        n = min(len(mv), self._size - self._pos)
+        if n <= 0:
+            return 0
+        got = os.preadv(self._fd, [mv[:n]], self._pos)
+        self._pos += got
+        return got
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        if base + offset < 0:
+            raise ValueError("negative seek position")
+        self._pos = base + offset
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+
 def _recv_fd(sock: socket.socket, deadline: float) -> int:
     left = deadline - time.monotonic()
     if left <= 0:
@@ -127,6 +189,7 @@ class _Child:
         if memfd:
             self.sock, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
             args.append(str(theirs.fileno()))
+        self._kept = -1  # this child's upload memory file, reused request after request (see KEEP_MAX_BYTES)
         try:
             self.proc = subprocess.Popen(args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
                                          start_new_session=True, pass_fds=[theirs.fileno()] if theirs else ())
@@ -152,21 +215,35 @@ class _Child:
                     s.close()
             except OSError:
                 pass
+        if self._kept >= 0:
+            os.close(self._kept)
+            self._kept = -1
 
     def call(self, header: dict, body: bytes, timeout_s: float) -> tuple[int, bytes | memoryview]:
         """One decode; an ok payload arrives as bytes, or (memory file) as a read-only view of a map."""
         deadline = time.monotonic() + timeout_s
-        header = dict(header, memfd=self.sock is not None)
-        head = json.dumps(header).encode()
+        header = dict(header, memfd=self.sock is not None, size=len(body))
         w = self.proc.stdin
         if self.sock is not None:
-            fd = _memfd_with([body], "himo-upload")
-            try:
-                socket.send_fds(self.sock, [b"u"], [fd])
-            finally:
-                os.close(fd)  # the child holds its own copy of the descriptor now
+            if len(body) <= KEEP_MAX_BYTES and self._kept >= 0:  # the child holds this file: overwrite it
+                _write_at(self._kept, body)
+                header["memfd"] = "kept"
+            else:
+                fd = _memfd_with([body], "himo-upload")
+                keep = len(body) <= KEEP_MAX_BYTES
+                try:
+                    socket.send_fds(self.sock, [b"u"], [fd])
+                except BaseException:
+                    os.close(fd)
+                    raise
+                if keep:
+                    self._kept, header["keep"] = fd, True
+                else:
+                    os.close(fd)  # the child holds its own copy of the descriptor now
+            head = json.dumps(header).encode()
             w.write(len(head).to_bytes(_U64, "little") + head + (0).to_bytes(_U64, "little"))
         else:
+            head = json.dumps(header).encode()
             w.write(len(head).to_bytes(_U64, "little") + head + len(body).to_bytes(_U64, "little"))
             w.write(body)
         w.flush()
@@ -212,8 +289,8 @@ class DecodeSandbox:
                         child.kill()
                     child = _Child(self.memory_bytes)
                 try:
-                    status, payload = child.call({"encoding": encoding, "sensor_period_s": sensor_period_s},
-                                                 data, self.timeout_s)
+                    status, payload = child.call({"encoding": encoding, "sensor_period_s": sensor_period_s,
+                                                  "layout": True}, data, self.timeout_s)
                     break
                 except TimeoutError:
                     child.kill()
@@ -237,8 +314,8 @@ class DecodeSandbox:
                 child = None
         finally:
             self._idle.put(child)
-        if status == 0:
-            return wire.decode_scene(payload, wire.ARRAYS, sensor_period_s=sensor_period_s)
+        if status == 0:  # the child located the datasets; their values are read from our copy of the upload
+            return wire.decode_hdf5_layout(data, payload, sensor_period_s=sensor_period_s)
         err = json.loads(payload)
         kind = err.get("type")
         if kind == "FormatError":
@@ -274,37 +351,52 @@ def _child_main(memory_bytes: int, sock_fd: int = -1) -> int:  # pragma: no cove
     out = os.fdopen(os.dup(1), "wb")  # the protocol channel; stray prints go to stderr instead
     os.dup2(2, 1)
     sys.stdout = sys.stderr
+    kept = -1  # the upload memory file the parent reuses (header "memfd": "kept")
     while True:
         raw = rfd.read(_U64)
         if len(raw) < _U64:
             return 0
         header = json.loads(rfd.read(int.from_bytes(raw, "little")))
         body = rfd.read(int.from_bytes(rfd.read(_U64), "little"))
-        in_fd = -1
-        if header.get("memfd"):
+        in_fd, own = -1, False
+        if header.get("memfd") is True:
             _msg, fds, _f, _a = socket.recv_fds(sock, 16, 4)
-            in_fd = fds[0]
+            in_fd, own = fds[0], True
             for extra in fds[1:]:
                 os.close(extra)
+            if header.get("keep"):
+                if kept >= 0:
+                    os.close(kept)
+                kept, own = in_fd, False
+        elif header.get("memfd") == "kept":
+            in_fd = kept
         fatal, out_fd = False, -1
         try:
             period = header.get("sensor_period_s")
-            if in_fd >= 0 and wire.encoding_for(header["encoding"]) == wire.HDF5:
-                with os.fdopen(in_fd, "rb", buffering=0, closefd=False) as fobj:  # h5py reads the memory file
-                    scene = wire.decode_hdf5_file(fobj, os.fstat(in_fd).st_size, sensor_period_s=period)
+            hdf5 = wire.encoding_for(header["encoding"]) == wire.HDF5
+            size = int(header["size"]) if in_fd >= 0 and "size" in header else (os.fstat(in_fd).st_size if in_fd >= 0 else len(body))
+            if header.get("memfd") and in_fd < 0:
+                raise RuntimeError("no upload memory file")  # a parent/child mismatch: answered, then restarted
+            if hdf5 and header.get("layout"):  # where the datasets lie, not their values (module doc)
+                fobj = _Window(in_fd, size) if in_fd >= 0 else io.BytesIO(body)
+                parts = wire.hdf5_layout_parts(fobj, size)
+                scene = None
+            elif in_fd >= 0 and hdf5:  # h5py reads the memory file
+                scene = wire.decode_hdf5_file(_Window(in_fd, size), size, sensor_period_s=period)
+                parts = wire.encode_scene_parts(scene)
             else:
                 if in_fd >= 0:
-                    with open(f"/proc/self/fd/{in_fd}", "rb") as f:
-                        body = f.read()
+                    body = os.pread(in_fd, size, 0)
                 scene = wire.decode_scene(body, header["encoding"], sensor_period_s=period)
-            del body
+                parts = wire.encode_scene_parts(scene)
+            del body, scene
             if in_fd >= 0:  # the arrays straight into a memory file; the pipe says only "ok"
-                out_fd = _memfd_with(wire.encode_scene_parts(scene), "himo-decoded")
+                out_fd = _memfd_with(parts, "himo-decoded")
                 socket.send_fds(sock, [b"d"], [out_fd])
                 status, payload = 0, b""
             else:
-                status, payload = 0, wire.encode_scene(scene, wire.ARRAYS)
-            del scene
+                status, payload = 0, b"".join(parts)
+            del parts
         except HimoError as exc:
             status = 1
             payload = json.dumps({"type": type(exc).__name__ if isinstance(exc, (InputError, FormatError))
@@ -325,7 +417,7 @@ def _child_main(memory_bytes: int, sock_fd: int = -1) -> int:  # pragma: no cove
                                   "problem": f"the file could not be decoded ({type(exc).__name__})",
                                   "fix": "check the file with h5dump/h5py; re-export it with h5py"}).encode()
         finally:
-            for fd in (in_fd, out_fd):
+            for fd in ((in_fd if own else -1), out_fd):
                 if fd >= 0:
                     os.close(fd)
         out.write(bytes([status]) + len(payload).to_bytes(_U64, "little") + payload)

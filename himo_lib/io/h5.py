@@ -42,7 +42,7 @@ import numpy as np
 from ..errors import FormatError, InputError
 from ..types import SENSOR_PERIOD_RANGE_S, Frame, FrameGT, FrameResult, Scene, SceneResult
 
-__all__ = ["read_scene", "check_file", "MAX_EXPANSION", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
+__all__ = ["read_scene", "check_file", "scene_layout_fileobj", "scene_from_layout", "MAX_EXPANSION", "write_scene", "write_result", "read_result_arrays", "infer_sensor_period",
            "RESULT_DATASETS", "result_estimator", "read_scene_result"]
 
 log = logging.getLogger(__name__)
@@ -196,7 +196,11 @@ def _read(group, name: str, required: bool = False):
         return None
     try:
         return group[name][()]
+    except MemoryError:
+        raise
     except Exception as exc:
+        if "allocation failed" in str(exc):  # libhdf5 out of memory (e.g. the sandbox's limit): not a damaged file
+            raise MemoryError(f"{group.name.lstrip('/')}/{name}: {exc}") from exc
         raise FormatError(f"{group.name.lstrip('/')}/{name}", f"cannot be read ({exc})",
                           "the file is damaged or truncated; re-export it") from exc
 
@@ -276,41 +280,52 @@ def _read_scene(src, label: str, size: int, stem: str, sensor_period_s: Optional
         if not keys:
             raise FormatError(label, "has no frame groups",
                               "each frame must be a top-level group named by its timestamp")
-        frames = []
-        for key in keys:
-            g = f[key]
-            prefix = f"{key}/"
-            lidar = _read(g, "lidar", required=True)
-            lidar = np.asarray(lidar)
-            intensity = None
-            if lidar.ndim == 2 and lidar.shape[1] == 4:
-                intensity, lidar = lidar[:, 3], lidar[:, :3]
-            if intensity is None:
-                intensity = _read(g, "intensity")
-            pose = _read(g, "pose")
-            if pose is None:
-                raise InputError(f"{key}/pose", "dataset is missing",
-                                 "every frame needs its 4x4 ego-to-world pose")
-            gt = None
-            if with_gt:
-                flow = _read(g, "flow")
-                cat = _read(g, "flow_category_indices")
-                inst = _read(g, "flow_instance_id")
-                if flow is not None or cat is not None:
-                    n = len(lidar)
-                    valid = _read(g, "flow_is_valid")
-                    gt = FrameGT(
-                        flow=flow,
-                        flow_is_valid=np.ones(n, bool) if valid is None else valid,
-                        instance_id=np.zeros(n, np.int32) if inst is None else inst,
-                        category=np.zeros(n, np.uint8) if cat is None else cat,
-                        undistorted=_read(g, "gt_undistorted"),
-                    )
-            dt = _read(g, "lidar_dt", required=True)
-            frames.append(Frame.build(
-                prefix=prefix, timestamp_ns=int(key), key=key, points=lidar, lidar_dt_s=dt,
-                lidar_id=_read(g, "lidar_id"), world_T_ego=pose, intensity=intensity,
-                ground_mask=_read(g, "ground_mask"), ego_next_T_ego=_read(g, "ego_motion"), gt=gt))
+        frames = [_frame_from_datasets(key, lambda name, required=False, g=f[key]: _read(g, name, required), with_gt)
+                  for key in keys]
+    return _scene_of(frames, keys, attrs, sensor_period_s, label, stem)
+
+
+def _frame_from_datasets(key: str, read, with_gt: bool = True) -> Frame:
+    """Frame ``key`` of a scene file from its datasets: ``read(name, required=False)`` gives a
+    dataset's values or None (and raises for a missing required one). One function for the file
+    read here and for an upload whose datasets the decoding sandbox located (:func:`scene_from_layout`):
+    the same frames and the same errors either way."""
+    prefix = f"{key}/"
+    lidar = read("lidar", required=True)
+    lidar = np.asarray(lidar)
+    intensity = None
+    if lidar.ndim == 2 and lidar.shape[1] == 4:
+        intensity, lidar = lidar[:, 3], lidar[:, :3]
+    if intensity is None:
+        intensity = read("intensity")
+    pose = read("pose")
+    if pose is None:
+        raise InputError(f"{key}/pose", "dataset is missing",
+                         "every frame needs its 4x4 ego-to-world pose")
+    gt = None
+    if with_gt:
+        flow = read("flow")
+        cat = read("flow_category_indices")
+        inst = read("flow_instance_id")
+        if flow is not None or cat is not None:
+            n = len(lidar)
+            valid = read("flow_is_valid")
+            gt = FrameGT(
+                flow=flow,
+                flow_is_valid=np.ones(n, bool) if valid is None else valid,
+                instance_id=np.zeros(n, np.int32) if inst is None else inst,
+                category=np.zeros(n, np.uint8) if cat is None else cat,
+                undistorted=read("gt_undistorted"),
+            )
+    dt = read("lidar_dt", required=True)
+    return Frame.build(
+        prefix=prefix, timestamp_ns=int(key), key=key, points=lidar, lidar_dt_s=dt,
+        lidar_id=read("lidar_id"), world_T_ego=pose, intensity=intensity,
+        ground_mask=read("ground_mask"), ego_next_T_ego=read("ego_motion"), gt=gt)
+
+
+def _scene_of(frames: list[Frame], keys: list[str], attrs: dict, sensor_period_s: Optional[float], label: str,
+              stem: str) -> Scene:
     period = sensor_period_s
     if period is None:
         period = attrs.get("sensor_period_s")
@@ -322,6 +337,141 @@ def _read_scene(src, label: str, size: int, stem: str, sensor_period_s: Optional
                          "pass the sensor rate (e.g. --sensor-hz 10)")
     attrs.setdefault("source", label)
     return Scene(frames=tuple(frames), sensor_period_s=float(period), scene_id=stem, attrs=attrs)
+
+
+# ------------------------------------------------------------------ located datasets (the decode sandbox)
+#: the dtypes whose file bytes are the values (checked against the file's own type as well); bool
+#: is h5py's enum {FALSE: 0, TRUE: 1} over int8, read as bytes != 0
+_LOCATABLE_KINDS = "biuf"
+
+
+def _location(h5py, ds, size: int) -> Optional[dict]:
+    """Where the values of dataset ``ds`` lie in the file, when they are its bytes as they are:
+    contiguous, allocated, unfiltered storage of a little-endian (or one-byte) integer or float
+    type that is exactly the native type of its NumPy dtype. None for anything else (chunked,
+    compressed, big-endian, other enums, unusual precision, empty or not yet written)."""
+    if not isinstance(ds, h5py.Dataset):
+        return None
+    dt = ds.dtype
+    if dt.kind not in _LOCATABLE_KINDS or dt.byteorder == ">" or dt.fields is not None or dt.subdtype is not None:
+        return None
+    if (dt.kind != "b" and h5py.check_enum_dtype(dt) is not None) or dt.itemsize > 8 or ds.shape is None:
+        return None
+    try:
+        dcpl = ds.id.get_create_plist()
+        if dcpl.get_layout() != h5py.h5d.CONTIGUOUS or dcpl.get_nfilters() or dcpl.get_external_count():
+            return None
+        if not ds.id.get_type().equal(h5py.h5t.py_create(dt)):
+            return None  # e.g. a 12-bit integer or a custom float: libhdf5 converts those
+        offset = ds.id.get_offset()
+        nbytes = int(np.prod(ds.shape, dtype=np.int64)) * dt.itemsize
+        if offset is None or nbytes == 0 or ds.id.get_storage_size() != nbytes or offset + nbytes > size:
+            return None
+    except Exception:  # anything libhdf5 will not say plainly: read it the ordinary way
+        return None
+    return {"dtype": dt.str, "shape": [int(d) for d in ds.shape], "offset": int(offset), "nbytes": nbytes}
+
+
+def scene_layout_fileobj(fobj, size: int, *, label: str = "upload",
+                         max_read_bytes: Optional[int] = -1) -> tuple[dict, list[dict[str, np.ndarray]]]:
+    """The decoding sandbox's half of an upload: the file checked exactly as :func:`read_scene_fileobj`
+    checks it (:func:`check_file`, attributes, frame groups), then, per frame, where each dataset
+    HiMo reads lies in the file (:func:`_location`) or, when its bytes are not its values, the values
+    read by libhdf5. The values located are not read here: :func:`scene_from_layout` takes them
+    from the upload it holds and validates every frame with :meth:`Frame.build`, as the file read
+    would. Returns ``({"attrs", "keys", "frames": [{"key", "file": {name: location}}]}, [{name: array}])``.
+
+    Why: returning the decoded arrays cost the sandbox a second copy of the scene (written by the
+    child, mapped by the parent; 30 MB for 5 × 117k points); the values are already in the upload."""
+    h5py = _h5py()
+    try:
+        f = h5py.File(fobj, "r")
+    except Exception as exc:
+        raise FormatError(label, f"is not a readable HDF5 file ({exc})",
+                          "send an OpenSceneFlow .h5 scene; check the upload is complete") from exc
+    if max_read_bytes == -1:
+        max_read_bytes = max(MIN_READ_BUDGET, MAX_EXPANSION * size)
+    with f:
+        check_file(f, budget=max_read_bytes)
+        attrs = _scalar_attrs(f)
+        keys = _frame_keys(f)
+        if not keys:
+            raise FormatError(label, "has no frame groups",
+                              "each frame must be a top-level group named by its timestamp")
+        metas, inline = [], []
+        for key in keys:
+            g = f[key]
+            table, arrs = {}, {}
+            for name in _READ:
+                if name not in g:
+                    continue
+                loc = _location(h5py, g[name], size)
+                if loc is not None:
+                    table[name] = loc
+                else:
+                    arrs[name] = np.asarray(_read(g, name))
+            metas.append({"key": key, "file": table})
+            inline.append(arrs)
+    return {"attrs": attrs, "keys": keys, "frames": metas}, inline
+
+
+def scene_from_layout(data, layout: dict, inline: list, *, label: str = "upload",
+                      sensor_period_s: Optional[float] = None) -> Scene:
+    """The parent's half (:func:`scene_layout_fileobj`): the scene of upload ``data`` (bytes or a
+    buffer), its located datasets read-only views of ``data``, every frame validated by
+    :func:`_frame_from_datasets` as :func:`read_scene_fileobj` would. ``layout`` comes from another
+    process and is checked before use: dtypes plain numeric, shapes non-negative ints whose size
+    matches ``nbytes``, bytes inside ``data``."""
+    import re
+
+    buf = memoryview(data).cast("B")
+    keys, frames_meta = layout.get("keys"), layout.get("frames")
+    if (not isinstance(keys, list) or not isinstance(frames_meta, list) or len(keys) != len(frames_meta)
+            or len(inline) != len(keys) or not all(isinstance(k, str) and k.isdigit() for k in keys)):
+        raise FormatError(label, "could not be decoded (the decoder's layout is inconsistent)",
+                          "send the file again; report it if it persists")
+    attrs = layout.get("attrs") if isinstance(layout.get("attrs"), dict) else {}
+    dtype_re = re.compile(r"[<|][iuf][1248]|\|b1")
+
+    def located(key: str, name: str, d) -> np.ndarray:
+        where = f"{key}/{name}"
+        ok = (isinstance(d, dict) and isinstance(d.get("dtype"), str) and dtype_re.fullmatch(d["dtype"])
+              and isinstance(d.get("shape"), list) and all(isinstance(x, int) and not isinstance(x, bool) and x >= 0
+                                                         for x in d["shape"])
+              and all(isinstance(d.get(k), int) and not isinstance(d.get(k), bool) and d[k] >= 0
+                      for k in ("offset", "nbytes")))
+        if not ok:
+            raise FormatError(where, "could not be decoded (bad location)", "send the file again")
+        dt = np.dtype(d["dtype"])
+        count = 1
+        for x in d["shape"]:
+            count *= x  # Python ints: no wrap-around
+        if count * dt.itemsize != d["nbytes"] or d["offset"] + d["nbytes"] > len(buf):
+            raise FormatError(where, f"bytes [{d['offset']}, {d['offset'] + d['nbytes']}) do not match its "
+                              f"shape or lie outside the {len(buf)}-byte file", "the file is truncated; re-export it")
+        if dt.kind == "b":  # h5py's bool enum: a byte, 0 or 1 in any file h5py wrote; any other byte is True
+            return (np.frombuffer(buf, dtype=np.uint8, count=count, offset=d["offset"]) != 0).reshape(d["shape"])
+        return np.frombuffer(buf, dtype=dt, count=count, offset=d["offset"]).reshape(d["shape"])
+
+    frames = []
+    for key, meta, arrs in zip(keys, frames_meta, inline):
+        table = meta.get("file") if isinstance(meta, dict) else None
+        if not isinstance(table, dict) or meta.get("key") != key or not isinstance(arrs, dict):
+            raise FormatError(label, "could not be decoded (the decoder's layout is inconsistent)",
+                              "send the file again; report it if it persists")
+
+        def read(name, required=False, key=key, table=table, arrs=arrs):
+            if name in table:
+                return located(key, name, table[name])
+            if name in arrs:
+                return arrs[name]
+            if required:
+                raise InputError(f"{key}/{name}", "dataset is missing",
+                                 "OpenSceneFlow frames need 'lidar', 'pose' and 'lidar_dt'")
+            return None
+
+        frames.append(_frame_from_datasets(key, read))
+    return _scene_of(frames, keys, dict(attrs), sensor_period_s, label, label)
 
 
 def _write_frame(g, frame: Frame) -> None:

@@ -204,7 +204,7 @@ def pack_arrays_parts(header: dict, arrays: list[dict[str, np.ndarray]]) -> list
     return [MAGIC, len(head).to_bytes(8, "little"), head, *bufs]
 
 
-def unpack_arrays(data: bytes | memoryview) -> tuple[dict, list[dict[str, np.ndarray]]]:
+def unpack_arrays(data: bytes | memoryview, *, check_names: bool = True) -> tuple[dict, list[dict[str, np.ndarray]]]:
     """Inverse of :func:`pack_arrays`; arrays are read-only views into ``data``.
 
     Everything the header says is checked before it is used: the header is a JSON object of at
@@ -240,13 +240,15 @@ def unpack_arrays(data: bytes | memoryview) -> tuple[dict, list[dict[str, np.nda
             raise FormatError(f"frames[{i}].arrays", "is missing", "describe each array of the frame")
         arrs = {}
         for name, d in table.items():
-            arrs[name] = _array_view(body, f"frames[{i}].{name}", name, d)
+            arrs[name] = _array_view(body, f"frames[{i}].{name}", name, d, check_name=check_names)
         out.append(arrs)
     return header, out
 
 
-def _array_view(body: memoryview, field: str, name: str, d) -> np.ndarray:
-    """The array ``name`` described by ``d`` (dtype, shape, offset, nbytes) as a view of ``body``."""
+def _array_view(body: memoryview, field: str, name: str, d, check_name: bool = True) -> np.ndarray:
+    """The array ``name`` described by ``d`` (dtype, shape, offset, nbytes) as a view of ``body``;
+    ``check_name=False``: any numeric kind and any number of dimensions (0–4), whatever the name
+    (the decode sandbox's arrays as libhdf5 read them, validated by the frame model after)."""
     fix = "give dtype (e.g. \"<f4\"), shape (list of ints), offset and nbytes (ints)"
     if not isinstance(d, dict) or not {"dtype", "shape", "offset", "nbytes"} <= set(d):
         raise FormatError(field, "has a bad array description (needs dtype, shape, offset, nbytes)", fix)
@@ -258,12 +260,12 @@ def _array_view(body: memoryview, field: str, name: str, d) -> np.ndarray:
     if dt.byteorder == ">" or (dt.byteorder == "=" and not np.little_endian):
         raise InputError(field, f"dtype {spec!r} is big-endian",
                          f"send little-endian data ({dt.newbyteorder('<').str}); pack_arrays converts")
-    kinds = _FIELD_KINDS.get(name, "biuf")
+    kinds = _FIELD_KINDS.get(name, "biuf") if check_name else "biuf"
     if dt.kind not in kinds:
         names = {"b": "bool", "i": "int", "u": "uint", "f": "float"}
         raise InputError(field, f"dtype {spec!r} ({names[dt.kind]}) is not allowed for {name}",
                          f"send {name} as {' or '.join(names[k] for k in kinds)}")
-    ndims = _FIELD_NDIM.get(name, (1, 2, 3, 4))
+    ndims = _FIELD_NDIM.get(name, (1, 2, 3, 4)) if check_name else (0, 1, 2, 3, 4)
     if not isinstance(shape, list) or len(shape) not in ndims:
         raise InputError(field, f"shape {str(shape)[:60]} has the wrong number of dimensions",
                          f"{name} needs {' or '.join(map(str, ndims))} dimension(s)")
@@ -464,6 +466,47 @@ def _decode_hdf5_fileobj(fobj, size: int, sensor_period_s: Optional[float]) -> S
     fobj.seek(pos)
     try:
         scene = read_scene_fileobj(fobj, size, label="upload", sensor_period_s=sensor_period_s)
+    except FormatError as exc:
+        raise FormatError("body", exc.problem, exc.fix) from exc
+    attrs = dict(scene.attrs)
+    attrs.pop("source", None)
+    return Scene(frames=scene.frames, sensor_period_s=scene.sensor_period_s,
+                 scene_id=str(attrs.get("scene_id") or "upload"), attrs=attrs)
+
+
+def hdf5_layout_parts(fobj, size: int) -> list:
+    """The decode sandbox's answer for an HDF5 upload in the open file ``fobj``: the file checked
+    as :func:`decode_hdf5_file` checks it, and the place of each dataset in it
+    (:func:`himo_lib.io.h5.scene_layout_fileobj`), as :data:`ARRAYS` buffers (``kind`` "layout";
+    the few datasets whose bytes are not their values travel as arrays). The parent builds the
+    scene from its own copy of the upload with :func:`decode_hdf5_layout`."""
+    from .h5 import scene_layout_fileobj
+
+    pos = fobj.tell()
+    if fobj.read(8) != b"\x89HDF\r\n\x1a\n":
+        raise FormatError("body", "is not an HDF5 file (bad signature)",
+                          "send an OpenSceneFlow .h5 scene; check the upload is complete")
+    fobj.seek(pos)
+    try:
+        layout, inline = scene_layout_fileobj(fobj, size, label="upload")
+    except FormatError as exc:
+        raise FormatError("body", exc.problem, exc.fix) from exc
+    return pack_arrays_parts({"kind": "layout", **layout}, inline)
+
+
+def decode_hdf5_layout(data, payload, *, sensor_period_s: Optional[float] = None) -> Scene:
+    """The scene of HDF5 upload ``data`` from the sandbox's layout ``payload``
+    (:func:`hdf5_layout_parts`): equal, frame for frame and error for error, to
+    :func:`decode_scene` of ``data`` (tests), its arrays read-only views of ``data`` where the
+    file holds them plainly. ``payload`` is checked before use, like any :data:`ARRAYS` payload."""
+    from .h5 import scene_from_layout
+
+    header, inline = unpack_arrays(payload, check_names=False)
+    if header.get("kind") != "layout":
+        raise FormatError("body", "could not be decoded (the decoder did not describe the file)",
+                          "send the file again; report it if it persists")
+    try:
+        scene = scene_from_layout(data, header, inline, label="upload", sensor_period_s=sensor_period_s)
     except FormatError as exc:
         raise FormatError("body", exc.problem, exc.fix) from exc
     attrs = dict(scene.attrs)

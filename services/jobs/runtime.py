@@ -32,6 +32,15 @@ __all__ = ["WorkerEnv"]
 log = logging.getLogger("himo.jobs")
 
 
+def _nbytes(v: Any) -> int:
+    """Bytes held by a blob-cache entry: a blob, or a stage's per-frame arrays."""
+    if isinstance(v, (bytes, bytearray, memoryview)):
+        return len(v)
+    if isinstance(v, (list, tuple)):
+        return sum(getattr(a, "nbytes", 0) for d in v if isinstance(d, dict) for a in d.values())
+    return 0
+
+
 class WorkerEnv:
     """What a worker process (a Celery child, or the embedded runner) keeps between tasks."""
 
@@ -85,8 +94,19 @@ class WorkerEnv:
             while len(self._scenes) > 2:
                 self._scenes.popitem(last=False)
 
+    #: bounds of the per-process blob cache: entries, and bytes (the newest entry is always kept)
+    CACHE_ENTRIES = 8
+    CACHE_BYTES = 64 << 20
+
     def cached(self, key: str, value: Any = None) -> Any:
-        """Get (``value`` None) or put an entry of the per-process blob cache (8 entries, LRU)."""
+        """Get (``value`` None) or put an entry of the per-process blob cache (LRU, at most
+        :data:`CACHE_ENTRIES` entries and :data:`CACHE_BYTES` bytes).
+
+        Why a byte bound: with 8 entries of 30 MB uploads the cache held ~240 MB, so each of a
+        worker's first eight large requests needed fresh memory, and a first touch costs 4–17 µs
+        a page on the benchmark machine: the input's LZ4 unpack took 0.15–0.25 s with ~14,800 page
+        faults instead of ~10 ms (traced worker, 5 × 117k points). Bounded by bytes, the memory
+        freed by the request before serves the next."""
         with self._lock:
             if value is None:
                 v = self._blobs.get(key)
@@ -94,8 +114,11 @@ class WorkerEnv:
                     self._blobs.move_to_end(key)
                 return v
             self._blobs[key] = value
-            while len(self._blobs) > 8:
-                self._blobs.popitem(last=False)
+            self._blobs.move_to_end(key)
+            total = sum(_nbytes(v) for v in self._blobs.values())
+            while len(self._blobs) > 1 and (len(self._blobs) > self.CACHE_ENTRIES or total > self.CACHE_BYTES):
+                _k, old = self._blobs.popitem(last=False)
+                total -= _nbytes(old)
             return value
 
     def input_bytes(self, item: dict) -> Optional[bytes]:

@@ -230,6 +230,10 @@ def _child_start(**_):
     global _env, _watch
     _env = None
     e = env()  # loads the served model (services.models.load_served), once per child
+    if e.settings.malloc_tune:
+        from ..malloc import pretouch
+
+        pretouch(e.settings.malloc_pretouch_mb)  # here, after the fork: the parent's pages would be copied
     try:
         e.estimator(e.settings.estimator)
     except Exception:  # a broken estimator must show as not-ready, not crash-loop silently

@@ -60,14 +60,24 @@ def test_overrunning_the_deadline_kills_the_child_and_the_next_upload_works(sand
 
 
 def test_memory_limit_is_a_clean_422_and_the_child_is_replaced():
-    # the decoded scene alone (3 × 4M points × ~17 bytes ≈ 200 MB) is more than the child has left
-    # under its 300 MB address space once Python, NumPy and h5py are loaded (~150 MB): the body
-    # itself no longer counts, it reaches the child as a memory file that h5py reads in place
-    n = 4_000_000
+    # the points and times, stored in chunks (so libhdf5 must decode them in the child: plain contiguous
+    # datasets are only located there, and read from the upload by the parent), 3 × 6M points ×
+    # 16 bytes ≈ 290 MB, are more than the child has left under its 300 MB address space once
+    # Python, NumPy and h5py are loaded (~150 MB)
+    import io
+
+    import h5py
+
+    n = 6_000_000
     rng = np.random.default_rng(0)
-    frames = tuple(Frame.build(timestamp_ns=i * 100_000_000, points=rng.uniform(-50, 50, (n, 3)).astype(np.float32),
-                               lidar_dt_s=np.zeros(n, np.float32), world_T_ego=np.eye(4)) for i in range(3))
-    big = wire.encode_scene(Scene(frames=frames, sensor_period_s=0.1), wire.HDF5)
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        for i in range(3):
+            g = f.create_group(str(i * 100_000_000))
+            g.create_dataset("lidar", data=rng.uniform(-50, 50, (n, 3)).astype(np.float32), chunks=(1 << 18, 3))
+            g.create_dataset("lidar_dt", data=np.zeros(n, np.float32), chunks=(1 << 18,))
+            g.create_dataset("pose", data=np.eye(4))
+    big = buf.getvalue()
     small = wire.encode_scene(moving_car_scene(), wire.HDF5)
     sb = DecodeSandbox(1, timeout_s=120, memory_bytes=300 << 20)
     try:
@@ -111,3 +121,158 @@ def test_both_transports_give_the_same_scene_and_the_same_errors(memfd, tmp_path
         assert status == 1 and b"bad signature" in payload
     finally:
         child.kill()
+
+
+# ------------------------------------------------------------------ located datasets
+def _h5(build) -> bytes:
+    import io
+
+    import h5py
+
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        build(f)
+    return buf.getvalue()
+
+
+def _frames(f, n=500, *, lidar=None, keys=(1_000_000_000, 1_100_000_000), **extra):
+    rng = np.random.default_rng(3)
+    for k in keys:
+        g = f.create_group(str(k))
+        pts = rng.uniform(-40, 40, (n, 3)).astype(np.float32)
+        if lidar is None:
+            g.create_dataset("lidar", data=pts)
+        else:
+            lidar(g, pts)
+        g.create_dataset("lidar_dt", data=np.linspace(0, 0.09, n, dtype=np.float32))
+        g.create_dataset("pose", data=np.eye(4))
+        for name, make in extra.items():
+            make(g, n, rng)
+
+
+def _inputs():
+    """Files that take every path of the located read: plain, big-endian, chunked and compressed,
+    (N, 4) points, bool and small-int datasets, a dataset declared but never written, and bad ones."""
+    mv = wire.encode_scene(moving_car_scene(), wire.HDF5)
+    yield "simulated scene with ground truth", mv
+    def big_endian(f):
+        _frames(f, lidar=lambda g, p: g.create_dataset("lidar", data=p.astype(">f4")))
+        for k in f:
+            del f[k]["pose"]
+            f[k].create_dataset("pose", data=np.eye(4).astype(">f8"))
+    yield "big-endian points and pose", _h5(big_endian)
+    yield "gzip-compressed, chunked points", _h5(lambda f: _frames(
+        f, lidar=lambda g, p: g.create_dataset("lidar", data=p, chunks=(100, 3), compression="gzip")))
+    yield "(N, 4) points with intensity, float64", _h5(lambda f: _frames(
+        f, lidar=lambda g, p: g.create_dataset("lidar", data=np.c_[p, np.arange(len(p))].astype(np.float64))))
+    yield "masks, ids and flow", _h5(lambda f: _frames(
+        f, ground_mask=lambda g, n, r: g.create_dataset("ground_mask", data=r.random(n) < 0.3),
+        lidar_id=lambda g, n, r: g.create_dataset("lidar_id", data=r.integers(0, 3, n).astype(np.uint8)),
+        flow=lambda g, n, r: g.create_dataset("flow", data=r.normal(size=(n, 3)).astype(np.float32)),
+        flow_instance_id=lambda g, n, r: g.create_dataset("flow_instance_id", data=r.integers(0, 9, n).astype(">i2")),
+        flow_category_indices=lambda g, n, r: g.create_dataset("flow_category_indices",
+                                                               data=r.integers(0, 30, n).astype(np.uint8))))
+    yield "integer points", _h5(lambda f: _frames(
+        f, lidar=lambda g, p: g.create_dataset("lidar", data=p.astype(np.int32))))
+    yield "intensity declared, never written", _h5(lambda f: _frames(
+        f, intensity=lambda g, n, r: g.create_dataset("intensity", shape=(n,), dtype=np.float32)))
+    yield "a NaN point", _h5(lambda f: _frames(
+        f, lidar=lambda g, p: g.create_dataset("lidar", data=np.where(np.arange(len(p))[:, None] == 7, np.nan, p))))
+    yield "lidar_dt missing", _h5(lambda f: [f.create_group("1000").create_dataset("lidar", data=np.zeros((3, 3))),
+                                            f["1000"].create_dataset("pose", data=np.eye(4))])
+    yield "lidar is a group", _h5(lambda f: [f.create_group("1000").create_group("lidar"),
+                                            f["1000"].create_dataset("pose", data=np.eye(4))])
+    yield "no points", _h5(lambda f: _frames(f, n=0))
+    def bad_pose(f):
+        _frames(f)
+        del f["1000000000"]["pose"]
+        f["1000000000"].create_dataset("pose", data=np.eye(3))
+    yield "pose of the wrong shape", _h5(bad_pose)
+    yield "frame keys not timestamps and no period", _h5(lambda f: _frames(f, keys=(0, 1)))
+
+
+def _outcome(fn):
+    try:
+        return fn()
+    except Exception as exc:  # the same error: type, field and words
+        return (type(exc).__name__, getattr(exc, "field", None), getattr(exc, "problem", str(exc)))
+
+
+@pytest.mark.parametrize("case", [name for name, _ in _inputs()])
+def test_located_decode_equals_the_in_process_decode(sandbox, case):
+    """The sandbox locates plain datasets and the parent reads them from the upload: the scene,
+    or the error, is exactly what decoding the file in this process gives."""
+    data = dict(_inputs())[case]
+    for period in (None, 0.1):
+        got = _outcome(lambda: sandbox.decode(data, wire.HDF5, sensor_period_s=period))
+        want = _outcome(lambda: wire.decode_scene(data, wire.HDF5, sensor_period_s=period))
+        if isinstance(want, tuple):
+            assert got == want
+            continue
+        assert isinstance(got, Scene), got
+        assert (got.sensor_period_s, got.scene_id, got.attrs) == (want.sensor_period_s, want.scene_id, want.attrs)
+        assert len(got) == len(want)
+        for fa, fb in zip(got.frames, want.frames):
+            assert (fa.key, fa.timestamp_ns) == (fb.key, fb.timestamp_ns)
+            for name in ("points", "lidar_dt_s", "lidar_id", "world_T_ego", "ground_mask", "intensity",
+                         "ego_next_T_ego"):
+                a, b = getattr(fa, name), getattr(fb, name)
+                assert (a is None) == (b is None), name
+                if a is not None:
+                    assert a.dtype == b.dtype and a.shape == b.shape, name
+                    np.testing.assert_array_equal(a, b, err_msg=name)
+            assert (fa.gt is None) == (fb.gt is None)
+            if fa.gt is not None:
+                for name in ("flow", "flow_is_valid", "instance_id", "category", "undistorted"):
+                    a, b = getattr(fa.gt, name), getattr(fb.gt, name)
+                    assert (a is None) == (b is None), name
+                    if a is not None:
+                        assert a.dtype == b.dtype
+                        np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_plain_datasets_are_views_of_the_upload_and_the_rest_is_decoded(tmp_path):
+    """What the child sends back: locations of the plain datasets (no values), values of the others."""
+    from himo_lib.io import h5
+
+    data = dict(_inputs())["gzip-compressed, chunked points"]
+    import io
+
+    layout, inline = h5.scene_layout_fileobj(io.BytesIO(data), len(data))
+    for meta, arrs in zip(layout["frames"], inline):
+        assert set(meta["file"]) == {"lidar_dt", "pose"} and set(arrs) == {"lidar"}
+        loc = meta["file"]["lidar_dt"]
+        np.testing.assert_array_equal(np.frombuffer(data, "<f4", loc["shape"][0], loc["offset"]),
+                                      np.linspace(0, 0.09, 500, dtype=np.float32))
+    scene = wire.decode_hdf5_layout(data, wire.pack_arrays({"kind": "layout", **layout}, inline))
+    assert np.shares_memory(np.frombuffer(data, np.uint8), scene.frames[0].lidar_dt_s)
+    # bool masks are located too (h5py's enum over one byte); a big-endian dataset is decoded
+    data = dict(_inputs())["masks, ids and flow"]
+    layout, inline = h5.scene_layout_fileobj(io.BytesIO(data), len(data))
+    assert {"ground_mask", "flow", "lidar_id", "lidar"} <= set(layout["frames"][0]["file"])
+    assert set(inline[0]) == {"flow_instance_id"}
+
+
+@pytest.mark.parametrize("bad", ["offset past the end", "size not the shape's", "object dtype", "negative shape"])
+def test_a_layout_that_does_not_fit_the_upload_is_refused(bad):
+    """The parent checks what the child says before it reads a byte: a corrupt or hostile layout
+    gives a FormatError naming the body, never a read outside the upload."""
+    import io
+
+    from himo_lib.errors import FormatError
+    from himo_lib.io import h5
+
+    data = dict(_inputs())["masks, ids and flow"]
+    layout, inline = h5.scene_layout_fileobj(io.BytesIO(data), len(data))
+    loc = layout["frames"][0]["file"]["lidar_dt"]
+    if bad == "offset past the end":
+        loc["offset"] = len(data) - 8
+    elif bad == "size not the shape's":
+        loc["nbytes"] += 4
+    elif bad == "object dtype":
+        loc["dtype"] = "|O"
+    else:
+        loc["shape"] = [-1]
+    with pytest.raises(FormatError) as ei:
+        wire.decode_hdf5_layout(data, wire.pack_arrays({"kind": "layout", **layout}, inline))
+    assert ei.value.field == "body"

@@ -197,3 +197,22 @@ def test_stage_arrays_stay_in_memory_when_the_next_stage_runs_here(scene):
     arrays = _served(store, j, 0)[0]
     for fr in ref.frames:
         np.testing.assert_array_equal(arrays[fr.key]["flow_est"], fr.flow_est)
+
+
+def test_the_blob_cache_is_bounded_by_bytes_as_well_as_entries():
+    """Large inputs do not pile up in a worker (each would need fresh memory): the cache keeps at
+    most CACHE_BYTES (the newest entry always), and at most CACHE_ENTRIES small ones."""
+    env = WorkerEnv(Settings(estimator="rigid"), MemoryStore())
+    big = env.CACHE_BYTES // 2 + 1
+    for k in range(3):
+        env.cached(f"b{k}", bytes(big))
+    assert env.cached("b2") is not None and env.cached("b1") is None and env.cached("b0") is None
+    arrays = [{"flow_est": np.zeros((env.CACHE_BYTES // 12 + 1, 3), np.float32)}]  # a stage's arrays count too
+    env.cached("arrays", arrays)
+    assert env.cached("arrays") is arrays and env.cached("b2") is None
+    huge = bytes(2 * env.CACHE_BYTES)  # over the bound alone: still kept (the next stage may want it)
+    env.cached("huge", huge)
+    assert env.cached("huge") is huge
+    for k in range(env.CACHE_ENTRIES + 3):
+        env.cached(f"s{k}", b"x")
+    assert [env.cached(f"s{k}") for k in range(3)] == [None] * 3 and env.cached(f"s{env.CACHE_ENTRIES + 2}") == b"x"
