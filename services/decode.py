@@ -275,9 +275,19 @@ class DecodeSandbox:
         self._closed = False
 
     def decode(self, data: bytes, encoding: str, *, sensor_period_s: Optional[float] = None) -> Scene:
+        return self.decode_located(data, encoding, sensor_period_s=sensor_period_s)[0]
+
+    #: a layout larger than this (JSON bytes: many frames, large attributes) is not handed on
+    LAYOUT_MAX_BYTES = 64 << 10
+
+    def decode_located(self, data: bytes, encoding: str, *,
+                       sensor_period_s: Optional[float] = None) -> tuple[Scene, Optional[dict]]:
+        """:meth:`decode`, and for an HDF5 file whose every dataset the child located, that layout
+        (else None; at most :data:`LAYOUT_MAX_BYTES` as JSON): with it another process rebuilds the
+        scene from the same bytes without libhdf5 (``wire.decode_scene(..., layout=)``)."""
         encoding = wire.encoding_for(encoding)
         if encoding != wire.HDF5:
-            return wire.decode_scene(data, encoding, sensor_period_s=sensor_period_s)
+            return wire.decode_scene(data, encoding, sensor_period_s=sensor_period_s), None
         if not data:
             raise InputError("body", "is empty", "send a scene in the request body")
         child = self._idle.get()
@@ -315,7 +325,11 @@ class DecodeSandbox:
         finally:
             self._idle.put(child)
         if status == 0:  # the child located the datasets; their values are read from our copy of the upload
-            return wire.decode_hdf5_layout(data, payload, sensor_period_s=sensor_period_s)
+            layout, inline = wire.unpack_layout(payload)
+            scene = wire.located_scene(data, layout, inline, sensor_period_s=sensor_period_s)
+            if any(inline) or len(json.dumps(layout)) > self.LAYOUT_MAX_BYTES:
+                layout = None
+            return scene, layout
         err = json.loads(payload)
         kind = err.get("type")
         if kind == "FormatError":

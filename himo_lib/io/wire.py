@@ -417,12 +417,18 @@ def _scene_id(v) -> str:
 # ---------------------------------------------------------------- scenes
 
 def decode_scene(data: bytes, encoding: str, *, sensor_period_s: Optional[float] = None,
-                 scene_id: Optional[str] = None) -> Scene:
-    """Decode and validate a scene sent in ``encoding`` (one of :data:`CONTENT_TYPES`)."""
+                 scene_id: Optional[str] = None, layout: Optional[dict] = None) -> Scene:
+    """Decode and validate a scene sent in ``encoding`` (one of :data:`CONTENT_TYPES`).
+
+    ``layout``: for an HDF5 file the decode sandbox has already checked, where its datasets lie
+    (:func:`unpack_layout`, every dataset located): the frames are views of ``data``, validated
+    as usual, and libhdf5 is not called (a worker decoding an upload the API accepted)."""
     encoding = encoding_for(encoding)
     if not data:
         raise InputError("body", "is empty", "send a scene in the request body")
-    if encoding == HDF5:
+    if encoding == HDF5 and layout is not None:
+        scene = located_scene(data, layout, sensor_period_s=sensor_period_s)
+    elif encoding == HDF5:
         scene = _decode_hdf5(data, sensor_period_s)
     else:
         try:
@@ -499,14 +505,33 @@ def decode_hdf5_layout(data, payload, *, sensor_period_s: Optional[float] = None
     (:func:`hdf5_layout_parts`): equal, frame for frame and error for error, to
     :func:`decode_scene` of ``data`` (tests), its arrays read-only views of ``data`` where the
     file holds them plainly. ``payload`` is checked before use, like any :data:`ARRAYS` payload."""
-    from .h5 import scene_from_layout
+    return located_scene(data, *unpack_layout(payload), sensor_period_s=sensor_period_s)
 
+
+def unpack_layout(payload) -> tuple[dict, list[dict[str, np.ndarray]]]:
+    """The sandbox's layout payload as ``(layout, inline arrays per frame)``; when no frame has
+    inline arrays the layout alone rebuilds the scene (:func:`decode_scene` ``layout=``)."""
     header, inline = unpack_arrays(payload, check_names=False)
     if header.get("kind") != "layout":
         raise FormatError("body", "could not be decoded (the decoder did not describe the file)",
                           "send the file again; report it if it persists")
+    for meta in header["frames"]:
+        if isinstance(meta, dict):
+            meta.pop("arrays", None)  # the inline arrays' table: used, no longer needed
+    return header, inline
+
+
+def located_scene(data, layout: dict, inline: Optional[list] = None, *,
+                  sensor_period_s: Optional[float] = None) -> Scene:
+    """The scene of HDF5 file ``data`` whose datasets ``layout`` locates (:func:`unpack_layout`),
+    ``inline`` the values of those it does not locate (None: there are none)."""
+    from .h5 import scene_from_layout
+
+    frames = layout.get("frames") if isinstance(layout, dict) else None
+    if inline is None:
+        inline = [{} for _ in frames] if isinstance(frames, list) else []
     try:
-        scene = scene_from_layout(data, header, inline, label="upload", sensor_period_s=sensor_period_s)
+        scene = scene_from_layout(data, layout, inline, label="upload", sensor_period_s=sensor_period_s)
     except FormatError as exc:
         raise FormatError("body", exc.problem, exc.fix) from exc
     attrs = dict(scene.attrs)

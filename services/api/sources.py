@@ -317,7 +317,11 @@ async def accept_upload(request: Request, svc: Services, kind: str, params: dict
     accepted_blob = False
     try:
         try:
-            scene = await run_in_threadpool(svc.decoder.decode, body, enc, sensor_period_s=period)
+            located = getattr(svc.decoder, "decode_located", None)
+            if located is not None:
+                scene, layout = await run_in_threadpool(located, body, enc, sensor_period_s=period)
+            else:
+                scene, layout = await run_in_threadpool(svc.decoder.decode, body, enc, sensor_period_s=period), None
         except (HimoError, Problem):
             raise
         except Exception as exc:  # an unknown decoder failure is still the input's: 422, counted, logged
@@ -332,7 +336,10 @@ async def accept_upload(request: Request, svc: Services, kind: str, params: dict
         await run_in_threadpool(require_consumers, svc.dispatcher, m, params.get("task") or TASK_UNDISTORT)
         key = await hashed
         name = str(request.query_params.get("name") or scene.scene_id)[:200]
-        item = {"name": name, "source": {"blob": key, "encoding": enc}, "frames": len(scene),
+        source = {"blob": key, "encoding": enc}
+        if layout is not None:  # where the sandbox found the datasets: a worker rebuilds the scene without libhdf5
+            source["layout"] = layout
+        item = {"name": name, "source": source, "frames": len(scene),
                 "points": int(sum(f.num_points for f in scene.frames)), "digest": digest(key, period, name)}
         token = await staged  # a store error (down, full) surfaces here, as the plain write's did
         await run_in_threadpool(svc.store.commit_blob, token, key, settings.blob_ttl_s)

@@ -145,8 +145,10 @@ class WorkerEnv:
         period = job["params"].get("sensor_period_s")
         src = item["source"]
         if "blob" in src:
+            # an upload the API's sandbox located (src["layout"]): views of the bytes, no libhdf5
+            # here (~25 ms of a 30 MB scene); the frames are validated either way
             scene = wire.decode_scene(self.input_bytes(item), src["encoding"], sensor_period_s=period,
-                                      scene_id=item["name"])
+                                      scene_id=item["name"], layout=src.get("layout"))
         else:
             from himo_lib.io import load_scene
 

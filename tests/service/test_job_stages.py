@@ -216,3 +216,42 @@ def test_the_blob_cache_is_bounded_by_bytes_as_well_as_entries():
     for k in range(env.CACHE_ENTRIES + 3):
         env.cached(f"s{k}", b"x")
     assert [env.cached(f"s{k}") for k in range(3)] == [None] * 3 and env.cached(f"s{env.CACHE_ENTRIES + 2}") == b"x"
+
+
+def test_an_upload_the_sandbox_located_is_rebuilt_without_libhdf5_and_gives_the_same_result(scene, monkeypatch):
+    """The API hands the sandbox's layout on with the item: the worker's scene is views of the
+    stored upload (libhdf5 is not called: it would fail here), and the stages' result is the
+    library's, as for the same upload without a layout."""
+    from services.decode import DecodeSandbox
+
+    body = wire.encode_scene(scene, wire.HDF5)
+    sb = DecodeSandbox(1, timeout_s=120)
+    try:
+        decoded, layout = sb.decode_located(body, wire.HDF5)
+    finally:
+        sb.close()
+    assert layout is not None and len(layout["frames"]) == len(scene)
+    results = []
+    for with_layout in (False, True):
+        store = MemoryStore()
+        env = WorkerEnv(Settings(estimator="rigid"), store)
+        key = digest(body, with_layout)
+        store.put_blob(key, body, 600)
+        src = {"blob": key, "encoding": wire.HDF5, **({"layout": layout} if with_layout else {})}
+        item = {"name": "s", "source": src, "frames": len(scene), "points": 1, "digest": key}
+        params = {"estimator": "rigid", "sensor_period_s": None, "eval_preset": None,
+                  "response_encoding": wire.ARRAYS, "metrics": False}
+        job, _ = store.create_job(new_job(kind="sync", items=[item], params=params, fingerprint=key), 600)
+        if with_layout:
+            from himo_lib.io import h5
+
+            monkeypatch.setattr(h5, "_h5py", lambda: (_ for _ in ()).throw(AssertionError("libhdf5 called")))
+            got = env.scene(job, 0)
+            assert np.shares_memory(np.frombuffer(store.get_blob(key), np.uint8), got.frames[0].points)
+        run_item(env, job["id"], 0)
+        j = store.get_job(job["id"])
+        assert j["state"] == "succeeded", j.get("error")
+        results.append(_served(store, j, 0)[0])
+    for k in results[0]:
+        for name in ("lidar_undistorted", "flow_est", "comp_dis"):
+            np.testing.assert_array_equal(results[0][k][name], results[1][k][name])
