@@ -120,8 +120,9 @@ def _memfd_with(parts, name: str) -> int:
 
 #: uploads up to this size reuse one memory file per child (its pages are written over, not
 #: allocated again: a first touch costs 4–17 µs a page on the benchmark machine, ~15 ms for 30 MB);
-#: larger ones get a memory file of their own, freed after the decode
-KEEP_MAX_BYTES = 256 << 20
+#: larger ones get a memory file of their own, freed after the decode. So each child pins at most
+#: this much shared memory (counted in the container's memory) between requests
+KEEP_MAX_BYTES = 64 << 20
 
 
 def _write_at(fd: int, data) -> None:

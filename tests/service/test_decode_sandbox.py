@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -276,3 +278,44 @@ def test_a_layout_that_does_not_fit_the_upload_is_refused(bad):
     with pytest.raises(FormatError) as ei:
         wire.decode_hdf5_layout(data, wire.pack_arrays({"kind": "layout", **layout}, inline))
     assert ei.value.field == "body"
+
+
+def test_the_kept_upload_file_serves_larger_then_smaller_uploads_and_big_ones_get_their_own(monkeypatch):
+    """Each child keeps one upload memory file: after a larger upload its tail holds stale bytes,
+    which the child never reads (it reads ``size`` bytes); uploads over KEEP_MAX_BYTES get a file of
+    their own, and the kept one still serves the next small upload."""
+    from services import decode
+
+    if not decode.MEMFD:
+        pytest.skip("this platform has no memfd_create / SCM_RIGHTS")
+    rng = np.random.default_rng(5)
+
+    def scene_bytes(n: int, frames: int = 2) -> bytes:
+        fr = tuple(Frame.build(timestamp_ns=(i + 1) * 100_000_000, points=rng.uniform(-50, 50, (n, 3)).astype(np.float32),
+                               lidar_dt_s=np.linspace(0, 0.09, n, dtype=np.float32), world_T_ego=np.eye(4))
+                   for i in range(frames))
+        return wire.encode_scene(Scene(frames=fr, sensor_period_s=0.1), wire.HDF5)
+
+    mid, small, big = scene_bytes(40_000), scene_bytes(5_000), scene_bytes(120_000)
+    monkeypatch.setattr(decode, "KEEP_MAX_BYTES", len(mid) + 1)
+    sb = DecodeSandbox(1, timeout_s=120)
+    try:
+        for data in (mid, small, big, small, mid, small):
+            _same_frames(sb.decode(data, wire.HDF5), wire.decode_scene(data, wire.HDF5))
+        child = sb._idle.get()
+        sb._idle.put(child)
+        assert child._kept >= 0 and os.fstat(child._kept).st_size == len(mid)  # kept, never grown past the cap
+        # a truncated copy of the last upload: the kept file's tail still holds the rest of it, and
+        # the child must see the truncated file, as the in-process decode does
+        sb.decode(mid, wire.HDF5)
+        cut = mid[: len(mid) * 2 // 3]
+        assert _outcome(lambda: sb.decode(cut, wire.HDF5)) == _outcome(lambda: wire.decode_scene(cut, wire.HDF5))
+    finally:
+        sb.close()
+
+
+def _same_frames(a: Scene, b: Scene) -> None:
+    assert len(a) == len(b) and a.sensor_period_s == b.sensor_period_s
+    for fa, fb in zip(a.frames, b.frames):
+        np.testing.assert_array_equal(fa.points, fb.points)
+        np.testing.assert_array_equal(fa.lidar_dt_s, fb.lidar_dt_s)
