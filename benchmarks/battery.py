@@ -2,7 +2,7 @@
 ``--rounds`` times to `himo serve` embedded and to Redis + 2 Celery workers, with the server's
 health and a good request checked after each case.
 
-    python -m benchmarks.battery [--rounds 5] [--modes embedded,celery] [--out table.md]
+    python -m benchmarks.battery [--rounds 5] [--modes embedded,celery] [--out table.md]   (or python benchmarks/battery.py)
 
 Columns: category, cases, requests tried, correct (the documented 4xx naming the field), 5xx,
 hangs (no answer within 120 s), and whether the good request after each case succeeded.
@@ -19,10 +19,12 @@ from pathlib import Path
 
 import httpx
 
-from himo_lib.io.h5 import write_scene
-from services.devcluster import Cluster
-from tests.conftest import moving_car_scene
-from tests.test_bad_input_corpus import KEY_A, KEY_B, _cases, _good_request, _send
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `python benchmarks/battery.py` as well as -m
+
+from himo_lib.io.h5 import write_scene  # noqa: E402
+from services.devcluster import Cluster  # noqa: E402
+from tests.conftest import moving_car_scene  # noqa: E402
+from tests.service.test_bad_input_corpus import KEY_A, KEY_B, _cases, _good_request, _send  # noqa: E402
 
 CATEGORY = {"h5": "HDF5 upload", "arr": "binary arrays upload", "json": "JSON upload", "src": "batch source (server paths)",
             "q": "query parameters", "h": "headers / auth / ids"}
