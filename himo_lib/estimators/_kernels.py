@@ -29,8 +29,8 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
-           "use_backend", "vote_hist", "vote_peaks"]
+__all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
+           "separation", "use_backend", "vote_hist", "vote_peaks"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
     import numba
@@ -111,6 +111,12 @@ def local_rows(bp: np.ndarray, labels: np.ndarray, ap: np.ndarray, g: float,
     ``ap``: the whole neighbour-frame clusters touching its box (grown by ``g``), cropped to the
     box grown by ``margin``. Whole clusters keep the object's *ends*, which fix its motion along a
     long side."""
+    if BACKEND == "numba" and ap.shape[0] and bp.shape[0]:
+        return _local_rows_nb(_f64(bp), np.ascontiguousarray(labels, np.int64), _f64(ap), float(g), float(margin))
+    return _local_rows_numpy(bp, labels, ap, g, margin)
+
+
+def _local_rows_numpy(bp, labels, ap, g, margin):
     lo, hi = ap.min(axis=0), ap.max(axis=0)
     # crop once to the larger box, then test the smaller one on the crop only
     big = max(g, margin)
@@ -426,6 +432,13 @@ def _at0_nb(p, t, vx, vy, vz, w, cx, cy):
 
 @_jit
 def _cost_term_nb(ap, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
+    return _cost_term_core(ap, _grid_build(ap, g), sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie)
+
+
+@_jit
+def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
+    """:func:`_cost_term_nb` with the index of ``ap`` (``_grid_build(ap, g)``) given: one index
+    per motion serves every neighbour frame."""
     lo = np.empty(3)
     hi = np.empty(3)
     for k in range(3):
@@ -494,7 +507,9 @@ def _cost_term_nb(ap, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, tie):
             idx = n_keep - 1 if k == s - 1 else np.int64(k * step)
             bs[k] = bl[idx]
         bl = bs
-    d_ba, _ = _nn(bl, ap, g)
+    d_ba = np.empty(bl.shape[0])
+    j_ba = np.empty(bl.shape[0], np.int64)
+    _grid_nn(bl, ap, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], g, g, d_ba, j_ba)
     out = 0.0
     dist = 0.0
     for d in (d_ab, d_ba):
@@ -521,11 +536,12 @@ def _exact_costs_nb(a, ta, sub, rp, rt, rl, seg, motions, cx, cy, g, margin, tie
     for k in range(motions.shape[0]):
         vx, vy, vz, w = motions[k, 0], motions[k, 1], motions[k, 2], motions[k, 3]
         ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
+        ag = _grid_build(ap, g)
         tot = 0.0
         for r in range(n_seg):
             s0, e0 = seg[r], seg[r + 1]
-            term = _cost_term_nb(ap, sub, rp[s0:e0], rt[s0:e0], rl[s0:e0], vx, vy, vz, w, cx, cy,
-                                 g, margin, tie)
+            term = _cost_term_core(ap, ag, sub, rp[s0:e0], rt[s0:e0], rl[s0:e0], vx, vy, vz, w, cx, cy,
+                                   g, margin, tie)
             tot += empty if term < 0 else term
         out[k] = tot / n_seg if n_seg else 1.0
     return out
@@ -533,14 +549,23 @@ def _exact_costs_nb(a, ta, sub, rp, rt, rl, seg, motions, cx, cy, g, margin, tie
 
 @_jit
 def _icp_normal_nb(a, ta, pb, tb, vx, vy, vz, w, cx, cy, gate):
+    if a.shape[0] == 0 or pb.shape[0] == 0:
+        return np.zeros((3, 3)), np.zeros(3)
     ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
+    return _icp_normal_core(a, ta, ap, _grid_build(ap, gate), pb, tb, vx, vy, vz, w, cx, cy, gate)
+
+
+@_jit
+def _icp_normal_core(a, ta, ap, ag, pb, tb, vx, vy, vz, w, cx, cy, gate):
+    """:func:`_icp_normal_nb` with the compensated cluster ``ap`` and its index given (one per
+    iteration for every neighbour frame); ``a`` and ``pb`` non-empty."""
     bp = _at0_nb(pb, tb, vx, vy, vz, w, cx, cy)
     ata = np.zeros((3, 3))
     atb = np.zeros(3)
-    if a.shape[0] == 0 or pb.shape[0] == 0:
-        return ata, atb
     d1, j1 = _nn(ap, bp, gate)
-    d2, j2 = _nn(bp, ap, gate)
+    d2 = np.empty(bp.shape[0])
+    j2 = np.empty(bp.shape[0], np.int64)
+    _grid_nn(bp, ap, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], gate, gate, d2, j2)
     for direction in range(2):
         if direction == 0:
             n, P, tP, Q, tQ, dd, jj = a.shape[0], a, ta, pb, tb, d1, j1
@@ -629,38 +654,34 @@ def _vote_peaks_nb(hist, nb):
         for j in range(nb + 4):
             tmp[j] += e[i + 3, j] - e[i, j]
             t[i, j] = tmp[j] / 3.0
-    # axis 1 the same way along each row of t (its columns 2 .. nb+1 are the data)
-    sm = np.empty((nb, nb))
+    # axis 1 the same way along each row of t (its columns 2 .. nb+1 are the data), into a copy
+    # with a ring of two zeros (the maximum filter's outside values)
+    smp = np.zeros((nb + 4, nb + 4))
     for i in range(nb):
         acc = (0.0 + t[i, 2]) + t[i, 3]
-        sm[i, 0] = acc / 3.0
+        smp[i + 2, 2] = acc / 3.0
         for j in range(1, nb):
             acc += t[i, j + 3] - t[i, j]
-            sm[i, j] = acc / 3.0
-    # 5×5 maxima, separable: along axis 1, then along axis 0 (values outside count as 0)
-    rmax = np.empty((nb, nb))
+            smp[i + 2, j + 2] = acc / 3.0
+    # 5×5 maxima, separable and branch-free over the padded grid: along axis 1, then axis 0. Only
+    # bins above zero can be peaks, so a window maximum below zero (rounding residue of the sums)
+    # counting as the zeros outside changes nothing
+    rmax = np.zeros((nb + 4, nb))
     for i in range(nb):
+        r = smp[i + 2]
+        out = rmax[i + 2]
         for j in range(nb):
-            m = 0.0
-            for k in range(max(j - 2, 0), min(j + 3, nb)):
-                if sm[i, k] > m:
-                    m = sm[i, k]
-            rmax[i, j] = m
-    n_peaks = 0
+            out[j] = max(max(max(r[j], r[j + 1]), max(r[j + 2], r[j + 3])), r[j + 4])
     peaks = np.zeros((nb, nb), np.bool_)
+    n_peaks = 0
     for i in range(nb):
+        r0, r1, r2, r3, r4 = rmax[i], rmax[i + 1], rmax[i + 2], rmax[i + 3], rmax[i + 4]
+        row = smp[i + 2]
         for j in range(nb):
-            v = sm[i, j]
-            if not v > 0:
-                continue
-            top = True
-            for k in range(max(i - 2, 0), min(i + 3, nb)):
-                if rmax[k, j] > v:
-                    top = False
-                    break
-            if top:
-                peaks[i, j] = True
-                n_peaks += 1
+            v = row[j + 2]
+            top = v > 0 and v >= max(max(max(r0[j], r1[j]), max(r2[j], r3[j])), r4[j])
+            peaks[i, j] = top
+            n_peaks += top
     # the peaks in row-major order (as np.nonzero lists them) and their smoothed values
     pi = np.empty(n_peaks, np.int64)
     pj = np.empty(n_peaks, np.int64)
@@ -669,9 +690,9 @@ def _vote_peaks_nb(hist, nb):
     for i in range(nb):
         for j in range(nb):
             if peaks[i, j]:
-                pi[k], pj[k], vals[k] = i, j, sm[i, j]
+                pi[k], pj[k], vals[k] = i, j, smp[i + 2, j + 2]
                 k += 1
-    return sm, peaks, vals, pi, pj
+    return smp[2:nb + 2, 2:nb + 2], peaks, vals, pi, pj
 
 
 @_jit_inline
@@ -793,6 +814,223 @@ class FrameGrid:
 
 
 @_jit
+def _local_rows_nb(bp, labels, ap, g, margin):
+    """:func:`local_rows`, compiled (the same comparisons, so the same rows)."""
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for k in range(3):
+        lo[k] = ap[0, k]
+        hi[k] = ap[0, k]
+    for i in range(1, ap.shape[0]):
+        for k in range(3):
+            lo[k] = min(lo[k], ap[i, k])
+            hi[k] = max(hi[k], ap[i, k])
+    big = max(g, margin)
+    lb = np.empty(3)
+    hb = np.empty(3)
+    lg = np.empty(3)
+    hg = np.empty(3)
+    lm = np.empty(3)
+    hm = np.empty(3)
+    for k in range(3):
+        lb[k], hb[k] = lo[k] - big, hi[k] + big
+        lg[k], hg[k] = lo[k] - g, hi[k] + g
+        lm[k], hm[k] = lo[k] - margin, hi[k] + margin
+    m = bp.shape[0]
+    rows = np.empty(m, np.int64)
+    touch = np.empty(m, np.bool_)
+    n = 0
+    max_lab = -1
+    any_touch = False
+    for i in range(m):
+        x, y, z = bp[i, 0], bp[i, 1], bp[i, 2]
+        if not (x >= lb[0] and x <= hb[0] and y >= lb[1] and y <= hb[1] and z >= lb[2] and z <= hb[2]):
+            continue
+        rows[n] = i
+        t = x >= lg[0] and x <= hg[0] and y >= lg[1] and y <= hg[1] and z >= lg[2] and z <= hg[2]
+        touch[n] = t
+        if t:
+            any_touch = True
+            if labels[i] > max_lab:
+                max_lab = labels[i]
+        n += 1
+    if not any_touch:
+        return np.zeros(0, np.int64)
+    hit = np.zeros(max_lab + 1, np.bool_)
+    for k in range(n):
+        if touch[k]:
+            hit[labels[rows[k]]] = True
+    out = np.empty(n, np.int64)
+    n_out = 0
+    for k in range(n):
+        i = rows[k]
+        lab = labels[i]
+        if lab > max_lab or lab < 0 or not hit[lab]:
+            continue
+        if margin < g:
+            x, y, z = bp[i, 0], bp[i, 1], bp[i, 2]
+            if not (x >= lm[0] and x <= hm[0] and y >= lm[1] and y <= hm[1] and z >= lm[2] and z <= hm[2]):
+                continue
+        out[n_out] = i
+        n_out += 1
+    return out[:n_out].copy()
+
+
+@_jit
+def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
+    """:func:`separation`, compiled: per segment of (rp, rt), the points inside the box of q
+    (resp. of qm, once compensated) grown by ``gate``, in their order, and :func:`_nn` to them."""
+    nq = q.shape[0]
+    ds = np.full(nq, np.inf)
+    dm = np.full(nq, np.inf)
+    if nq == 0:
+        return ds, dm
+    lo_s = np.empty(3)
+    hi_s = np.empty(3)
+    lo_m = np.empty(3)
+    hi_m = np.empty(3)
+    for k in range(3):
+        a0, a1, b0, b1 = q[0, k], q[0, k], qm[0, k], qm[0, k]
+        for i in range(1, nq):
+            a0 = min(a0, q[i, k])
+            a1 = max(a1, q[i, k])
+            b0 = min(b0, qm[i, k])
+            b1 = max(b1, qm[i, k])
+        lo_s[k], hi_s[k], lo_m[k], hi_m[k] = a0 - gate, a1 + gate, b0 - gate, b1 + gate
+    for r in range(seg.shape[0] - 1):
+        s0, e0 = seg[r], seg[r + 1]
+        near = np.empty((e0 - s0, 3))
+        n = 0
+        for i in range(s0, e0):
+            if (rp[i, 0] >= lo_s[0] and rp[i, 0] <= hi_s[0] and rp[i, 1] >= lo_s[1] and rp[i, 1] <= hi_s[1]
+                    and rp[i, 2] >= lo_s[2] and rp[i, 2] <= hi_s[2]):
+                near[n] = rp[i]
+                n += 1
+        if n:
+            d, _ = _nn(q, near[:n], gate)
+            for i in range(nq):
+                if d[i] < ds[i]:
+                    ds[i] = d[i]
+        bm = _at0_nb(rp[s0:e0], rt[s0:e0], vx, vy, vz, w, cx, cy)
+        n = 0
+        for i in range(bm.shape[0]):
+            if (bm[i, 0] >= lo_m[0] and bm[i, 0] <= hi_m[0] and bm[i, 1] >= lo_m[1] and bm[i, 1] <= hi_m[1]
+                    and bm[i, 2] >= lo_m[2] and bm[i, 2] <= hi_m[2]):
+                near[n] = bm[i]
+                n += 1
+        if n:
+            d, _ = _nn(qm, near[:n], gate)
+            for i in range(nq):
+                if d[i] < dm[i]:
+                    dm[i] = d[i]
+    return ds, dm
+
+
+@_jit
+def _columns_build(pts, cell):
+    """(x, y) columns of edge ``cell`` over ``pts``: lower corner, dims, every column's start in
+    the column-sorted order (a stable counting sort, so a column's rows stay ascending), that
+    order, and the points in it."""
+    n = pts.shape[0]
+    lo = np.empty(2)
+    hi = np.empty(2)
+    for k in range(2):
+        lo[k] = pts[0, k]
+        hi[k] = pts[0, k]
+    for i in range(1, n):
+        for k in range(2):
+            lo[k] = min(lo[k], pts[i, k])
+            hi[k] = max(hi[k], pts[i, k])
+    dims = np.empty(2, np.int64)
+    for k in range(2):
+        dims[k] = np.int64(np.floor((hi[k] - lo[k]) / cell)) + 1
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        x = min(np.int64(np.floor((pts[i, 0] - lo[0]) / cell)), dims[0] - 1)
+        y = min(np.int64(np.floor((pts[i, 1] - lo[1]) / cell)), dims[1] - 1)
+        keys[i] = x * dims[1] + y
+    n_cols = dims[0] * dims[1]
+    start = np.zeros(n_cols + 1, np.int64)
+    for i in range(n):
+        start[keys[i] + 1] += 1
+    for c in range(n_cols):
+        start[c + 1] += start[c]
+    nxt = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[nxt[keys[i]]] = i
+        nxt[keys[i]] += 1
+    spts = np.empty((n, 3))
+    for i in range(n):
+        spts[i] = pts[order[i]]
+    return lo, dims, start, order, spts
+
+
+@_jit
+def _ball_rows_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts):
+    """Rows of the points within ``r`` of (cx, cy, cz) (squared distance summed x, y, z and
+    compared with r², as SciPy's ``query_ball_point``), ascending."""
+    r2 = r * r
+    fx0 = np.floor((cx - r - lo[0]) / cell)
+    fx1 = np.floor((cx + r - lo[0]) / cell)
+    fy0 = np.floor((cy - r - lo[1]) / cell)
+    fy1 = np.floor((cy + r - lo[1]) / cell)
+    if not (fx1 >= 0 and fy1 >= 0 and fx0 < dims[0] and fy0 < dims[1]):  # also NaN
+        return np.zeros(0, np.int64)
+    x0, x1 = np.int64(max(fx0, 0.0)), np.int64(min(fx1, dims[0] - 1.0))
+    y0, y1 = np.int64(max(fy0, 0.0)), np.int64(min(fy1, dims[1] - 1.0))
+    total = 0
+    for x in range(x0, x1 + 1):
+        total += start[x * dims[1] + y1 + 1] - start[x * dims[1] + y0]
+    out = np.empty(total, np.int64)
+    n = 0
+    for x in range(x0, x1 + 1):
+        for p in range(start[x * dims[1] + y0], start[x * dims[1] + y1 + 1]):
+            dx = spts[p, 0] - cx
+            dy = spts[p, 1] - cy
+            dz = spts[p, 2] - cz
+            if dx * dx + dy * dy + dz * dz <= r2:
+                out[n] = order[p]
+                n += 1
+    return np.sort(out[:n])
+
+
+class BallIndex:
+    """Fixed-radius queries ("every point within r of c", rows ascending) against one frame's
+    points, the index built once: (x, y) columns of ``cell`` metres with every column's start in
+    a table (numba backend), or the frame's KD-tree with its answer sorted (NumPy twin). The
+    ascending order makes a query's rows independent of how the index is traversed."""
+
+    #: at most this many columns: a frame of a huge extent gets wider columns, not a huge table
+    MAX_COLUMNS = 1_000_000
+
+    def __init__(self, points: np.ndarray, cell: float = 2.0, tree: cKDTree | None = None) -> None:
+        self.points = _f64(points)
+        self.cell = float(cell)
+        if self.points.shape[0]:
+            ext = np.ptp(self.points[:, :2], axis=0)
+            if np.isfinite(ext).all():
+                self.cell = max(self.cell, float(np.sqrt(ext[0] * ext[1] / self.MAX_COLUMNS)),
+                                float(ext.max()) / self.MAX_COLUMNS)
+        self._tree = tree
+        self._cols = None
+
+    def rows(self, centre: np.ndarray, r: float) -> np.ndarray:
+        """(K,) int64 rows of the points within ``r`` of ``centre`` (3,), ascending."""
+        if not self.points.shape[0]:
+            return np.zeros(0, np.int64)
+        if BACKEND == "numba":
+            if self._cols is None:
+                self._cols = _columns_build(self.points, self.cell)
+            lo, dims, start, order, spts = self._cols
+            return _ball_rows_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
+                                 self.cell, lo, dims, start, order, spts)
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return np.sort(np.asarray(self._tree.query_ball_point(centre, r), np.int64))
+
+
+@_jit
 def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridge, max_w):
     """The whole time-aware ICP loop of ``RigidFlowEstimator._refine`` (no intra-frame pairs):
     per gate, the normal equations of every neighbour-frame segment, a ridge on ω, the solve,
@@ -801,11 +1039,16 @@ def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridg
         gate = gates[g_i]
         ata = np.zeros((3, 3))
         atb = np.zeros(3)
-        for r in range(seg.shape[0] - 1):
-            s, e = seg[r], seg[r + 1]
-            ata_r, atb_r = _icp_normal_nb(a, ta, pb[s:e], tb[s:e], vx, vy, vz, w, cx, cy, gate)
-            ata += ata_r
-            atb += atb_r
+        if a.shape[0]:
+            ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
+            ag = _grid_build(ap, gate)
+            for r in range(seg.shape[0] - 1):
+                s, e = seg[r], seg[r + 1]
+                if e == s:
+                    continue
+                ata_r, atb_r = _icp_normal_core(a, ta, ap, ag, pb[s:e], tb[s:e], vx, vy, vz, w, cx, cy, gate)
+                ata += ata_r
+                atb += atb_r
         if ata[0, 0] <= 1e-12:
             break
         ata[2, 0], ata[2, 1] = ata[0, 2], ata[1, 2]
@@ -837,6 +1080,41 @@ def gated_nn(query: np.ndarray, ref: np.ndarray, gate: float) -> tuple[np.ndarra
     if BACKEND == "numba" and ref.shape[0]:
         return _nn(_f64(query), _f64(ref), float(gate))
     return _tree(ref).query(query, k=1, distance_upper_bound=gate)
+
+
+def separation(q, tq, regions, v, w, c, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each cluster point q (fired at tq): the distance to its nearest neighbour-frame point
+    within ``gate`` as seen ("static", inf where none) and with both compensated under the twist
+    (v, w, c) ("moving"); ``regions`` = [(points, times), ...]. Only region points inside the
+    cluster's box grown by ``gate`` are searched (the same answer: nothing else is that near)."""
+    qm = _at0(q, tq, np.asarray(v, np.float64), float(w), c)
+    if BACKEND == "numba":
+        if regions:
+            rp = np.concatenate([r[0] for r in regions])
+            rt = np.concatenate([r[1] for r in regions])
+            seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
+        else:
+            rp, rt, seg = np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64)
+        return _separation_nb(_f64(q), _f64(qm), _f64(rp), _f64(rt), seg, float(v[0]), float(v[1]),
+                              float(v[2]), float(w), float(c[0]), float(c[1]), float(gate))
+    ds = np.full(q.shape[0], np.inf)
+    dm = np.full(q.shape[0], np.inf)
+    for rp, rt in regions:
+        near = rp[_in_box(rp, q, gate)]
+        if near.shape[0]:
+            ds = np.minimum(ds, _tree(near).query(q, k=1, distance_upper_bound=gate)[0])
+        bm = _at0(rp, rt, np.asarray(v, np.float64), float(w), c)
+        near = bm[_in_box(bm, qm, gate)]
+        if near.shape[0]:
+            dm = np.minimum(dm, _tree(near).query(qm, k=1, distance_upper_bound=gate)[0])
+    return ds, dm
+
+
+def _in_box(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:
+    """Points inside the axis-aligned bounding box of ``ref`` grown by ``margin``."""
+    lo = ref.min(axis=0) - margin
+    hi = ref.max(axis=0) + margin
+    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def cost_term(ap, sub, rp, rt, rl, v, w, c, g, margin, tie) -> float | None:
@@ -963,6 +1241,8 @@ def warmup() -> float:
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)
     grid.query(a)
     grid.has_near(a)
+    BallIndex(grid.points).rows(grid.points[0], 5.0)
+    separation(a, ta, [(b, tb)], np.ones(3), 0.1, a[0], 0.6)
     grid.query(grid.points)  # the two-thread path
     grid.has_near(grid.points)
     return time.perf_counter() - t0

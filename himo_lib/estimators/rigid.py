@@ -265,6 +265,17 @@ class _FrameData:
     #: threads of their whole-frame queries (the estimator's ``threads``)
     threads: int = 2
 
+    #: fixed-radius queries of ``points`` (the clusters' neighbour-frame regions), built once
+    ball_index: _k.BallIndex | None = None
+    #: ``points`` in another frame's axes and a partner there per point (:meth:`RigidFlowEstimator._partners`),
+    #: by that frame's id: (frame, dst_T_src, points there, partner rows)
+    partners: dict = None
+
+    def balls(self) -> _k.BallIndex:
+        if self.ball_index is None:
+            self.ball_index = _k.BallIndex(self.points, tree=self.tree)
+        return self.ball_index
+
     def grid(self, gate: float) -> _k.FrameGrid:
         if self.grids is None:
             self.grids = {}
@@ -461,13 +472,18 @@ class RigidFlowEstimator:
         pts, times, labels = d0.points[inside], d0.times[inside], d0.labels[inside]
         rows = d0.index[inside]
 
-        # neighbours: (data, nb_T_cur, cur_T_nb, time offset of the neighbour's start)
+        # neighbours: (data, nb_T_cur, cur_T_nb, time offset of the neighbour's start); each
+        # transform as the window gives it, so that the window of t±1 finds the same matrix for
+        # the same pair of frames and reuses its queries (:meth:`_partners`)
         nbs = []
-        for nb, nb_T_cur in ((window.next, window.next_T_cur),
-                             (window.prev, None if window.cur_T_prev is None else inv_se3(window.cur_T_prev))):
-            if nb is not None and nb_T_cur is not None:
-                nbs.append(self._neighbour(d0, self._data(nb), nb_T_cur,
-                                           (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
+        pairs = []
+        if window.next is not None and window.next_T_cur is not None:
+            pairs.append((window.next, window.next_T_cur, inv_se3(window.next_T_cur)))
+        if window.prev is not None and window.cur_T_prev is not None:
+            pairs.append((window.prev, inv_se3(window.cur_T_prev), np.asarray(window.cur_T_prev, np.float64)))
+        for nb, nb_T_cur, cur_T_nb in pairs:
+            nbs.append(self._neighbour(d0, self._data(nb), nb_T_cur, cur_T_nb,
+                                       (nb.timestamp_ns - cur.timestamp_ns) * 1e-9))
 
         t_nbs = time.perf_counter()
         k = int(labels.max()) if labels.size else 0
@@ -476,7 +492,7 @@ class RigidFlowEstimator:
         far_frac = np.zeros(k + 1)
         far_masks = []  # per neighbour: points with no partner there (ego motion removed)
         for dn, nb_T_cur, _, _ in nbs:
-            far_masks.append(~dn.grid(cfg.static_screen_m).has_near(transform_points(nb_T_cur, pts)))
+            far_masks.append(self._partners(d0, dn, nb_T_cur)[1][inside] >= dn.points.shape[0])
             far = np.bincount(labels, weights=far_masks[-1].astype(float), minlength=k + 1)
             far_frac = np.maximum(far_frac, far / np.maximum(counts, 1))
         # the other direction: a neighbour-frame cluster touching ours with points that have no
@@ -581,23 +597,50 @@ class RigidFlowEstimator:
         dynamic[rows] = True
         cluster[rows] = obj
 
-    def _neighbour(self, d0: _FrameData, dn: _FrameData, nb_T_cur: np.ndarray,
+    def _neighbour(self, d0: _FrameData, dn: _FrameData, nb_T_cur: np.ndarray, cur_T_nb: np.ndarray,
                    offset: float) -> _Neighbour:
-        cur_T_nb = inv_se3(nb_T_cur)
-        pts_cur = transform_points(cur_T_nb, dn.points).astype(np.float64)
+        pts_cur, j = self._partners(dn, d0, cur_T_nb)
         near_label = np.full(pts_cur.shape[0], -1, np.int64)
-        if pts_cur.shape[0] and d0.points.shape[0]:
-            grid = d0.grid(self.cfg.static_screen_m)
-            if self.cfg.static_screen_m <= self.cfg.voxel_m / 2:
-                # points of different voxel clusters are more than voxel_m apart, so every frame-t
-                # point within voxel_m / 2 of a neighbour point is of one cluster: any of them
-                # gives the nearest one's label (and the search stops at the first)
-                j = grid.any_within(pts_cur)
-            else:
-                j = grid.query(pts_cur)[1]
-            hit = j < d0.points.shape[0]
-            near_label[hit] = d0.labels[j[hit]]
+        hit = j < d0.points.shape[0]
+        near_label[hit] = d0.labels[j[hit]]
         return _Neighbour(dn, nb_T_cur, cur_T_nb, offset, pts_cur, near_label)
+
+    #: partner queries kept per frame (its neighbours on either side, at one or two strides)
+    _PARTNERS_KEPT = 4
+
+    def _partners(self, src: _FrameData, dst: _FrameData, dst_T_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``src``'s points in ``dst``'s axes (float64) and, per point, the row of a ``dst`` point
+        within ``static_screen_m`` of it (``len(dst.points)`` where there is none).
+
+        Computed once per ordered pair of frames and transform: the window of frame t asks for
+        (t → t+1) for its static screen and (t+1 → t) for its neighbour's labels; the window of
+        t+1 asks for the same two pairs the other way round (its screen against t, t's labels),
+        with the same matrix when both come from one scene's poses. So a scene or a centred
+        stream makes two whole-frame queries per frame instead of four. Kept in ``src``'s frame
+        data (which the frame cache bounds), keyed by the other frame and checked against its
+        transform bit for bit, so a reuse is the same answer."""
+        if src.partners is None:
+            src.partners = {}
+        key = id(dst.frame)
+        hit = src.partners.get(key)
+        if hit is not None and hit[0] is dst.frame and np.array_equal(hit[1], dst_T_src):
+            return hit[2], hit[3]
+        pts = transform_points(dst_T_src, src.points).astype(np.float64)
+        if not pts.shape[0] or not dst.points.shape[0]:
+            j = np.full(pts.shape[0], dst.points.shape[0], np.int64)
+        else:
+            grid = dst.grid(self.cfg.static_screen_m)
+            if self.cfg.static_screen_m <= self.cfg.voxel_m / 2:
+                # points of different voxel clusters are more than voxel_m apart, so every dst
+                # point within voxel_m / 2 of a src point is of one cluster: any of them gives the
+                # nearest one's label (and the search stops at the first)
+                j = grid.any_within(pts)
+            else:
+                j = grid.query(pts)[1]
+        src.partners[key] = (dst.frame, np.array(dst_T_src, np.float64), pts, j)
+        while len(src.partners) > self._PARTNERS_KEPT:
+            src.partners.pop(next(iter(src.partners)))
+        return pts, j
 
     def _priors(self, window: FrameWindow, d0: _FrameData, k: int) -> dict[int, Twist]:
         """Motion priors per frame-t cluster from the objects estimated on frame t−1 (when this
@@ -659,20 +702,8 @@ class RigidFlowEstimator:
         n = int(sub.max()) + 1
         rows = _vote_rows(sub, n, cfg.separate_max_points, cfg.min_cluster_points)
         q, tq, sq = (a, ta, sub) if rows is None else (a[rows], ta[rows], sub[rows])
-        d_static = np.full(q.shape[0], np.inf)
-        d_moving = np.full(q.shape[0], np.inf)
-        qm = m.at0(q, tq)
-        for r in regions:
-            # only region points that can be within 2·g of the voters under either hypothesis
-            near = r.points[_box_mask(r.points, q, 2 * g)]
-            if near.shape[0]:
-                d, _ = _k.gated_nn(q, near, 2 * g)
-                d_static = np.minimum(d_static, d)
-            bm = m.at0(r.points, r.times)
-            near = bm[_box_mask(bm, qm, 2 * g)]
-            if near.shape[0]:
-                d, _ = _k.gated_nn(qm, near, 2 * g)
-                d_moving = np.minimum(d_moving, d)
+        # each voter's nearest neighbour-frame point within 2·g, as seen and compensated under m
+        d_static, d_moving = _k.separation(q, tq, [(r.points, r.times) for r in regions], m.v, m.w, m.c, 2 * g)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
         moving_better = d_moving + cfg.separate_margin_m < d_static
@@ -717,10 +748,11 @@ class RigidFlowEstimator:
             # the object's points in the neighbour sweep fire at about the same phase, so half a
             # period of phase drift on top of the frame offset bounds how far it can have moved
             reach = radius + cfg.max_speed_mps * (abs(offset) + 0.5 * T) + cfg.inlier_m
-            idx = dn.tree.query_ball_point(transform_points(nb_T_cur, centre[None])[0], reach)
-            if len(idx) < cfg.min_cluster_points:
+            # rows ascending: a region's order (which its samples are drawn from) does not
+            # depend on how an index is traversed
+            idx = dn.balls().rows(transform_points(nb_T_cur, centre[None])[0], reach)
+            if idx.size < cfg.min_cluster_points:
                 continue
-            idx = np.asarray(idx)
             pts = nb.pts_cur[idx]
             votable = None
             if own is not None:  # no frame-t point near, or only points of this very cluster
@@ -862,8 +894,24 @@ class RigidFlowEstimator:
             crops.append((r.points[keep], r.times[keep], r.labels[keep]))
         self._count("sweeps")
         vels = np.concatenate([[0.0], steps, -steps])[:, None] * axis
-        costs = _k.sweep_costs(a, ta, sub, crops, vels, centre, cfg.inlier_m, cfg.local_margin_m,
-                               cfg.tie_weight)
+        # coarse to fine: static, ±1 step and the even steps first, then the two odd steps
+        # beside the best of those. The score along the axis has one valley (slow movers sit at
+        # ±1–2 steps); on 235 sweeps of 16 simulated scenes (city and highway, both rigs, seeds
+        # 0–3) this picked the full sweep's speed every time, with 23–25 scores instead of 41
+        n = steps.size
+        mult = np.concatenate([[0], np.arange(1, n + 1), np.arange(1, n + 1)])  # steps of each row
+        costs = np.full(vels.shape[0], np.inf)
+        first = np.nonzero((mult <= 1) | (mult % 2 == 0))[0]
+        costs[first] = _k.sweep_costs(a, ta, sub, crops, vels[first], centre, cfg.inlier_m,
+                                      cfg.local_margin_m, cfg.tie_weight)
+        kc = int(np.argmin(costs))
+        if mult[kc] >= 2:
+            side = 1 if kc <= n else n + 1  # the row of +1 step on the best speed's side
+            then = np.array([r for r in (side + mult[kc] - 2, side + mult[kc]) if r < side + n
+                             and not np.isfinite(costs[r])], np.int64)
+            if then.size:
+                costs[then] = _k.sweep_costs(a, ta, sub, crops, vels[then], centre, cfg.inlier_m,
+                                             cfg.local_margin_m, cfg.tie_weight)
         k = int(np.argmin(costs))
         best = vels[k] if costs[k] < costs[0] else None
         self._count("sweeps_found", int(best is not None))
@@ -1180,13 +1228,6 @@ def _vote_rows(parts: np.ndarray, n_parts: int, cap: int, small: int) -> np.ndar
     sampled = np.bincount(parts[pick], minlength=n_parts)
     pick |= sampled[parts] < small
     return np.nonzero(pick)[0]
-
-
-def _box_mask(points: np.ndarray, ref: np.ndarray, margin: float) -> np.ndarray:
-    """Points inside the axis-aligned bounding box of ``ref`` grown by ``margin``."""
-    lo = ref.min(axis=0) - margin
-    hi = ref.max(axis=0) + margin
-    return np.all((points >= lo) & (points <= hi), axis=1)
 
 
 def _config(cfg: dict, **defaults) -> RigidConfig:

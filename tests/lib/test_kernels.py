@@ -141,6 +141,30 @@ def test_exact_costs_of_twists_equal_cost_term_bit_for_bit(w):
         assert K.exact_costs(a, ta, sub, [], motions, c, 0.3, 2.0, 0.1).tolist() == [1.0, 1.0, 1.0]
 
 
+@pytest.mark.parametrize("w", [0.0, 0.3])
+def test_compiled_icp_loop_equals_the_python_loop(w):
+    """``icp_refine`` (the whole ICP, one index of the compensated cluster per iteration shared
+    by every neighbour frame) against the estimator's Python loop over ``icp_normal`` with the
+    NumPy twin: the same motion to rounding."""
+    from himo_lib.estimators.rigid import RigidConfig, RigidFlowEstimator, Twist, _Region, _YAW_RIDGE
+
+    rng = np.random.default_rng(11)
+    a, ta, b, tb, lab = _region(rng)
+    regions = [_Region(b, tb, lab, None), _Region(b[::2] - [0.7, 0.1, 0.0], tb[::2] - 0.2, lab[::2], None)]
+    m0 = Twist(np.array([7.0, 0.5, 0.0]), w, a.mean(axis=0))
+    est = RigidFlowEstimator(RigidConfig(threads=1))
+    with K.use_backend("numpy"):
+        ref = est._refine(m0, a, ta, regions, None)
+    with K.use_backend("numba"):
+        got = est._refine(m0, a, ta, regions, None)
+        locals_ = [(r.points, r.times) for r in regions] + [(b[:0], tb[:0])]  # an empty one too
+        v, wk = K.icp_refine(a, ta, locals_, m0.v, m0.w, m0.c, np.linspace(1.0, 0.3, 5), 3, _YAW_RIDGE, 1.2)
+    assert np.linalg.norm(ref.v - m0.v) > 0.05  # the ICP moved the motion
+    np.testing.assert_allclose(got.v, ref.v, rtol=0, atol=1e-9)
+    assert abs(got.w - ref.w) < 1e-9
+    assert np.isfinite(v).all() and np.isfinite(wk)
+
+
 @pytest.mark.parametrize("w", [0.0, -0.4])
 def test_icp_normal_numba_equals_numpy(w):
     rng = np.random.default_rng(5)
@@ -155,6 +179,78 @@ def test_icp_normal_numba_equals_numpy(w):
         assert ata_r[0, 0] > 0
         np.testing.assert_allclose(ata, ata_r, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(atb, atb_r, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("cell", [2.0, 0.5])
+def test_ball_rows_equal_the_kdtree_ball_sorted(cell):
+    """Fixed-radius queries (the clusters' neighbour-frame regions): the same rows as SciPy's
+    ``query_ball_point``, ascending whatever the index, on radii with points on the boundary,
+    centres outside the cloud and an empty answer."""
+    rng = np.random.default_rng(int(cell * 10))
+    pts = rng.normal(size=(20000, 3)) * [30, 30, 2]
+    pts[:2000] = np.round(pts[:2000], 1)  # points exactly at a radius from rounded centres
+    tree = cKDTree(pts)
+    with K.use_backend("numba"):
+        balls = K.BallIndex(pts, cell=cell)
+    checked = 0
+    for i in range(200):
+        c = pts[rng.integers(pts.shape[0])] + rng.normal(size=3) * 3
+        r = float(rng.uniform(0.2, 15.0))
+        if i % 3 == 0:
+            c, r = np.round(c, 1), float(round(r, 1))
+        if i == 7:
+            c = np.array([500.0, -400.0, 0.0])  # outside the cloud
+        ref = np.sort(np.asarray(tree.query_ball_point(c, r), np.int64))
+        with K.use_backend("numba"):
+            got = balls.rows(c, r)
+        with K.use_backend("numpy"):
+            twin = K.BallIndex(pts).rows(c, r)
+        assert got.dtype == np.int64 and np.array_equal(got, ref) and np.array_equal(twin, ref)
+        checked += ref.size
+    assert checked > 10000
+    with K.use_backend("numba"):
+        assert K.BallIndex(np.zeros((0, 3))).rows(np.zeros(3), 5.0).size == 0
+        assert K.BallIndex(pts).rows(np.array([np.nan, 0.0, 0.0]), 5.0).size == 0
+
+
+def test_ball_index_of_a_huge_extent_widens_its_columns():
+    pts = np.array([[0.0, 0.0, 0.0], [1e7, 1e7, 0.0], [1.0, 0.5, 0.0]])
+    with K.use_backend("numba"):
+        balls = K.BallIndex(pts)
+        assert balls.cell >= 1e7 / 1000  # at most ~1e6 columns, not 5e13
+        assert np.array_equal(balls.rows(np.zeros(3), 2.0), [0, 2])
+
+
+@pytest.mark.parametrize("w", [0.0, 0.4])
+def test_separation_numba_equals_numpy_bit_for_bit(w):
+    rng = np.random.default_rng(5)
+    a, ta, b, tb, _ = _region(rng)
+    regions = [(b, tb), (b[::3] + [0.2, 0.0, 0.0], tb[::3] - 0.2), (b[:0], tb[:0])]
+    v, c = np.array([6.0, 0.4, 0.0]), a.mean(axis=0)
+    with K.use_backend("numpy"):
+        ref = K.separation(a, ta, regions, v, w, c, 0.6)
+    with K.use_backend("numba"):
+        got = K.separation(a, ta, regions, v, w, c, 0.6)
+        none = K.separation(a, ta, [], v, w, c, 0.6)
+    assert np.isfinite(ref[0]).sum() > 50 and np.isfinite(ref[1]).sum() > 50
+    assert np.isinf(ref[0]).sum() > 0  # some voters have no partner within the gate
+    for r, g in zip(ref, got):
+        assert np.array_equal(r, g)
+    assert np.isinf(none[0]).all() and np.isinf(none[1]).all()
+
+
+@pytest.mark.parametrize("margin", [2.0, 0.1])
+def test_local_rows_numba_equal_numpy(margin):
+    rng = np.random.default_rng(int(margin * 10))
+    a, _, b, _, lab = _region(rng)
+    for ap, bp in ((a, b), (a + [30.0, 0, 0], b), (a[:1], b), (a, b[:1] + 100.0)):
+        with K.use_backend("numpy"):
+            ref = K.local_rows(bp, lab, ap, 0.3, margin)
+        with K.use_backend("numba"):
+            got = K.local_rows(bp, lab, ap, 0.3, margin)
+        assert got.dtype == np.int64 and np.array_equal(got, ref)
+    with K.use_backend("numpy"):
+        assert K.local_rows(b, lab, a, 0.3, margin).size > 300  # the object and its neighbours
 
 
 def test_vote_histogram_numba_equals_numpy():
@@ -319,3 +415,32 @@ def test_cluster_pool_works_in_a_forked_child():
     os.waitpid(pid, 0)
     assert ready, "the forked child's cluster pool hung"
     assert os.read(r, 64) == b"7"
+
+
+def test_rigid_reuses_each_frame_pairs_partner_query_across_windows(monkeypatch):
+    """Window t asks for (t → t+1) and (t+1 → t) partners, window t+1 for the same two pairs:
+    a scene in order makes two whole-frame partner queries per frame (the first window two
+    more), and the flow equals an estimator that recomputes every one."""
+    from himo_lib.estimators import rigid as R
+
+    scene = simulate(rig="av2", frames=5, seed=2, scenario="urban")
+    calls = []
+    real = K.FrameGrid.any_within
+
+    def counting(self, q):
+        calls.append(q.shape[0])
+        return real(self, q)
+
+    monkeypatch.setattr(K.FrameGrid, "any_within", counting)
+    est = build_estimator("rigid", threads=1)
+    flows = [est.estimate(window(scene, i)).residual_flow for i in range(len(scene))]
+    whole = [n for n in calls if n > 20000]  # whole frames, not a cluster's points
+    # windows: 0 (next only: 2 queries), 1..3 (prev and next: 2 new each), 4 (prev only: 0 new)
+    assert len(whole) == 2 + 2 * 3
+    monkeypatch.setattr(R.RigidFlowEstimator, "_PARTNERS_KEPT", 0)
+    calls.clear()
+    fresh = build_estimator("rigid", threads=1)
+    again = [fresh.estimate(window(scene, i)).residual_flow for i in range(len(scene))]
+    assert len([n for n in calls if n > 20000]) == 2 + 4 * 3 + 2  # every window its own
+    for a, b in zip(flows, again):
+        assert np.array_equal(a, b)
