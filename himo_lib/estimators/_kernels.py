@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 log = logging.getLogger(__name__)
 
 __all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
-           "separation", "use_backend", "vote_hist", "vote_peaks"]
+           "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
     import numba
@@ -876,6 +876,164 @@ def _local_rows_nb(bp, labels, ap, g, margin):
     return out[:n_out].copy()
 
 
+@_jit_inline
+def _pairwise_leaf(a, s, n):
+    """NumPy's pairwise-summation leaf (n ≤ 128): 8 accumulators, then the rest in order."""
+    if n < 8:
+        res = 0.0
+        for i in range(n):
+            res += a[s + i]
+        return res
+    r0, r1, r2, r3 = a[s], a[s + 1], a[s + 2], a[s + 3]
+    r4, r5, r6, r7 = a[s + 4], a[s + 5], a[s + 6], a[s + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[s + i]
+        r1 += a[s + i + 1]
+        r2 += a[s + i + 2]
+        r3 += a[s + i + 3]
+        r4 += a[s + i + 4]
+        r5 += a[s + i + 5]
+        r6 += a[s + i + 6]
+        r7 += a[s + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[s + i]
+        i += 1
+    return res
+
+
+@_jit
+def _pairwise_sum(a, s, n):
+    """NumPy's pairwise summation of ``a[s:s + n]`` (``np.add.reduce`` of a contiguous float64
+    array: leaves of up to 128 values, halves above at a multiple of 8), so that a compiled mean
+    has the same bits as ``ndarray.mean()`` (tests). The halving runs on an explicit stack: numba's
+    disk cache does not load self-recursive functions safely (it crashed the process)."""
+    if n <= 128:
+        return _pairwise_leaf(a, s, n)
+    st_s = np.empty(128, np.int64)  # nodes: start, length, state (0 new, 1 left done, 2 both)
+    st_n = np.empty(128, np.int64)
+    st_k = np.empty(128, np.int64)
+    vals = np.empty(128)
+    top, nv = 0, 0
+    st_s[0], st_n[0], st_k[0] = s, n, 0
+    while top >= 0:
+        ns, nn, k = st_s[top], st_n[top], st_k[top]
+        if nn <= 128:
+            vals[nv] = _pairwise_leaf(a, ns, nn)
+            nv += 1
+            top -= 1
+            continue
+        half = nn // 2
+        half -= half % 8
+        if k == 0:
+            st_k[top] = 1
+            top += 1
+            st_s[top], st_n[top], st_k[top] = ns, half, 0
+        elif k == 1:
+            st_k[top] = 2
+            top += 1
+            st_s[top], st_n[top], st_k[top] = ns + half, nn - half, 0
+        else:
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+            top -= 1
+    return vals[0]
+
+
+@_jit
+def _match_candidates_nb(points, times, labels, votable, ca, tca, lo_count, hi_count, vmin, vmax, keep):
+    """:func:`match_candidates` of one region, compiled: (K, 3) velocities, slowest first."""
+    n = labels.shape[0]
+    lo_lab, hi_lab = np.int64(0), np.int64(-1)
+    first = True
+    for i in range(n):
+        if votable[i]:
+            if first:
+                lo_lab, hi_lab, first = labels[i], labels[i], False
+            lo_lab = min(lo_lab, labels[i])
+            hi_lab = max(hi_lab, labels[i])
+    if first:
+        return np.zeros((0, 3))
+    max_lab = hi_lab - lo_lab  # labels shifted to 0 .. max_lab (their order kept)
+    cnt = np.zeros(max_lab + 2, np.int64)  # per label, then its start in the label-sorted rows
+    for i in range(n):
+        if votable[i]:
+            cnt[labels[i] - lo_lab + 1] += 1
+    start = cnt.copy()
+    for k in range(max_lab + 1):
+        start[k + 1] += start[k]
+    rows = np.empty(start[max_lab + 1], np.int64)
+    nxt = start[:-1].copy()
+    for i in range(n):  # a stable counting sort: each label's rows in their order
+        if votable[i]:
+            rows[nxt[labels[i] - lo_lab]] = i
+            nxt[labels[i] - lo_lab] += 1
+    vel = np.empty((max_lab + 1, 3))
+    speed = np.empty(max_lab + 1)
+    m = 0
+    tbuf = np.empty(rows.shape[0])
+    for lab in range(max_lab + 1):
+        c = cnt[lab + 1]
+        if c == 0 or not (c >= lo_count and c <= hi_count):
+            continue
+        s0 = start[lab]
+        for k in range(c):
+            tbuf[k] = times[rows[s0 + k]]
+        dt = _pairwise_sum(tbuf, 0, c) / c - tca
+        if abs(dt) < 0.01:
+            continue
+        v = np.empty(3)
+        for d in range(2):
+            acc = points[rows[s0], d]
+            for k in range(1, c):
+                acc += points[rows[s0 + k], d]
+            v[d] = (acc / c - ca[d]) / dt
+        v[2] = 0.0
+        sp = np.sqrt(v[0] * v[0] + v[1] * v[1])
+        if vmin <= sp <= vmax:
+            vel[m] = v
+            speed[m] = sp
+            m += 1
+    order = np.argsort(speed[:m], kind="mergesort")  # stable, as Python's sort
+    out = np.empty((min(m, keep), 3))
+    for k in range(out.shape[0]):
+        out[k] = vel[order[k]]
+    return out
+
+
+def match_candidates(points, times, labels, votable, ca, tca: float, lo_count: float, hi_count: float,
+                     vmin: float, vmax: float, keep: int) -> list[np.ndarray]:
+    """Velocities that carry a cluster's centre ``ca`` (mean firing time ``tca``) onto the centre
+    of a neighbour-frame cluster of one region (``labels``; only rows ``votable``, all when None)
+    with between ``lo_count`` and ``hi_count`` points, at ``vmin``–``vmax`` m/s (horizontal; the
+    ``keep`` slowest, slowest first). Centres and mean times are NumPy's means bit for bit."""
+    if BACKEND == "numba":
+        vis = np.ones(labels.shape[0], np.bool_) if votable is None else np.ascontiguousarray(votable, np.bool_)
+        out = _match_candidates_nb(_f64(points), _f64(times), np.ascontiguousarray(labels, np.int64), vis,
+                                   _f64(ca), float(tca), float(lo_count), float(hi_count), float(vmin),
+                                   float(vmax), int(keep))
+        return list(out)
+    if votable is not None:
+        labels, times, points = labels[votable], times[votable], points[votable]
+    labs, counts = np.unique(labels, return_counts=True)
+    good = (counts >= lo_count) & (counts <= hi_count)
+    cand = []
+    for lab in labs[good]:
+        sel = labels == lab
+        dt = float(times[sel].mean()) - tca
+        if abs(dt) < 0.01:
+            continue
+        v = (points[sel].mean(axis=0) - ca) / dt
+        v[2] = 0.0
+        sp = float(np.linalg.norm(v))
+        if vmin <= sp <= vmax:
+            cand.append((sp, v))
+    cand.sort(key=lambda c: c[0])
+    return [v for _, v in cand[:keep]]
+
+
 @_jit
 def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
     """:func:`separation`, compiled: per segment of (rp, rt), the points inside the box of q
@@ -1138,6 +1296,7 @@ def warmup() -> float:
     grid.query(a)
     grid.has_near(a)
     separation(a, ta, [(b, tb)], np.ones(3), 0.1, a[0], 0.6)
+    match_candidates(b, tb, np.ones(60, np.int64), None, a[0], 0.05, 10, 100, 1.0, 50.0, 4)
     grid.query(grid.points)  # the two-thread path
     grid.has_near(grid.points)
     return time.perf_counter() - t0

@@ -922,26 +922,10 @@ class RigidFlowEstimator:
         cfg = self.cfg
         out = []
         ca, tca = a.mean(axis=0), float(ta.mean())
+        lo, hi = max(cfg.min_cluster_points, 0.25 * n_all), 4.0 * n_all
         for r in regions:
-            if r.votable is not None:
-                labels, times, points = r.labels[r.votable], r.times[r.votable], r.points[r.votable]
-            else:
-                labels, times, points = r.labels, r.times, r.points
-            labs, counts = np.unique(labels, return_counts=True)
-            good = (counts >= max(cfg.min_cluster_points, 0.25 * n_all)) & (counts <= 4.0 * n_all)
-            cand = []
-            for lab in labs[good]:
-                sel = labels == lab
-                dt = float(times[sel].mean()) - tca
-                if abs(dt) < 0.01:
-                    continue
-                v = (points[sel].mean(axis=0) - ca) / dt
-                v[2] = 0.0
-                sp = float(np.linalg.norm(v))
-                if cfg.min_speed_mps <= sp <= cfg.max_speed_mps:
-                    cand.append((sp, v))
-            cand.sort(key=lambda c: c[0])
-            out += [v for _, v in cand[: cfg.match_candidates]]
+            out += _k.match_candidates(r.points, r.times, r.labels, r.votable, ca, tca, lo, hi,
+                                       cfg.min_speed_mps, cfg.max_speed_mps, cfg.match_candidates)
         return out
 
     def _vehicle_sized(self, a: np.ndarray) -> bool:

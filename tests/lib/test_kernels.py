@@ -213,6 +213,43 @@ def test_local_rows_numba_equal_numpy(margin):
         assert K.local_rows(b, lab, a, 0.3, margin).size > 300  # the object and its neighbours
 
 
+def test_pairwise_sum_is_numpys():
+    rng = np.random.default_rng(12)
+    for n in list(range(0, 300)) + [511, 512, 513, 1025, 8191, 8193, 20000]:
+        a = rng.normal(size=n) * rng.uniform(0.01, 100.0)
+        assert K._pairwise_sum(a, 0, n) == np.add.reduce(a)
+        if n:
+            assert K._pairwise_sum(a, 0, n) / n == a.mean()
+
+
+@pytest.mark.parametrize("with_votable", [False, True])
+def test_match_candidates_numba_equal_numpy_bit_for_bit(with_votable):
+    """The centre-matching candidates: NumPy's means (pairwise for the times, in row order for the
+    points) reproduced, so the same velocities in the same order."""
+    rng = np.random.default_rng(13 + with_votable)
+    for it in range(20):
+        n = int(rng.integers(50, 3000))
+        pts = rng.normal(size=(n, 3)) * [8.0, 8.0, 1.0]
+        labels = rng.integers(-2 if it % 5 == 0 else 1, 40, n)
+        times = rng.uniform(0.1, 0.2, n)
+        times[labels == 3] = 0.05  # a cluster fired at the cluster's own mean time: no velocity
+        votable = rng.random(n) > 0.3 if with_votable else None
+        ca, tca = rng.normal(size=3), 0.05
+        args = (pts, times, labels, votable, ca, tca, 10.0, 4.0 * 60, 1.0, 50.0, 4)
+        with K.use_backend("numpy"):
+            ref = K.match_candidates(*args)
+        with K.use_backend("numba"):
+            got = K.match_candidates(*args)
+        assert len(got) == len(ref)
+        for x, y in zip(got, ref):
+            assert np.array_equal(x, y)
+        if it == 0:
+            assert len(ref) == 4
+    with K.use_backend("numba"):
+        none = np.zeros(5, bool)
+        assert K.match_candidates(pts[:5], times[:5], labels[:5], none, ca, tca, 1, 9, 1.0, 50.0, 4) == []
+
+
 def test_vote_histogram_numba_equals_numpy():
     rng = np.random.default_rng(2)
     a, ta, b, tb, _ = _region(rng)
