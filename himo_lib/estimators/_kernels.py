@@ -808,6 +808,22 @@ class FrameGrid:
             return out
         return self.query(q)[1]
 
+    def quick_terms(self, base: np.ndarray, shifts: np.ndarray, tie: float) -> np.ndarray:
+        """(C,) one-directional scores of the points ``base + shifts[c]`` against this grid: the
+        fraction without a point within the gate plus ``tie`` times their mean distance (capped
+        at the gate) over the gate — ``rigid``'s quick candidate score, one call for all C."""
+        base, shifts = _f64(base), _f64(shifts)
+        g = self.gate
+        if BACKEND == "numba" and self.points.shape[0] and base.shape[0]:
+            if self._grid is None:
+                self._grid = _grid_build(self.points, self.gate)
+            return _quick_terms_nb(base, shifts, self.points, *self._grid, g, tie)
+        pred = base[None] + shifts[:, None, :]
+        d, _ = self.query(pred.reshape(-1, 3))
+        d = d.reshape(shifts.shape[0], -1)
+        out = (d.shape[1] - np.count_nonzero(np.isfinite(d), axis=1)) / d.shape[1]
+        return out + tie * (np.minimum(d, g).mean(axis=1) / g)
+
     def has_near(self, q: np.ndarray) -> np.ndarray:
         """Whether each q has a point within the gate (stops at the first one found)."""
         return self.any_within(q) < self.points.shape[0]
@@ -1032,6 +1048,29 @@ def match_candidates(points, times, labels, votable, ca, tca: float, lo_count: f
             cand.append((sp, v))
     cand.sort(key=lambda c: c[0])
     return [v for _, v in cand[:keep]]
+
+
+@_jit
+def _quick_terms_nb(base, shifts, ref, lo, dims, order, skeys, cols, sref, g, tie):
+    """:meth:`FrameGrid.quick_terms`, compiled: the same distances (:func:`_grid_nn`) and NumPy's
+    pairwise mean of them, so the same bits."""
+    s = base.shape[0]
+    out = np.empty(shifts.shape[0])
+    q = np.empty((s, 3))
+    d = np.empty(s)
+    j = np.empty(s, np.int64)
+    for c in range(shifts.shape[0]):
+        for i in range(s):
+            for k in range(3):
+                q[i, k] = base[i, k] + shifts[c, k]
+        _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, g, g, d, j)
+        n_in = 0
+        for i in range(s):
+            if np.isfinite(d[i]):
+                n_in += 1
+            d[i] = min(d[i], g)
+        out[c] = (s - n_in) / s + tie * ((_pairwise_sum(d, 0, s) / s) / g)
+    return out
 
 
 @_jit
@@ -1299,6 +1338,7 @@ def warmup() -> float:
     match_candidates(b, tb, np.ones(60, np.int64), None, a[0], 0.05, 10, 100, 1.0, 50.0, 4)
     grid.query(grid.points)  # the two-thread path
     grid.has_near(grid.points)
+    grid.quick_terms(a, np.ones((3, 3)), 0.1)
     return time.perf_counter() - t0
 
 

@@ -993,15 +993,11 @@ class RigidFlowEstimator:
 
     def _quick_costs(self, vs, views, sub) -> list[float]:
         """:meth:`_quick_cost` of every velocity in ``vs``, one KD-tree query per neighbour frame."""
-        g, tie = self.cfg.inlier_m, self.cfg.tie_weight
         terms = np.zeros((len(vs), len(views)))
         for i, view in enumerate(views):
-            _, a_nb, rot, _, _, off = view  # (C, S, 3) predictions as _predict makes them
-            pred = a_nb[sub][None] + np.stack([(rot @ v) * off for v in vs])[:, None, :]
-            d, _ = view[0].query(pred.reshape(-1, 3))
-            d = d.reshape(len(vs), -1)
-            out = (d.shape[1] - np.count_nonzero(np.isfinite(d), axis=1)) / d.shape[1]
-            terms[:, i] = out + tie * (np.minimum(d, g).mean(axis=1) / g)
+            _, a_nb, rot, _, _, off = view  # the predictions of _predict: a_nb[sub] + (rot @ v)·off
+            terms[:, i] = view[0].quick_terms(a_nb[sub], np.stack([(rot @ v) * off for v in vs]),
+                                              self.cfg.tie_weight)
         return [float(t) for t in terms.mean(axis=1)]
 
     def _local(self, bp: np.ndarray, labels: np.ndarray, ap: np.ndarray) -> np.ndarray:

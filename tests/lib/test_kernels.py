@@ -250,6 +250,19 @@ def test_match_candidates_numba_equal_numpy_bit_for_bit(with_votable):
         assert K.match_candidates(pts[:5], times[:5], labels[:5], none, ca, tca, 1, 9, 1.0, 50.0, 4) == []
 
 
+def test_quick_terms_numba_equal_numpy():
+    rng = np.random.default_rng(14)
+    q, r = _clouds(rng, 150, 30000, 40.0, flat=0.1)
+    shifts = np.r_[np.zeros((1, 3)), rng.normal(size=(9, 3)) * 0.4, [[500.0, 0.0, 0.0]]]
+    with K.use_backend("numba"):
+        got = K.FrameGrid(r, 0.3).quick_terms(q, shifts, 0.1)
+    with K.use_backend("numpy"):
+        ref = K.FrameGrid(r, 0.3).quick_terms(q, shifts, 0.1)
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
+    assert got[-1] == 1.1  # nothing within the gate: every point out, mean distance = the gate
+    assert 0.0 < got.min() < 1.0
+
+
 def test_vote_histogram_numba_equals_numpy():
     rng = np.random.default_rng(2)
     a, ta, b, tb, _ = _region(rng)
