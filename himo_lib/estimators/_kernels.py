@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
+__all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
            "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
@@ -1124,6 +1124,121 @@ def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
 
 
 @_jit
+def _columns_build(pts, cell):
+    """(x, y) columns of edge ``cell`` over ``pts``: lower corner, dims, every column's start in
+    the column-sorted order (a stable counting sort, so a column's rows stay ascending), that
+    order, and the points in it."""
+    n = pts.shape[0]
+    lo = np.empty(2)
+    hi = np.empty(2)
+    for k in range(2):
+        lo[k] = pts[0, k]
+        hi[k] = pts[0, k]
+    for i in range(1, n):
+        for k in range(2):
+            lo[k] = min(lo[k], pts[i, k])
+            hi[k] = max(hi[k], pts[i, k])
+    dims = np.empty(2, np.int64)
+    for k in range(2):
+        dims[k] = np.int64(np.floor((hi[k] - lo[k]) / cell)) + 1
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        x = min(np.int64(np.floor((pts[i, 0] - lo[0]) / cell)), dims[0] - 1)
+        y = min(np.int64(np.floor((pts[i, 1] - lo[1]) / cell)), dims[1] - 1)
+        keys[i] = x * dims[1] + y
+    n_cols = dims[0] * dims[1]
+    start = np.zeros(n_cols + 1, np.int64)
+    for i in range(n):
+        start[keys[i] + 1] += 1
+    for c in range(n_cols):
+        start[c + 1] += start[c]
+    nxt = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[nxt[keys[i]]] = i
+        nxt[keys[i]] += 1
+    spts = np.empty((n, 3))
+    for i in range(n):
+        spts[i] = pts[order[i]]
+    return lo, dims, start, order, spts
+
+
+@_jit
+def _ball_rows_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts, perm):
+    """Rows of the points within ``r`` of (cx, cy, cz) (squared distance summed x, y, z and
+    compared with r², as SciPy's ``query_ball_point``) in the order of their positions in
+    ``perm``: the columns were built over ``points[perm]``, so ``order`` holds positions, and the
+    answer is ``perm[sorted positions]``."""
+    r2 = r * r
+    fx0 = np.floor((cx - r - lo[0]) / cell)
+    fx1 = np.floor((cx + r - lo[0]) / cell)
+    fy0 = np.floor((cy - r - lo[1]) / cell)
+    fy1 = np.floor((cy + r - lo[1]) / cell)
+    if not (fx1 >= 0 and fy1 >= 0 and fx0 < dims[0] and fy0 < dims[1]):  # also NaN
+        return np.zeros(0, np.int64)
+    x0, x1 = np.int64(max(fx0, 0.0)), np.int64(min(fx1, dims[0] - 1.0))
+    y0, y1 = np.int64(max(fy0, 0.0)), np.int64(min(fy1, dims[1] - 1.0))
+    total = 0
+    for x in range(x0, x1 + 1):
+        total += start[x * dims[1] + y1 + 1] - start[x * dims[1] + y0]
+    out = np.empty(total, np.int64)
+    n = 0
+    for x in range(x0, x1 + 1):
+        for p in range(start[x * dims[1] + y0], start[x * dims[1] + y1 + 1]):
+            dx = spts[p, 0] - cx
+            dy = spts[p, 1] - cy
+            dz = spts[p, 2] - cz
+            if dx * dx + dy * dy + dz * dz <= r2:
+                out[n] = order[p]
+                n += 1
+    pos = np.sort(out[:n])
+    rows = np.empty(n, np.int64)
+    for k in range(n):
+        rows[k] = perm[pos[k]]
+    return rows
+
+
+class BallIndex:
+    """Fixed-radius queries ("every point within r of c") against one frame's points, in the
+    order SciPy's ``cKDTree.query_ball_point`` returns them, the index built once.
+
+    That order is the tree's own: its depth-first traversal visits the leaves lesser side first,
+    and the leaves partition ``tree.indices`` in that order, so the rows come sorted by their
+    position in ``tree.indices`` whatever the pruning. The order matters (it decides which points
+    the vote and the ICP subsample; any other moved single 5 Hz city seeds by up to 11 points), so
+    the numba backend reproduces it: (x, y) columns of ``cell`` metres over the points taken in
+    tree order, every column's start in a table, and the positions found sorted. The NumPy twin
+    asks the tree."""
+
+    #: at most this many columns: a frame of a huge extent gets wider columns, not a huge table
+    MAX_COLUMNS = 1_000_000
+
+    def __init__(self, tree: cKDTree, cell: float = 2.0) -> None:
+        self.tree = tree
+        self.perm = np.ascontiguousarray(tree.indices, np.int64)
+        self.points = _f64(tree.data[self.perm]) if self.perm.size else np.zeros((0, 3))
+        self.cell = float(cell)
+        if self.points.shape[0]:
+            ext = np.ptp(self.points[:, :2], axis=0)
+            if np.isfinite(ext).all():
+                self.cell = max(self.cell, float(np.sqrt(ext[0] * ext[1] / self.MAX_COLUMNS)),
+                                float(ext.max()) / self.MAX_COLUMNS)
+        self._cols = None
+
+    def rows(self, centre: np.ndarray, r: float) -> np.ndarray:
+        """(K,) int64 rows of the points within ``r`` of ``centre`` (3,), in the tree's order."""
+        if not self.points.shape[0]:
+            return np.zeros(0, np.int64)
+        if BACKEND == "numba":
+            if self._cols is None:
+                self._cols = _columns_build(self.points, self.cell)
+            lo, dims, start, order, spts = self._cols
+            return _ball_rows_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
+                                 self.cell, lo, dims, start, order, spts, self.perm)
+        return np.asarray(self.tree.query_ball_point(centre, r), np.int64).reshape(-1)
+
+
+@_jit
 def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridge, max_w):
     """The whole time-aware ICP loop of ``RigidFlowEstimator._refine`` (no intra-frame pairs):
     per gate, the normal equations of every neighbour-frame segment, a ridge on ω, the solve,
@@ -1339,6 +1454,7 @@ def warmup() -> float:
     grid.query(grid.points)  # the two-thread path
     grid.has_near(grid.points)
     grid.quick_terms(a, np.ones((3, 3)), 0.1)
+    BallIndex(cKDTree(grid.points)).rows(grid.points[0], 5.0)
     return time.perf_counter() - t0
 
 

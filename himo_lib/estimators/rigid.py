@@ -265,9 +265,16 @@ class _FrameData:
     #: threads of their whole-frame queries (the estimator's ``threads``)
     threads: int = 2
 
+    #: fixed-radius queries of ``points`` in ``tree``'s order (the clusters' neighbour-frame regions)
+    ball_index: _k.BallIndex | None = None
     #: ``points`` in another frame's axes and a partner there per point (:meth:`RigidFlowEstimator._partners`),
     #: by that frame's id: (frame, dst_T_src, points there, partner rows)
     partners: dict = None
+
+    def balls(self) -> _k.BallIndex:
+        if self.ball_index is None:
+            self.ball_index = _k.BallIndex(self.tree)
+        return self.ball_index
 
     def grid(self, gate: float) -> _k.FrameGrid:
         if self.grids is None:
@@ -741,13 +748,12 @@ class RigidFlowEstimator:
             # the object's points in the neighbour sweep fire at about the same phase, so half a
             # period of phase drift on top of the frame offset bounds how far it can have moved
             reach = radius + cfg.max_speed_mps * (abs(offset) + 0.5 * T) + cfg.inlier_m
-            # the KD-tree's traversal order: the rows' order decides which points the vote and the
-            # ICP subsample, and single city seeds at 5 Hz move by up to 11 points with any other
-            # order (ascending rows from a compiled column index: seed 4 CDE 84 → 73 %, docs/RESULTS.md)
-            idx = dn.tree.query_ball_point(transform_points(nb_T_cur, centre[None])[0], reach)
-            if len(idx) < cfg.min_cluster_points:
+            # in the KD-tree's order (:class:`_k.BallIndex`): the rows' order decides which points
+            # the vote and the ICP subsample, and single city seeds at 5 Hz move by up to 11
+            # points with any other (ascending rows: seed 4 CDE 84 → 73 %, docs/RESULTS.md)
+            idx = dn.balls().rows(transform_points(nb_T_cur, centre[None])[0], reach)
+            if idx.size < cfg.min_cluster_points:
                 continue
-            idx = np.asarray(idx)
             pts = nb.pts_cur[idx]
             votable = None
             if own is not None:  # no frame-t point near, or only points of this very cluster

@@ -181,6 +181,47 @@ def test_icp_normal_numba_equals_numpy(w):
         np.testing.assert_allclose(atb, atb_r, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("cell", [2.0, 0.5])
+def test_ball_rows_are_the_kdtrees_rows_in_its_order(cell):
+    """The clusters' regions: the same rows as SciPy's ``query_ball_point`` *in the same order*
+    (the order decides which points the estimator subsamples), on radii with points exactly on
+    the boundary, a centre outside the cloud, an empty answer and a NaN centre."""
+    rng = np.random.default_rng(int(cell * 10))
+    pts = rng.normal(size=(20000, 3)) * [30, 30, 2]
+    pts[:5000] = np.round(pts[:5000], 1)  # points exactly at a radius from rounded centres
+    tree = cKDTree(pts)
+    with K.use_backend("numba"):
+        balls = K.BallIndex(tree, cell=cell)
+    checked = unsorted = 0
+    for i in range(200):
+        c = pts[rng.integers(pts.shape[0])] + rng.normal(size=3) * 3
+        r = float(rng.uniform(0.2, 15.0))
+        if i % 3 == 0:
+            c, r = np.round(c, 1), float(round(r, 1))
+        if i == 7:
+            c = np.array([500.0, -400.0, 0.0])  # outside the cloud: nothing
+        ref = np.asarray(tree.query_ball_point(c, r), np.int64)
+        with K.use_backend("numba"):
+            got = balls.rows(c, r)
+        with K.use_backend("numpy"):
+            twin = balls.rows(c, r)
+        assert got.dtype == np.int64 and np.array_equal(got, ref) and np.array_equal(twin, ref)
+        checked += ref.size
+        unsorted += bool(ref.size > 1 and (np.diff(ref) < 0).any())
+    assert checked > 10000 and unsorted > 100  # the tree's order is not ascending: it is kept
+    with K.use_backend("numba"):
+        assert balls.rows(np.array([np.nan, 0.0, 0.0]), 5.0).size == 0
+        assert K.BallIndex(cKDTree(np.zeros((0, 3)))).rows(np.zeros(3), 5.0).size == 0
+
+
+def test_ball_index_of_a_huge_extent_widens_its_columns():
+    pts = np.array([[0.0, 0.0, 0.0], [1e7, 1e7, 0.0], [1.0, 0.5, 0.0]])
+    with K.use_backend("numba"):
+        balls = K.BallIndex(cKDTree(pts))
+        assert balls.cell >= 1e7 / 1000  # at most ~1e6 columns, not 5e13
+        assert sorted(balls.rows(np.zeros(3), 2.0).tolist()) == [0, 2]
+
+
 @pytest.mark.parametrize("w", [0.0, 0.4])
 def test_separation_numba_equals_numpy_bit_for_bit(w):
     rng = np.random.default_rng(5)
