@@ -1124,27 +1124,28 @@ def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
 
 
 @_jit
-def _columns_build(pts, cell):
-    """(x, y) columns of edge ``cell`` over ``pts``: lower corner, dims, every column's start in
-    the column-sorted order (a stable counting sort, so a column's rows stay ascending), that
-    order, and the points in it."""
-    n = pts.shape[0]
+def _columns_build(data, perm, cell):
+    """(x, y) columns of edge ``cell`` over the points ``data[perm]``: lower corner, dims, every
+    column's start in the column-sorted order (a stable counting sort, so a column's positions
+    stay ascending), those positions, and the points in that order."""
+    n = perm.shape[0]
     lo = np.empty(2)
     hi = np.empty(2)
     for k in range(2):
-        lo[k] = pts[0, k]
-        hi[k] = pts[0, k]
+        lo[k] = data[0, k]
+        hi[k] = data[0, k]
     for i in range(1, n):
         for k in range(2):
-            lo[k] = min(lo[k], pts[i, k])
-            hi[k] = max(hi[k], pts[i, k])
+            lo[k] = min(lo[k], data[i, k])
+            hi[k] = max(hi[k], data[i, k])
     dims = np.empty(2, np.int64)
     for k in range(2):
         dims[k] = np.int64(np.floor((hi[k] - lo[k]) / cell)) + 1
     keys = np.empty(n, np.int64)
     for i in range(n):
-        x = min(np.int64(np.floor((pts[i, 0] - lo[0]) / cell)), dims[0] - 1)
-        y = min(np.int64(np.floor((pts[i, 1] - lo[1]) / cell)), dims[1] - 1)
+        p = perm[i]
+        x = min(np.int64(np.floor((data[p, 0] - lo[0]) / cell)), dims[0] - 1)
+        y = min(np.int64(np.floor((data[p, 1] - lo[1]) / cell)), dims[1] - 1)
         keys[i] = x * dims[1] + y
     n_cols = dims[0] * dims[1]
     start = np.zeros(n_cols + 1, np.int64)
@@ -1159,7 +1160,7 @@ def _columns_build(pts, cell):
         nxt[keys[i]] += 1
     spts = np.empty((n, 3))
     for i in range(n):
-        spts[i] = pts[order[i]]
+        spts[i] = data[perm[order[i]]]
     return lo, dims, start, order, spts
 
 
@@ -1216,7 +1217,7 @@ class BallIndex:
     def __init__(self, tree: cKDTree, cell: float = 2.0) -> None:
         self.tree = tree
         self.perm = np.ascontiguousarray(tree.indices, np.int64)
-        self.points = _f64(tree.data[self.perm]) if self.perm.size else np.zeros((0, 3))
+        self.points = _f64(tree.data).reshape(-1, 3)
         self.cell = float(cell)
         if self.points.shape[0]:
             ext = np.ptp(self.points[:, :2], axis=0)
@@ -1231,7 +1232,7 @@ class BallIndex:
             return np.zeros(0, np.int64)
         if BACKEND == "numba":
             if self._cols is None:
-                self._cols = _columns_build(self.points, self.cell)
+                self._cols = _columns_build(self.points, self.perm, self.cell)
             lo, dims, start, order, spts = self._cols
             return _ball_rows_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
                                  self.cell, lo, dims, start, order, spts, self.perm)
