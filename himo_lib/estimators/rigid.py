@@ -854,12 +854,13 @@ class RigidFlowEstimator:
         m = self._refine(m0, a, ta, regions, split)
         if not cfg.min_speed_mps <= m.speed <= cfg.max_speed_mps:
             return None
-        cost = self._cost(m, a, ta, regions, score_split, sub)
         if m.w:  # keep the yaw rate only where it explains the points better than translation
             flat = Twist(m.v, 0.0, m.c)
-            cost_flat = self._cost(flat, a, ta, regions, score_split, sub)
+            cost, cost_flat = self._costs([m, flat], a, ta, regions, score_split, sub)  # one call
             if cost_flat - cost <= cfg.yaw_margin or abs(m.w) < cfg.min_yaw_rate_rps:
                 m, cost = flat, cost_flat
+        else:
+            cost = self._costs([m], a, ta, regions, score_split, sub)[0]
         if agrees(m):
             if cost > cost_static + cfg.prior_slack:
                 return None
