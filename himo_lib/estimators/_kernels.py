@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 log = logging.getLogger(__name__)
 
 __all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
-           "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks"]
+           "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks", "voxel_labels"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
     import numba
@@ -731,6 +731,57 @@ def _components_nb(occupied, offsets):
         else:
             labels[i] = labels[r]
     return labels
+
+
+@_jit
+def _voxel_labels_nb(pts, voxel_m, limit, half_offsets):
+    """``rigid.voxel_components`` in one compiled call: the voxel keys (floor, clip to ±limit,
+    shifted to start at 0, one voxel of padding), their sorted unique values, the components of
+    :func:`_components_nb`, and each point's label 1..K."""
+    n = pts.shape[0]
+    ijk = np.empty((n, 3), np.int64)
+    for i in range(n):
+        for k in range(3):
+            f = np.floor(pts[i, k] / voxel_m)
+            ijk[i, k] = np.int64(min(max(f, -limit), limit))
+    lo = np.empty(3, np.int64)
+    dims = np.empty(3, np.int64)
+    for k in range(3):
+        m0, m1 = ijk[0, k], ijk[0, k]
+        for i in range(1, n):
+            m0 = min(m0, ijk[i, k])
+            m1 = max(m1, ijk[i, k])
+        lo[k] = m0
+        dims[k] = m1 - m0 + 3
+    key = np.empty(n, np.int64)
+    for i in range(n):
+        key[i] = ((ijk[i, 0] - lo[0] + 1) * dims[1] + (ijk[i, 1] - lo[1] + 1)) * dims[2] + (ijk[i, 2] - lo[2] + 1)
+    order = np.argsort(key)
+    inverse = np.empty(n, np.int64)
+    occupied = np.empty(n, np.int64)
+    m = 0
+    for r in range(n):
+        kk = key[order[r]]
+        if m == 0 or occupied[m - 1] != kk:
+            occupied[m] = kk
+            m += 1
+        inverse[order[r]] = m - 1
+    offsets = np.empty(half_offsets.shape[0], np.int64)
+    for o in range(half_offsets.shape[0]):
+        offsets[o] = (half_offsets[o, 0] * dims[1] + half_offsets[o, 1]) * dims[2] + half_offsets[o, 2]
+    labels = _components_nb(occupied[:m].copy(), offsets)
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        out[i] = labels[inverse[i]] + 1
+    return out
+
+
+def voxel_labels(pts: np.ndarray, voxel_m: float, limit: int, half_offsets: np.ndarray) -> np.ndarray | None:
+    """Labels of :func:`_voxel_labels_nb` (numba backend; ``pts`` non-empty), or None: the
+    caller's NumPy/SciPy path."""
+    if BACKEND == "numba":
+        return _voxel_labels_nb(_f64(pts), float(voxel_m), float(limit), np.ascontiguousarray(half_offsets, np.int64))
+    return None
 
 
 #: Whole-frame queries (≥ this many points) run on this many threads: the kernels release the GIL.
@@ -1447,6 +1498,7 @@ def warmup() -> float:
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_peaks(np.zeros(200 * 200), 200)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
+    voxel_labels(a, 0.6, 2**19, np.array([[0, 0, 1], [1, 1, 1]], np.int64))
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)
     grid.query(a)
     grid.has_near(a)

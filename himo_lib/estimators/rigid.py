@@ -1175,6 +1175,9 @@ def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:
     """
     if pts.shape[0] == 0:
         return np.zeros(0, np.int64)
+    fast = _k.voxel_labels(pts, voxel_m, _VOXEL_INDEX_LIMIT, _HALF_OFFSETS)
+    if fast is not None:  # the same keys, components and numbering, in one compiled call
+        return fast
     ijk = np.clip(np.floor(pts / voxel_m), -_VOXEL_INDEX_LIMIT, _VOXEL_INDEX_LIMIT).astype(np.int64)
     ijk -= ijk.min(axis=0)
     dims = ijk.max(axis=0) + 3  # one voxel of padding on each side: neighbour keys never wrap

@@ -330,6 +330,19 @@ def test_voxel_components_numba_equals_scipy(voxel):
     assert np.array_equal(got, ref)  # the same components, numbered the same way
 
 
+def test_voxel_components_numba_equal_scipy_on_far_and_clipped_points():
+    """The compiled keys (floor, clip at ±2**19 voxels, padding) on a cloud with a point 3 km up,
+    one beyond the clip, duplicates and negative coordinates: the SciPy path's labels exactly."""
+    rng = np.random.default_rng(21)
+    pts = np.concatenate([rng.normal(size=(300, 3)) * 0.4 + [-20.0, -7.0, 0.0], rng.normal(size=(300, 3)) * 0.4,
+                          [[0.0, 0.0, 3000.0], [1e9, -1e9, 0.0], [0.1, 0.1, 0.1], [0.1, 0.1, 0.1]]])
+    with K.use_backend("numpy"):
+        ref = voxel_components(pts, 0.6)
+    with K.use_backend("numba"):
+        got = voxel_components(pts, 0.6)
+    assert ref.max() >= 4 and np.array_equal(got, ref)
+
+
 def test_rigid_estimator_same_flow_with_either_backend(tmp_path):
     """The estimator end to end: the kernels are drop-in (same decisions, same flow)."""
     scene = simulate(rig="av2", frames=3, seed=4, scenario="urban")
