@@ -1216,11 +1216,10 @@ def _columns_build(data, perm, cell):
 
 
 @_jit
-def _ball_rows_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts, perm):
-    """Rows of the points within ``r`` of (cx, cy, cz) (squared distance summed x, y, z and
-    compared with r², as SciPy's ``query_ball_point``) in the order of their positions in
-    ``perm``: the columns were built over ``points[perm]``, so ``order`` holds positions, and the
-    answer is ``perm[sorted positions]``."""
+def _ball_positions_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts):
+    """Positions (in ``perm``, the tree's order) of the points within ``r`` of (cx, cy, cz)
+    (squared distance summed x, y, z and compared with r², as SciPy's ``query_ball_point``),
+    ascending: the columns were built over ``points[perm]``, so ``order`` holds positions."""
     r2 = r * r
     fx0 = np.floor((cx - r - lo[0]) / cell)
     fx1 = np.floor((cx + r - lo[0]) / cell)
@@ -1243,11 +1242,7 @@ def _ball_rows_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts, perm):
             if dx * dx + dy * dy + dz * dz <= r2:
                 out[n] = order[p]
                 n += 1
-    pos = np.sort(out[:n])
-    rows = np.empty(n, np.int64)
-    for k in range(n):
-        rows[k] = perm[pos[k]]
-    return rows
+    return np.sort(out[:n])
 
 
 class BallIndex:
@@ -1276,18 +1271,34 @@ class BallIndex:
                 self.cell = max(self.cell, float(np.sqrt(ext[0] * ext[1] / self.MAX_COLUMNS)),
                                 float(ext.max()) / self.MAX_COLUMNS)
         self._cols = None
+        self._rank = None
 
     def rows(self, centre: np.ndarray, r: float) -> np.ndarray:
         """(K,) int64 rows of the points within ``r`` of ``centre`` (3,), in the tree's order."""
+        return self.perm[self.positions(centre, r)]
+
+    def positions(self, centre: np.ndarray, r: float) -> np.ndarray:
+        """The same points as their positions in ``tree.indices``, ascending (``rows`` =
+        ``perm[positions]``): per-point arrays kept in that order (:meth:`in_tree_order`) are
+        read front to back, not at random rows of a frame-sized array."""
         if not self.points.shape[0]:
             return np.zeros(0, np.int64)
         if BACKEND == "numba":
             if self._cols is None:
                 self._cols = _columns_build(self.points, self.perm, self.cell)
             lo, dims, start, order, spts = self._cols
-            return _ball_rows_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
-                                 self.cell, lo, dims, start, order, spts, self.perm)
-        return np.asarray(self.tree.query_ball_point(centre, r), np.int64).reshape(-1)
+            return _ball_positions_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
+                                      self.cell, lo, dims, start, order, spts)
+        if self._rank is None:
+            self._rank = np.empty(self.perm.size, np.int64)
+            self._rank[self.perm] = np.arange(self.perm.size)
+        rows = np.asarray(self.tree.query_ball_point(centre, r), np.int64).reshape(-1)
+        return self._rank[rows]  # ascending: the tree lists its points in this order
+
+    def in_tree_order(self, values: np.ndarray) -> np.ndarray:
+        """``values`` (one per point) reordered to the tree's order: ``values[rows] ==
+        in_tree_order(values)[positions]``."""
+        return values[self.perm]
 
 
 @_jit

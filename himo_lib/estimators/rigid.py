@@ -297,6 +297,16 @@ class _Neighbour:
     #: (N,) label of the nearest frame-t point within ``static_screen_m``, −1 where none: both the
     #: reverse static screen and every cluster's "votable" mask (module doc, steps 9–10) read it
     near_label: np.ndarray
+    #: (points in frame t's axes, times from frame t's start, labels, near_label) in the order of
+    #: the neighbour's KD-tree (:meth:`in_tree_order`), made at the first region
+    tree_order: tuple | None = None
+
+    def in_tree_order(self) -> tuple:
+        if self.tree_order is None:
+            balls = self.data.balls()
+            self.tree_order = (balls.in_tree_order(self.pts_cur), balls.in_tree_order(self.data.times) + self.offset,
+                               balls.in_tree_order(self.data.labels), balls.in_tree_order(self.near_label))
+        return self.tree_order
 
     def __iter__(self):  # unpacks as (data, nb_T_cur, cur_T_nb, offset)
         return iter((self.data, self.nb_T_cur, self.cur_T_nb, self.offset))
@@ -751,15 +761,17 @@ class RigidFlowEstimator:
             # in the KD-tree's order (:class:`_k.BallIndex`): the rows' order decides which points
             # the vote and the ICP subsample, and single city seeds at 5 Hz move by up to 11
             # points with any other (ascending rows: seed 4 CDE 84 → 73 %, docs/RESULTS.md)
-            idx = dn.balls().rows(transform_points(nb_T_cur, centre[None])[0], reach)
-            if idx.size < cfg.min_cluster_points:
+            pos = dn.balls().positions(transform_points(nb_T_cur, centre[None])[0], reach)
+            if pos.size < cfg.min_cluster_points:
                 continue
-            pts = nb.pts_cur[idx]
+            # the rows' values from copies in the tree's order: read front to back (as rows of
+            # the frame-sized arrays they were cache misses, 80 µs a region)
+            pts_t, times_t, labels_t, near_t = nb.in_tree_order()
             votable = None
             if own is not None:  # no frame-t point near, or only points of this very cluster
-                near = nb.near_label[idx]
+                near = near_t[pos]
                 votable = (near < 0) | (near == own[2])
-            regions.append(_Region(pts, dn.times[idx] + offset, dn.labels[idx], votable))
+            regions.append(_Region(pts_t[pos], times_t[pos], labels_t[pos], votable))
         return regions
 
     def _cluster_velocity(self, a: np.ndarray, ta: np.ndarray, nbs, T: float,

@@ -206,6 +206,11 @@ def test_ball_rows_are_the_kdtrees_rows_in_its_order(cell):
         with K.use_backend("numpy"):
             twin = balls.rows(c, r)
         assert got.dtype == np.int64 and np.array_equal(got, ref) and np.array_equal(twin, ref)
+        for backend in ("numba", "numpy"):  # positions in the tree's order, ascending
+            with K.use_backend(backend):
+                pos = balls.positions(c, r)
+            assert np.array_equal(balls.perm[pos], ref) and (np.diff(pos) > 0).all()
+            assert np.array_equal(balls.in_tree_order(pts)[pos], pts[ref])
         checked += ref.size
         unsorted += bool(ref.size > 1 and (np.diff(ref) < 0).any())
     assert checked > 10000 and unsorted > 100  # the tree's order is not ascending: it is kept
