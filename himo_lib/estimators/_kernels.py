@@ -6,7 +6,12 @@ frame: the exact two-directional outlier score of one motion against one neighbo
 nearest-neighbour distances between small point sets (:func:`gated_nn`). In NumPy each is a
 dozen array calls on a few hundred points plus a KD-tree build, so Python overhead dominates; the
 numba versions fuse them into one call (a sorted-cell hash with the gate as the cell edge instead
-of a KD-tree).
+of a KD-tree). Around them, the steps that were still a dozen NumPy calls per cluster are single
+calls too (issue 13): the regions' ball queries (:class:`BallIndex`, in the KD-tree's own order),
+the centre-matching candidates (:func:`match_candidates`, NumPy's pairwise means reproduced), the
+quick scores (:meth:`FrameGrid.quick_terms`), the static/moving separation (:func:`separation`),
+the local rows (:func:`local_rows`) and the voxel components (:func:`voxel_labels`); each gives the
+bits of the code it replaced (tests), so the estimator's flow did not change.
 
 Why numba: it is already installed with ``fast-hdbscan`` (the auto-labeller's option), compiles
 plain loops without a build step, and ``cache=True`` keeps the machine code on disk, so only a

@@ -622,18 +622,20 @@ class RigidFlowEstimator:
         """``src``'s points in ``dst``'s axes (float64) and, per point, the row of a ``dst`` point
         within ``static_screen_m`` of it (``len(dst.points)`` where there is none).
 
-        Computed once per ordered pair of frames and transform: the window of frame t asks for
-        (t → t+1) for its static screen and (t+1 → t) for its neighbour's labels; the window of
-        t+1 asks for the same two pairs the other way round (its screen against t, t's labels),
-        with the same matrix when both come from one scene's poses. So a scene or a centred
-        stream makes two whole-frame queries per frame instead of four. Kept in ``src``'s frame
-        data (which the frame cache bounds), keyed by the other frame and checked against its
-        transform bit for bit, so a reuse is the same answer."""
+        Computed once per ordered pair of frames: the window of frame t asks for (t → t+1) for
+        its static screen and (t+1 → t) for its neighbour's labels; the window of t+1 asks for the
+        same two pairs the other way round (its screen against t, t's labels). So a scene or a
+        centred stream makes two whole-frame queries per frame instead of four. Kept in ``src``'s
+        frame data (which the frame cache bounds), keyed by the other frame, and reused only for
+        a transform within :data:`_SAME_MOTION` of the one it was made with: window t's
+        ``next_T_cur`` comes from the file's stored ego motion, window t+1's ``cur_T_prev`` from
+        the poses, and in HDF5 scenes the two differ by ~3e-8 (float32 storage): 3 µm at 100 m,
+        against the 0.3 m screen, and the answer of a frame's first window is kept for both."""
         if src.partners is None:
             src.partners = {}
         key = id(dst.frame)
         hit = src.partners.get(key)
-        if hit is not None and hit[0] is dst.frame and np.array_equal(hit[1], dst_T_src):
+        if hit is not None and hit[0] is dst.frame and np.allclose(hit[1], dst_T_src, rtol=0.0, atol=_SAME_MOTION):
             return hit[2], hit[3]
         pts = transform_points(dst_T_src, src.points).astype(np.float64)
         if not pts.shape[0] or not dst.points.shape[0]:
@@ -1132,6 +1134,10 @@ class RigidFlowEstimator:
                 break
         return m
 
+
+#: Two ego motions of one pair of frames closer than this (rotation entries; metres) are one motion
+#: for :meth:`RigidFlowEstimator._partners`: 1e-6 moves a point 100 m away by 0.1 mm at most.
+_SAME_MOTION = 1e-6
 
 #: Ridge on ω in the ICP's normal equations, relative to the velocity terms' weight (m²·s² units
 #: of ``Σ w²`` vs ``Σ s²``): negligible for a vehicle seen over metres, decisive for a clump of points.

@@ -513,3 +513,33 @@ def test_rigid_reuses_each_frame_pairs_partner_query_across_windows(monkeypatch)
     assert len([n for n in calls if n > 20000]) == 2 + 4 * 3 + 2  # every window its own
     for a, b in zip(flows, again):
         assert np.array_equal(a, b)
+
+
+def test_rigid_reuses_partner_queries_of_an_hdf5_scene(monkeypatch, tmp_path):
+    """Read back from HDF5, window t's ``next_T_cur`` (the stored ego motion) and window t+1's
+    ``cur_T_prev`` (from the poses) differ by ~3e-8: the same motion, so the queries are still
+    made once per pair, and the result is that of recomputing each to all but a few points."""
+    from himo_lib.estimators import rigid as R
+    from himo_lib.io.h5 import read_scene, write_scene
+
+    scene = read_scene(write_scene(simulate(rig="truck", frames=4, seed=3, scenario="urban"), tmp_path / "s.h5"))
+    w1, w2 = window(scene, 1), window(scene, 2)
+    assert not np.array_equal(w1.next_T_cur, w2.cur_T_prev)
+    assert np.allclose(w1.next_T_cur, w2.cur_T_prev, rtol=0, atol=1e-6)
+    calls = []
+    real = K.FrameGrid.any_within
+
+    def counting(self, q):
+        calls.append(q.shape[0])
+        return real(self, q)
+
+    monkeypatch.setattr(K.FrameGrid, "any_within", counting)
+    est = build_estimator("rigid", threads=1)
+    reused = [est.estimate(window(scene, i)) for i in range(len(scene))]
+    assert len([n for n in calls if n > 20000]) == 2 + 2 * 2
+    monkeypatch.setattr(R.RigidFlowEstimator, "_PARTNERS_KEPT", 0)
+    fresh = build_estimator("rigid", threads=1)
+    again = [fresh.estimate(window(scene, i)) for i in range(len(scene))]
+    for a, b in zip(reused, again):
+        assert a.dynamic.sum() > 100
+        assert (a.dynamic == b.dynamic).mean() > 0.999
