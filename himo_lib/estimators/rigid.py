@@ -483,8 +483,8 @@ class RigidFlowEstimator:
         rows = d0.index[inside]
 
         # neighbours: (data, nb_T_cur, cur_T_nb, time offset of the neighbour's start); each
-        # transform as the window gives it, so that the window of t±1 finds the same matrix for
-        # the same pair of frames and reuses its queries (:meth:`_partners`)
+        # transform as the window gives it, so that the window of t±1 finds the same motion for
+        # the same pair of frames and reuses its whole-frame queries (:meth:`_partners`)
         nbs = []
         pairs = []
         if window.next is not None and window.next_T_cur is not None:
