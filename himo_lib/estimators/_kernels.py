@@ -230,18 +230,46 @@ def _grid_build(ref, cell):
             order[nxt[keys[i]]] = i
             nxt[keys[i]] += 1
         skeys = keys[order]
+    elif n_cols <= (_MAX_COLUMNS if n >= _COLUMNS_MIN else max(4 * n, 4096)):
+        # a whole frame, or a small set spread over many cells (a region's crop around a
+        # cluster: 300–1000 points in 5–10k cells of 0.3 m): a stable counting sort by (x, y)
+        # column, then each column stably by its cells — the order of a stable sort by key, so
+        # the same answers — and every column's start in a table: a cell's points are found by a
+        # short binary search inside its column, not in the whole array
+        cols = np.zeros(n_cols + 1, np.int64)
+        for i in range(n):
+            cols[keys[i] // dims[2] + 1] += 1
+        for c in range(n_cols):
+            cols[c + 1] += cols[c]
+        nxt = cols[:-1].copy()
+        order = np.empty(n, np.int64)
+        for i in range(n):
+            c = keys[i] // dims[2]
+            order[nxt[c]] = i
+            nxt[c] += 1
+        for c in range(n_cols):
+            s0, e0 = cols[c], cols[c + 1]
+            if e0 - s0 <= 1:
+                continue
+            if e0 - s0 <= 32:  # insertion sort: stable, and short columns are the rule
+                for p in range(s0 + 1, e0):
+                    cur = order[p]
+                    kc = keys[cur]
+                    q = p - 1
+                    while q >= s0 and keys[order[q]] > kc:
+                        order[q + 1] = order[q]
+                        q -= 1
+                    order[q + 1] = cur
+            else:
+                seg = order[s0:e0].copy()
+                sub = np.argsort(keys[seg], kind="mergesort")
+                for p in range(e0 - s0):
+                    order[s0 + p] = seg[sub[p]]
+        skeys = keys[order]
     else:
         order = np.argsort(keys, kind="mergesort")  # stable: the same order as the table's
         skeys = keys[order]
         cols = np.zeros(0, np.int64)
-    if cols.shape[0] == 0 and n >= _COLUMNS_MIN and n_cols <= _MAX_COLUMNS:
-        # a whole frame: where each (x, y) column of cells starts in the sorted keys, so that a
-        # cell's points are found by a short binary search inside its column
-        cols = np.zeros(n_cols + 1, np.int64)
-        for i in range(n):
-            cols[skeys[i] // dims[2] + 1] += 1
-        for c in range(n_cols):
-            cols[c + 1] += cols[c]
     # the points themselves in cell order: a cell's scan reads consecutive memory
     sref = np.empty((n, 3))
     for i in range(n):

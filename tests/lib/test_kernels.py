@@ -61,6 +61,34 @@ def test_frame_grid_queries_equal_kdtree_on_both_paths():
     assert np.array_equal(j2, j_ref[:700])
 
 
+@pytest.mark.parametrize("case", ["spread", "frame", "walls"])
+def test_grid_build_orders_points_as_a_stable_sort_of_their_cells(case):
+    """The grid's column path (a counting sort by (x, y) column, then each column by cell)
+    gives the order of a stable sort by cell key, and answers like a KD-tree."""
+    rng = np.random.default_rng({"spread": 1, "frame": 2, "walls": 3}[case])
+    if case == "spread":  # a region's crop: few points in many cells
+        ref = rng.random((400, 3)) * [8.0, 6.0, 3.0]
+    elif case == "frame":
+        ref = rng.random((K._COLUMNS_MIN + 3000, 3)) * [80.0, 60.0, 4.0]
+    else:  # columns of more than 32 points (a wall), duplicates included
+        ref = np.concatenate([rng.random((6000, 3)) * [0.2, 30.0, 6.0], rng.random((3000, 3)) * [40.0, 40.0, 0.2]])
+        ref[:50] = ref[50:100]
+    ref = np.round(ref, 2)  # many equal cell keys
+    with K.use_backend("numba"):
+        lo, dims, order, skeys, cols, sref = K._grid_build(ref, 0.3)
+    ijk = np.floor((ref - lo) / 0.3).astype(np.int64)
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    assert np.array_equal(order, np.argsort(keys, kind="stable"))
+    assert np.array_equal(skeys, keys[order]) and np.array_equal(sref, ref[order])
+    assert cols.shape[0] in (dims[0] * dims[1] + 1, dims.prod() + 1)  # a table, not the bare sort
+    q = ref[::7] + rng.normal(scale=0.1, size=ref[::7].shape)
+    d_ref, j_ref = cKDTree(ref).query(q, k=1, distance_upper_bound=0.3)
+    with K.use_backend("numba"):
+        d, _ = K.gated_nn(q, ref, 0.3)
+    assert np.array_equal(np.isfinite(d), np.isfinite(d_ref))
+    np.testing.assert_allclose(d[np.isfinite(d)], d_ref[np.isfinite(d_ref)], atol=1e-12)
+
+
 def _region(rng):
     a = rng.normal(size=(300, 3)) * [2.0, 0.8, 0.5] + [10, 5, 0.5]
     ta = rng.random(300) * 0.1
