@@ -1207,6 +1207,14 @@ def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
     return ds, dm
 
 
+#: de Bruijn bit scan: ``_DEBRUIJN_INDEX[(b * _DEBRUIJN) >> 58]`` is i for the one-bit word b = 2**i
+_DEBRUIJN = np.uint64(0x03F79D71B4CB0A89)
+_DEBRUIJN_INDEX = np.zeros(64, np.int64)
+for _i in range(64):
+    _DEBRUIJN_INDEX[(((1 << _i) * 0x03F79D71B4CB0A89) % (1 << 64)) >> 58] = _i
+del _i
+
+
 @_jit
 def _columns_build(data, perm, cell):
     """(x, y) columns of edge ``cell`` over the points ``data[perm]``: lower corner, dims, every
@@ -1262,20 +1270,36 @@ def _ball_positions_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts):
         return np.zeros(0, np.int64)
     x0, x1 = np.int64(max(fx0, 0.0)), np.int64(min(fx1, dims[0] - 1.0))
     y0, y1 = np.int64(max(fy0, 0.0)), np.int64(min(fy1, dims[1] - 1.0))
-    total = 0
-    for x in range(x0, x1 + 1):
-        total += start[x * dims[1] + y1 + 1] - start[x * dims[1] + y0]
-    out = np.empty(total, np.int64)
+    # the matches as bits of a bitmap over all positions, read back in ascending order: a region
+    # is thousands of positions in ~100 ascending runs (one per column), and sorting them cost
+    # more than finding them
+    n_words = (spts.shape[0] + 63) >> 6
+    bits = np.zeros(n_words, np.uint64)
     n = 0
+    w_lo, w_hi = n_words, -1
     for x in range(x0, x1 + 1):
         for p in range(start[x * dims[1] + y0], start[x * dims[1] + y1 + 1]):
             dx = spts[p, 0] - cx
             dy = spts[p, 1] - cy
             dz = spts[p, 2] - cz
             if dx * dx + dy * dy + dz * dz <= r2:
-                out[n] = order[p]
+                pos = order[p]
+                w = pos >> 6
+                bits[w] |= np.uint64(1) << np.uint64(pos & 63)
+                w_lo = min(w_lo, w)
+                w_hi = max(w_hi, w)
                 n += 1
-    return np.sort(out[:n])
+    out = np.empty(n, np.int64)
+    k = 0
+    one = np.uint64(1)
+    for w in range(w_lo, w_hi + 1):
+        x = bits[w]
+        while x != 0:
+            low = x & (~x + one)  # the lowest set bit
+            out[k] = (w << 6) + _DEBRUIJN_INDEX[(low * _DEBRUIJN) >> np.uint64(58)]
+            k += 1
+            x ^= low
+    return out
 
 
 class BallIndex:
