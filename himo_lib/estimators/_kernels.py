@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "local_rows",
+__all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
            "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks", "voxel_labels"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
@@ -1302,6 +1302,40 @@ def _ball_positions_nb(cx, cy, cz, r, cell, lo, dims, start, order, spts):
     return out
 
 
+@_jit
+def _gather_region_nb(pos, pts, times, labels, near, own):
+    """The region's rows ``pos`` of per-point arrays in the tree's order, in one pass: points,
+    times, labels and (with ``own`` ≥ 0) the votable mask ``near < 0 | near == own``."""
+    n = pos.shape[0]
+    p = np.empty((n, 3))
+    t = np.empty(n)
+    lab = np.empty(n, labels.dtype)
+    vot = np.empty(n if own >= 0 else 0, np.bool_)
+    for k in range(n):
+        i = pos[k]
+        p[k, 0], p[k, 1], p[k, 2] = pts[i, 0], pts[i, 1], pts[i, 2]
+        t[k] = times[i]
+        lab[k] = labels[i]
+        if own >= 0:
+            vot[k] = near[i] < 0 or near[i] == own
+    return p, t, lab, vot
+
+
+def gather_region(pos: np.ndarray, pts: np.ndarray, times: np.ndarray, labels: np.ndarray,
+                  near: np.ndarray, own: int | None):
+    """``(pts[pos], times[pos], labels[pos], votable)``, votable = ``(near[pos] < 0) |
+    (near[pos] == own)`` or None without ``own``: one compiled pass (numba backend)."""
+    if BACKEND == "numba" and pts.dtype == np.float64 and times.dtype == np.float64 and pts.flags.c_contiguous:
+        p, t, lab, vot = _gather_region_nb(np.ascontiguousarray(pos, np.int64), pts, times, labels,
+                                           np.ascontiguousarray(near, np.int64), -1 if own is None else int(own))
+        return p, t, lab, (vot if own is not None else None)
+    votable = None
+    if own is not None:
+        nr = near[pos]
+        votable = (nr < 0) | (nr == own)
+    return pts[pos], times[pos], labels[pos], votable
+
+
 class BallIndex:
     """Fixed-radius queries ("every point within r of c") against one frame's points, in the
     order SciPy's ``cKDTree.query_ball_point`` returns them, the index built once.
@@ -1576,6 +1610,7 @@ def warmup() -> float:
     grid.has_near(grid.points)
     grid.quick_terms(a, np.ones((3, 3)), 0.1)
     BallIndex(cKDTree(grid.points)).rows(grid.points[0], 5.0)
+    gather_region(np.arange(3), b, tb, np.ones(60, np.int64), np.zeros(60, np.int64), 1)
     return time.perf_counter() - t0
 
 

@@ -768,12 +768,8 @@ class RigidFlowEstimator:
                 continue
             # the rows' values from copies in the tree's order: read front to back (as rows of
             # the frame-sized arrays they were cache misses, 80 µs a region)
-            pts_t, times_t, labels_t, near_t = nb.in_tree_order()
-            votable = None
-            if own is not None:  # no frame-t point near, or only points of this very cluster
-                near = near_t[pos]
-                votable = (near < 0) | (near == own[2])
-            regions.append(_Region(pts_t[pos], times_t[pos], labels_t[pos], votable))
+            # votable: no frame-t point near, or only points of this very cluster
+            regions.append(_Region(*_k.gather_region(pos, *nb.in_tree_order(), None if own is None else own[2])))
         return regions
 
     def _cluster_velocity(self, a: np.ndarray, ta: np.ndarray, nbs, T: float,

@@ -247,6 +247,22 @@ def test_ball_rows_are_the_kdtrees_rows_in_its_order(cell):
         assert K.BallIndex(cKDTree(np.zeros((0, 3)))).rows(np.zeros(3), 5.0).size == 0
 
 
+def test_gather_region_numba_equals_numpy():
+    rng = np.random.default_rng(31)
+    pts, times = rng.normal(size=(500, 3)), rng.random(500)
+    labels, near = rng.integers(1, 9, 500), rng.integers(-1, 9, 500)
+    pos = np.sort(rng.choice(500, 120, replace=False))
+    for own in (None, 3):
+        with K.use_backend("numpy"):
+            ref = K.gather_region(pos, pts, times, labels, near, own)
+        with K.use_backend("numba"):
+            got = K.gather_region(pos, pts, times, labels, near, own)
+        for r, g in zip(ref[:3], got[:3]):
+            assert np.array_equal(r, g) and r.dtype == g.dtype
+        assert (ref[3] is None and got[3] is None) if own is None else np.array_equal(ref[3], got[3])
+    assert got[3].sum() > 0 and (~got[3]).sum() > 0
+
+
 def test_ball_index_of_a_huge_extent_widens_its_columns():
     pts = np.array([[0.0, 0.0, 0.0], [1e7, 1e7, 0.0], [1.0, 0.5, 0.0]])
     with K.use_backend("numba"):
