@@ -141,7 +141,9 @@ def test_batch_job_of_several_scenes(cluster):
 
 
 def test_worker_sigkill_mid_job_completes_on_the_other_worker_once(cluster):
-    scene = simulate("av2", frames=5, seed=31)  # ~100k points/frame: a flow stage of several seconds
+    # ~100k points/frame: after the first frame, 9 more (2-3 s on two fast cores here; 5 frames left
+    # too little time for the kill once the flow got faster) while the worker is found and killed
+    scene = simulate("av2", frames=10, seed=31)
     r = httpx.post(cluster.url + "/v1/jobs", content=wire.encode_scene(scene, wire.ARRAYS),
                    headers={"content-type": wire.ARRAYS}, timeout=30)
     jid = r.json()["id"]
@@ -332,9 +334,15 @@ def test_time_limit_fails_the_job_and_the_worker_keeps_consuming(tmp_path):
     c.start_worker("slow")
     try:
         c.ready(1)
-        big = simulate("av2", frames=6, seed=60)  # flow takes several seconds here
-        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(big, wire.ARRAYS),
+        # a job far past the limit by construction, not by this machine's speed (a faster flow
+        # once finished 6 default frames inside 2 s): 8 frames of 285k points, every cluster
+        # voting with up to 3,000 of its points against up to 20,000 region points (defaults: 48
+        # and 1,000): ~1.2 s a frame on two fast cores here, ~10 s in all against the 2 s limit
+        big = simulate("av2", frames=8, seed=60, column_scale=3.0)
+        heavy = ["max_cluster_points=3000", "vote_samples=3000", "vote_region_points=20000"]
+        r = httpx.post(c.url + "/v1/jobs", content=wire.encode_scene(big, wire.ARRAYS), params={"option": heavy},
                        headers={"content-type": wire.ARRAYS}, timeout=30)
+        assert r.status_code == 202, r.text
         j = c.wait_job(r.json()["id"], timeout=120)
         assert j["state"] == "failed" and j["error"]["code"] == "timeout", j
         assert "time limit" in j["error"]["problem"]
