@@ -41,7 +41,12 @@ def main() -> None:
     ap.add_argument("--cases", default=",".join(CASES), help="scenario:rig,...")
     ap.add_argument("--frames", type=int, default=6)
     ap.add_argument("--markdown", type=Path, default=None)
+    ap.add_argument("--estimator", default="rigid", help="rigid or rigid@key=value@... (an ablation)")
     args = ap.parse_args()
+    from himo_lib.estimators.options import parse_options
+
+    est_name, *est_opts = args.estimator.split("@")
+    est_options = parse_options(est_name, est_opts)
     rows = []
     for hz in (float(h) for h in args.hz.split(",")):
         for case in args.cases.split(","):
@@ -51,7 +56,7 @@ def main() -> None:
                 base = evaluate_scene(scene, None, None, cfg=get_preset(None, scene)).reference["Total"]
                 out = {}
                 for name, b in (("adjacent", 0.0), ("shipped", None)):
-                    est = build_estimator("rigid") if b is None else build_estimator("rigid", min_baseline_s=b)
+                    est = build_estimator(est_name, **est_options, **({} if b is None else {"min_baseline_s": b}))
                     t0 = time.perf_counter()
                     res = undistort_scene(scene, est)
                     out[name] = (*reductions(scene, res, base), (time.perf_counter() - t0) / len(scene),
@@ -60,7 +65,8 @@ def main() -> None:
                 a, s = out["adjacent"], out["shipped"]
                 print(f"{hz:g} Hz {case} seed {seed}: adjacent CDE {a[0]:.0%} MPE {a[1]:.0%} {a[2]:.2f} s/f | "
                       f"shipped (t±{s[3]}) CDE {s[0]:.0%} MPE {s[1]:.0%} {s[2]:.2f} s/f", flush=True)
-    lines = ["", f"`python benchmarks/rates.py --hz {args.hz} --seeds {args.seeds} --frames {args.frames}`, "
+    spec = "" if args.estimator == "rigid" else f" --estimator {args.estimator}"
+    lines = ["", f"`python benchmarks/rates.py --hz {args.hz} --seeds {args.seeds} --frames {args.frames}{spec}`, "
                  f"{time.strftime('%Y-%m-%d')}, {platform.machine()}; reductions vs ego-motion only.", "",
              "| rate | scene | seed | adjacent (t±1) CDE ↓ / MPE ↓ | shipped CDE ↓ / MPE ↓ | window | s/frame adjacent / shipped |",
              "|---|---|---|---|---|---|---|"]

@@ -15,6 +15,7 @@ shares that core) and ``rigid`` with ``threads=1``. Per frame, in seconds (media
   run — the yardstick the issue names.
 
     python benchmarks/realtime.py [--frames 5] [--seed 0] [--no-real] [--markdown OUT.md]
+                                  [--estimator rigid@key=value@...]
 """
 
 from __future__ import annotations
@@ -51,13 +52,21 @@ def _without_ground(scene: Scene) -> Scene:
                  scene_id=scene.scene_id, attrs=scene.attrs)
 
 
-def profile(path: Path, withhold_ground: bool) -> dict:
+def _estimator(spec: str):
+    """``rigid`` or ``rigid@key=value@...`` (an ablation, as in benchmarks/estimators.py), threads=1."""
+    from himo_lib.estimators.options import parse_options
+
+    name, *opts = spec.split("@")
+    return build_estimator(name, **{**parse_options(name, opts), "threads": 1})
+
+
+def profile(path: Path, withhold_ground: bool, spec: str = "rigid") -> dict:
     t0 = time.perf_counter()
     scene = read_scene(path)
     read_s = (time.perf_counter() - t0) / len(scene)
     if withhold_ground:
         scene = _without_ground(scene)
-    est = build_estimator("rigid", threads=1)
+    est = _estimator(spec)
     build: dict[int, float] = {}  # per-frame data (ground fit included), built once per frame
 
     def data(j: int) -> None:
@@ -105,6 +114,7 @@ def main() -> int:
     ap.add_argument("--no-real", action="store_true")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("HIMO_SHARED_DATA", "../shared/data")))
     ap.add_argument("--markdown", type=Path)
+    ap.add_argument("--estimator", default="rigid", help="rigid or rigid@key=value@... (threads is 1)")
     args = ap.parse_args()
     from himo_lib.sim import simulate
 
@@ -119,12 +129,12 @@ def main() -> int:
         from himo_lib.io.av2 import read_av2_log
 
         cases.append(("real AV2 log (map ground)", write_scene(read_av2_log(log), tmp / "av2.h5"), False))
-    profile(cases[0][1], True)  # warm-up: kernels loaded, caches filled
+    profile(cases[0][1], True, args.estimator)  # warm-up: kernels loaded, caches filled
     lines = ["| data | points/frame | read | ground | index | flow (neighbours / screens / clusters / rescue) | "
              "clusters tried | comp | total s/frame | ÷ NN pass | NN pass s | points/s |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for label, path, withhold in cases:
-        r = profile(path, withhold)
+        r = profile(path, withhold, args.estimator)
         lines.append(f"| {label} | {r['points']:.0f} | {r['read']:.3f} | {r['ground']:.3f} | {r['index']:.3f} | "
                      f"{r['flow']:.3f} ({r['neighbours']:.3f} / {r['screens']:.3f} / {r['clusters']:.3f} / "
                      f"{r['rescue']:.3f}) | {r['tried']:.0f} | {r['comp']:.3f} | **{r['total']:.3f}** | {r['total'] / r['nn']:.1f} | "
@@ -132,7 +142,7 @@ def main() -> int:
         print(f"done: {label}", file=sys.stderr, flush=True)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else "?"
     head = (f"Machine: {platform.machine()}, pinned to {cores} core(s) of {os.cpu_count()}, Python "
-            f"{platform.python_version()}; {args.frames} frames, seed {args.seed}; `rigid` threads=1, ground withheld "
+            f"{platform.python_version()}; {args.frames} frames, seed {args.seed}; `{args.estimator}` threads=1, ground withheld "
             f"on simulated scenes; date {time.strftime('%Y-%m-%d')}")
     text = head + "\n\n" + "\n".join(lines) + "\n"
     print(text)

@@ -75,9 +75,10 @@ def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: fl
     if not near.any():
         return out
     q = p[near]
-    lo = q[:, :2].min(axis=0)
+    # per column, not along axis 0 of the (N, 2) view: the same values, a few times faster
+    lo = np.array([q[:, 0].min(), q[:, 1].min()])
     ij = np.floor((q[:, :2] - lo) / cell_m).astype(np.int64)
-    shape = tuple(ij.max(axis=0) + 1)
+    shape = (int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1)
     flat = ij[:, 0] * shape[1] + ij[:, 1]
     zmin = np.full(shape[0] * shape[1], np.inf)
     np.minimum.at(zmin, flat, q[:, 2])
@@ -88,7 +89,7 @@ def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: fl
         f = 4  # coarse cells of 4×4 fine cells
         pad = (-shape[0] % f, -shape[1] % f)
         z = np.pad(zmin, ((0, pad[0]), (0, pad[1])), constant_values=np.inf)
-        coarse = z.reshape(z.shape[0] // f, f, z.shape[1] // f, f).min(axis=(1, 3))
+        coarse = z.reshape(z.shape[0] // f, f, z.shape[1] // f, f).min(axis=3).min(axis=1)
         wide = _opening(coarse, max(3, int(round(wide_window_m / (f * cell_m))) | 1))
         wide = np.repeat(np.repeat(wide, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
         surface = np.where(surface - wide > step_m, wide, surface)

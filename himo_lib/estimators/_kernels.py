@@ -531,7 +531,10 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
     qa = np.empty((sub.shape[0], 3))
     for i in range(sub.shape[0]):
         qa[i] = ap[sub[i]]
-    d_ab, _ = _nn(qa, bl, g)
+    # the sample's nearest kept points within g: only kept points inside the sample's box grown
+    # by g can be one, so the grid is built over those (the same distances, a minimum over the
+    # same candidates; the kept box is up to 2 m wider on every side)
+    d_ab, _ = _nn(qa, _in_box_nb(bl, qa, g), g)
     s = sub.shape[0]
     if n_keep > s:
         step = (n_keep - 1) / (s - 1) if s > 1 else 0.0
@@ -557,6 +560,28 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
         out += n_out / d.shape[0]
         dist += tot / d.shape[0]
     return out / 2 + tie * (dist / 2 / g)
+
+
+@_jit
+def _in_box_nb(p, q, g):
+    """The rows of ``p`` inside the box of ``q`` grown by ``g`` (bounds included), in their order."""
+    if q.shape[0] == 0:
+        return p[:0].copy()
+    lo0, lo1, lo2 = q[0, 0], q[0, 1], q[0, 2]
+    hi0, hi1, hi2 = lo0, lo1, lo2
+    for i in range(1, q.shape[0]):
+        lo0, hi0 = min(lo0, q[i, 0]), max(hi0, q[i, 0])
+        lo1, hi1 = min(lo1, q[i, 1]), max(hi1, q[i, 1])
+        lo2, hi2 = min(lo2, q[i, 2]), max(hi2, q[i, 2])
+    lo0, lo1, lo2, hi0, hi1, hi2 = lo0 - g, lo1 - g, lo2 - g, hi0 + g, hi1 + g, hi2 + g
+    out = np.empty_like(p)
+    n = 0
+    for i in range(p.shape[0]):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        if x >= lo0 and x <= hi0 and y >= lo1 and y <= hi1 and z >= lo2 and z <= hi2:
+            out[n, 0], out[n, 1], out[n, 2] = x, y, z
+            n += 1
+    return out[:n]
 
 
 @_jit
@@ -1192,12 +1217,18 @@ def _separation_nb(q, qm, rp, rt, seg, vx, vy, vz, w, cx, cy, gate):
             for i in range(nq):
                 if d[i] < ds[i]:
                     ds[i] = d[i]
-        bm = _at0_nb(rp[s0:e0], rt[s0:e0], vx, vy, vz, w, cx, cy)
+        # compensated and tested in one pass (the arithmetic of _at0_nb), not the whole region
+        # compensated into a new array first
         n = 0
-        for i in range(bm.shape[0]):
-            if (bm[i, 0] >= lo_m[0] and bm[i, 0] <= hi_m[0] and bm[i, 1] >= lo_m[1] and bm[i, 1] <= hi_m[1]
-                    and bm[i, 2] >= lo_m[2] and bm[i, 2] <= hi_m[2]):
-                near[n] = bm[i]
+        for i in range(s0, e0):
+            ux = vx - w * (rp[i, 1] - cy)
+            uy = vy + w * (rp[i, 0] - cx)
+            bx = rp[i, 0] - rt[i] * ux
+            by = rp[i, 1] - rt[i] * uy
+            bz = rp[i, 2] - rt[i] * vz
+            if (bx >= lo_m[0] and bx <= hi_m[0] and by >= lo_m[1] and by <= hi_m[1]
+                    and bz >= lo_m[2] and bz <= hi_m[2]):
+                near[n, 0], near[n, 1], near[n, 2] = bx, by, bz
                 n += 1
         if n:
             d, _ = _nn(qm, near[:n], gate)
@@ -1357,7 +1388,8 @@ class BallIndex:
         self.points = _f64(tree.data).reshape(-1, 3)
         self.cell = float(cell)
         if self.points.shape[0]:
-            ext = np.ptp(self.points[:, :2], axis=0)
+            x, y = self.points[:, 0], self.points[:, 1]
+            ext = np.array([x.max() - x.min(), y.max() - y.min()])  # (per column: ptp along axis 0 is slow)
             if np.isfinite(ext).all():
                 self.cell = max(self.cell, float(np.sqrt(ext[0] * ext[1] / self.MAX_COLUMNS)),
                                 float(ext.max()) / self.MAX_COLUMNS)
@@ -1390,6 +1422,32 @@ class BallIndex:
         """``values`` (one per point) reordered to the tree's order: ``values[rows] ==
         in_tree_order(values)[positions]``."""
         return values[self.perm]
+
+    def region_arrays(self, pts: np.ndarray, times: np.ndarray, offset: float, labels: np.ndarray,
+                      near: np.ndarray) -> tuple:
+        """:meth:`in_tree_order` of a neighbour frame's (points, times + offset, labels, near
+        labels) — what :func:`gather_region` reads — in one compiled pass (numba backend)."""
+        if BACKEND == "numba" and pts.dtype == np.float64 and times.dtype == np.float64:
+            return _tree_order_nb(self.perm, _f64(pts), _f64(times), float(offset),
+                                  np.ascontiguousarray(labels, np.int64), np.ascontiguousarray(near, np.int64))
+        return (self.in_tree_order(pts), self.in_tree_order(times) + offset, self.in_tree_order(labels),
+                self.in_tree_order(near))
+
+
+@_jit
+def _tree_order_nb(perm, pts, times, offset, labels, near):
+    n = perm.shape[0]
+    p = np.empty((n, 3))
+    t = np.empty(n)
+    lab = np.empty(n, np.int64)
+    nr = np.empty(n, np.int64)
+    for i in range(n):
+        j = perm[i]
+        p[i, 0], p[i, 1], p[i, 2] = pts[j, 0], pts[j, 1], pts[j, 2]
+        t[i] = times[j] + offset
+        lab[i] = labels[j]
+        nr[i] = near[j]
+    return p, t, lab, nr
 
 
 @_jit
@@ -1430,6 +1488,91 @@ def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridg
     return vx, vy, vz, w
 
 
+@_jit
+def _icp_regions_nb(a, ta, rp, rt, rl, seg, vx, vy, vz, w, cx, cy, g, margin, cap, gates, n_par, ridge,
+                    max_w):
+    """``RigidFlowEstimator._refine`` from the joined regions in one call: per region the rows
+    that can belong to the object under the starting motion (:func:`_local_rows_nb` on both
+    compensated), at most ``cap`` of them evenly spaced (NumPy's ``linspace(0, n − 1, cap)``
+    truncated: ``i·step + 0``, the last one ``n − 1``), then :func:`_icp_refine_nb` on them."""
+    ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
+    n_seg = seg.shape[0] - 1
+    pb = np.empty((rp.shape[0], 3))
+    tb = np.empty(rp.shape[0])
+    out_seg = np.zeros(n_seg + 1, np.int64)
+    n = 0
+    for r in range(n_seg):
+        s0, e0 = seg[r], seg[r + 1]
+        if ap.shape[0] and e0 > s0:
+            bp = _at0_nb(rp[s0:e0], rt[s0:e0], vx, vy, vz, w, cx, cy)
+            loc = _local_rows_nb(bp, rl[s0:e0], ap, g, margin)
+            k = loc.shape[0]
+            if k > cap:
+                step = (k - 1) / (cap - 1) if cap > 1 else 0.0
+                for i in range(cap):
+                    j = loc[k - 1] if (i == cap - 1 and cap > 1) else loc[np.int64(i * step + 0.0)]
+                    pb[n] = rp[s0 + j]
+                    tb[n] = rt[s0 + j]
+                    n += 1
+            else:
+                for i in range(k):
+                    pb[n] = rp[s0 + loc[i]]
+                    tb[n] = rt[s0 + loc[i]]
+                    n += 1
+        out_seg[r + 1] = n
+    return _icp_refine_nb(a, ta, pb[:n], tb[:n], out_seg, vx, vy, vz, w, cx, cy, gates, n_par, ridge, max_w)
+
+
+@_jit
+def _extents_nb(a):
+    """(extent along the xy axis of largest variance, extent across it, z extent) of the points
+    ``a``: the principal axes of the 2×2 xy covariance in closed form (the angle of
+    ``atan2(2·sxy, sxx − syy) / 2``), where NumPy's twin asks ``np.linalg.eigh``."""
+    n = a.shape[0]
+    mx = 0.0
+    my = 0.0
+    for i in range(n):
+        mx += a[i, 0]
+        my += a[i, 1]
+    mx /= n
+    my /= n
+    sxx = 0.0
+    sxy = 0.0
+    syy = 0.0
+    for i in range(n):
+        dx, dy = a[i, 0] - mx, a[i, 1] - my
+        sxx += dx * dx
+        sxy += dx * dy
+        syy += dy * dy
+    th = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    c, s = np.cos(th), np.sin(th)
+    lo1 = hi1 = lo2 = hi2 = 0.0
+    zlo = zhi = a[0, 2]
+    for i in range(n):
+        dx, dy = a[i, 0] - mx, a[i, 1] - my
+        p1 = c * dx + s * dy
+        p2 = -s * dx + c * dy
+        if i == 0:
+            lo1 = hi1 = p1
+            lo2 = hi2 = p2
+        else:
+            lo1, hi1 = min(lo1, p1), max(hi1, p1)
+            lo2, hi2 = min(lo2, p2), max(hi2, p2)
+        zlo, zhi = min(zlo, a[i, 2]), max(zhi, a[i, 2])
+    return hi1 - lo1, hi2 - lo2, zhi - zlo
+
+
+def extents(a: np.ndarray) -> tuple[float, float, float]:
+    """(major, minor, height) extents of a non-empty cluster (``rigid``'s road-user size test):
+    along and across the xy axis of largest variance, and in z."""
+    if BACKEND == "numba":
+        return _extents_nb(_f64(a))
+    xy = a[:, :2] - a[:, :2].mean(axis=0)
+    _, vecs = np.linalg.eigh(xy.T @ xy)  # ascending: the last column is the axis of largest variance
+    minor, major = np.ptp(xy @ vecs, axis=0)
+    return float(major), float(minor), float(np.ptp(a[:, 2]))
+
+
 # ---------------------------------------------------------------------------------- dispatch
 def _f64(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
@@ -1447,11 +1590,14 @@ def gated_nn(query: np.ndarray, ref: np.ndarray, gate: float) -> tuple[np.ndarra
 def separation(q, tq, regions, v, w, c, gate: float) -> tuple[np.ndarray, np.ndarray]:
     """For each cluster point q (fired at tq): the distance to its nearest neighbour-frame point
     within ``gate`` as seen ("static", inf where none) and with both compensated under the twist
-    (v, w, c) ("moving"); ``regions`` = [(points, times), ...]. Only region points inside the
+    (v, w, c) ("moving"); ``regions`` = [(points, times), ...] or a :class:`JoinedRegions` of
+    (points, times, labels). Only region points inside the
     cluster's box grown by ``gate`` are searched (the same answer: nothing else is that near)."""
     qm = _at0(q, tq, np.asarray(v, np.float64), float(w), c)
     if BACKEND == "numba":
-        if regions:
+        if isinstance(regions, JoinedRegions) and regions:
+            rp, rt, _, seg = regions.joined()
+        elif regions:
             rp = np.concatenate([r[0] for r in regions])
             rt = np.concatenate([r[1] for r in regions])
             seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
@@ -1461,7 +1607,7 @@ def separation(q, tq, regions, v, w, c, gate: float) -> tuple[np.ndarray, np.nda
                               float(v[2]), float(w), float(c[0]), float(c[1]), float(gate))
     ds = np.full(q.shape[0], np.inf)
     dm = np.full(q.shape[0], np.inf)
-    for rp, rt in regions:
+    for rp, rt, *_ in regions:
         near = rp[_in_box(rp, q, gate)]
         if near.shape[0]:
             ds = np.minimum(ds, _tree(near).query(q, k=1, distance_upper_bound=gate)[0])
@@ -1493,21 +1639,41 @@ def cost_term(ap, sub, rp, rt, rl, v, w, c, g, margin, tie) -> float | None:
     return _cost_term_numpy(ap, sub, rp, rt, rl, v, w, c, g, margin, tie)
 
 
+def join_regions(regions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """[(points, times, labels), ...] as one (points, times, labels, segment starts) of float64 /
+    int64 contiguous arrays: the compiled kernels' form of a cluster's neighbour-frame regions."""
+    rp = _f64(np.concatenate([r[0] for r in regions]))
+    rt = _f64(np.concatenate([r[1] for r in regions]))
+    rl = np.ascontiguousarray(np.concatenate([r[2] for r in regions]), np.int64)
+    seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
+    return rp, rt, rl, seg
+
+
+class JoinedRegions(list):
+    """A cluster's regions [(points, times, labels), ...] that joins them (:func:`join_regions`)
+    once: every exact score of the cluster's search reads the same regions."""
+
+    _joined = None
+
+    def joined(self):
+        if self._joined is None:
+            self._joined = join_regions(self)
+        return self._joined
+
+
 def exact_costs(a, ta, sub, regions, motions, c, g, margin, tie) -> np.ndarray:
     """(K,) exact scores of the twists ``motions`` (K, 4) = (vx, vy, vz, ω) about the centre c of
     the cluster (a, ta): :func:`cost_term` per region, averaged (``1 + tie`` for a region none of
     whose points can belong to the object; 1 with no region). ``regions`` = [(points, times,
-    labels), ...]. The candidates' scores of ``rigid`` and its axis sweep, in one call."""
+    labels), ...] (a :class:`JoinedRegions` is joined once for all its calls). The candidates'
+    scores of ``rigid`` and its axis sweep, in one call."""
     motions = np.asarray(motions, np.float64).reshape(-1, 4)
     empty = 1.0 + tie
     if BACKEND == "numba" and regions:
-        rp = np.concatenate([r[0] for r in regions])
-        rt = np.concatenate([r[1] for r in regions])
-        rl = np.concatenate([r[2] for r in regions])
-        seg = np.cumsum([0] + [r[0].shape[0] for r in regions]).astype(np.int64)
-        return _exact_costs_nb(_f64(a), _f64(ta), np.ascontiguousarray(sub, np.int64), _f64(rp),
-                               _f64(rt), np.ascontiguousarray(rl, np.int64), seg, _f64(motions),
-                               float(c[0]), float(c[1]), float(g), float(margin), float(tie), empty)
+        rp, rt, rl, seg = regions.joined() if isinstance(regions, JoinedRegions) else join_regions(regions)
+        return _exact_costs_nb(_f64(a), _f64(ta), np.ascontiguousarray(sub, np.int64), rp, rt, rl, seg,
+                               _f64(motions), float(c[0]), float(c[1]), float(g), float(margin),
+                               float(tie), empty)
     out = np.empty(motions.shape[0])
     for k, (vx, vy, vz, w) in enumerate(motions):
         v = np.array([vx, vy, vz])
@@ -1580,6 +1746,19 @@ def icp_refine(a, ta, locals_, v, w, c, gates, n_par: int, ridge: float, max_w: 
                                    float(max_w))
     return np.array([vx, vy, vz]), float(w)
 
+def icp_regions(a, ta, regions: "JoinedRegions", v, w, c, g: float, margin: float, cap: int, gates,
+                n_par: int, ridge: float, max_w: float):
+    """:func:`local_rows` of every region under the twist (v, w, c), at most ``cap`` rows each
+    (evenly spaced), then :func:`icp_refine` (numba backend only): one call for the whole
+    refinement. Returns (v (3,), ω)."""
+    rp, rt, rl, seg = regions.joined()
+    vx, vy, vz, w = _icp_regions_nb(_f64(a), _f64(ta), rp, rt, rl, seg, float(v[0]), float(v[1]),
+                                    float(v[2]), float(w), float(c[0]), float(c[1]), float(g),
+                                    float(margin), int(cap), np.ascontiguousarray(gates, np.float64),
+                                    int(n_par), float(ridge), float(max_w))
+    return np.array([vx, vy, vz]), float(w)
+
+
 def warmup() -> float:
     """Compile (or load from the disk cache) every kernel with the argument types the estimator
     passes; returns the seconds it took. Installs and images run it once so that no request pays
@@ -1597,6 +1776,8 @@ def warmup() -> float:
     icp_normal(a, ta, b, tb, np.zeros(3), 0.1, a[0], 1.0)
     exact_costs(a, ta, np.arange(10), [(b, tb, np.ones(60, np.int64))], np.ones((3, 4)), a[0], 0.3, 2.0, 0.1)
     icp_refine(a, ta, [(b, tb), (b[:30], tb[:30])], np.ones(3), 0.1, a[0], np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
+    icp_regions(a, ta, JoinedRegions([(b, tb, np.ones(60, np.int64))]), np.ones(3), 0.1, a[0], 0.3, 2.0, 20,
+                np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_peaks(np.zeros(200 * 200), 200)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
@@ -1609,8 +1790,12 @@ def warmup() -> float:
     grid.query(grid.points)  # the two-thread path
     grid.has_near(grid.points)
     grid.quick_terms(a, np.ones((3, 3)), 0.1)
-    BallIndex(cKDTree(grid.points)).rows(grid.points[0], 5.0)
+    balls = BallIndex(cKDTree(grid.points))
+    balls.rows(grid.points[0], 5.0)
+    n = grid.points.shape[0]
+    balls.region_arrays(grid.points, np.zeros(n), 0.1, np.ones(n, np.int64), np.ones(n, np.int64))
     gather_region(np.arange(3), b, tb, np.ones(60, np.int64), np.zeros(60, np.int64), 1)
+    extents(a)
     return time.perf_counter() - t0
 
 

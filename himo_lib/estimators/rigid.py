@@ -303,9 +303,8 @@ class _Neighbour:
 
     def in_tree_order(self) -> tuple:
         if self.tree_order is None:
-            balls = self.data.balls()
-            self.tree_order = (balls.in_tree_order(self.pts_cur), balls.in_tree_order(self.data.times) + self.offset,
-                               balls.in_tree_order(self.data.labels), balls.in_tree_order(self.near_label))
+            self.tree_order = self.data.balls().region_arrays(self.pts_cur, self.data.times, self.offset,
+                                                              self.data.labels, self.near_label)
         return self.tree_order
 
     def __iter__(self):  # unpacks as (data, nb_T_cur, cur_T_nb, offset)
@@ -322,6 +321,13 @@ class _Region:
     #: points that can be the object: no frame-t point of *another* cluster within
     #: ``static_screen_m`` (static background — walls, parked cars, poles — is left out of the vote)
     votable: np.ndarray | None = None
+
+
+class _RegionList(list):
+    """A cluster's regions, with their joined form for the exact scores made at the first one
+    (``scored``: the same regions for every score of the cluster's search)."""
+
+    scored = None
 
 
 @dataclass(frozen=True)
@@ -715,7 +721,7 @@ class RigidFlowEstimator:
         rows = _vote_rows(sub, n, cfg.separate_max_points, cfg.min_cluster_points)
         q, tq, sq = (a, ta, sub) if rows is None else (a[rows], ta[rows], sub[rows])
         # each voter's nearest neighbour-frame point within 2·g, as seen and compensated under m
-        d_static, d_moving = _k.separation(q, tq, [(r.points, r.times) for r in regions], m.v, m.w, m.c, 2 * g)
+        d_static, d_moving = _k.separation(q, tq, self._joined(regions), m.v, m.w, m.c, 2 * g)
         d_static, d_moving = np.minimum(d_static, 2 * g), np.minimum(d_moving, 2 * g)
         static_better = d_static + cfg.separate_margin_m < d_moving
         moving_better = d_moving + cfg.separate_margin_m < d_static
@@ -770,7 +776,7 @@ class RigidFlowEstimator:
             # the frame-sized arrays they were cache misses, 80 µs a region)
             # votable: no frame-t point near, or only points of this very cluster
             regions.append(_Region(*_k.gather_region(pos, *nb.in_tree_order(), None if own is None else own[2])))
-        return regions
+        return _RegionList(regions)
 
     def _cluster_velocity(self, a: np.ndarray, ta: np.ndarray, nbs, T: float,
                           rng: np.random.Generator, own=None,
@@ -950,12 +956,9 @@ class RigidFlowEstimator:
         cannot. Their visible part is bounded by the sensor's field of view, which moves with the
         sensor, so geometry alone would call them "moving with the ego"."""
         cfg = self.cfg
-        xy = a[:, :2] - a[:, :2].mean(axis=0)
-        _, vecs = np.linalg.eigh(xy.T @ xy)
-        proj = xy @ vecs
-        minor, major = np.ptp(proj, axis=0)
+        major, minor, height = _k.extents(a)
         return major <= cfg.max_object_length_m and minor <= cfg.max_object_width_m \
-            and float(np.ptp(a[:, 2])) <= cfg.max_object_height_m
+            and height <= cfg.max_object_height_m
 
     def _time_split(self, ta: np.ndarray, T: float):
         """(early, late) index arrays of a cluster's points, or None when they were measured at
@@ -1046,9 +1049,19 @@ class RigidFlowEstimator:
         if split is not None or not twists or any(m.c is not twists[0].c for m in twists):
             return [self._cost(m, a, ta, regions, split, sub) for m in twists]
         motions = np.array([[m.v[0], m.v[1], m.v[2], m.w] for m in twists], np.float64)
-        return [float(x) for x in _k.exact_costs(a, ta, sub, [(r.points, r.times, r.labels) for r in regions],
-                                                  motions, twists[0].c, self.cfg.inlier_m,
-                                                  self.cfg.local_margin_m, self.cfg.tie_weight)]
+        return [float(x) for x in _k.exact_costs(a, ta, sub, self._joined(regions), motions, twists[0].c,
+                                                  self.cfg.inlier_m, self.cfg.local_margin_m,
+                                                  self.cfg.tie_weight)]
+
+    @staticmethod
+    def _joined(regions) -> _k.JoinedRegions:
+        """The regions as the kernels take them, joined once per cluster (kept on a _RegionList)."""
+        scored = regions.scored if isinstance(regions, _RegionList) else None
+        if scored is None:
+            scored = _k.JoinedRegions((r.points, r.times, r.labels) for r in regions)
+            if isinstance(regions, _RegionList):
+                regions.scored = scored
+        return scored
 
     @staticmethod
     def _intra_pairs(ap: np.ndarray, split, gate: float):
@@ -1073,6 +1086,12 @@ class RigidFlowEstimator:
         cfg = self.cfg
         m = m0
         c = m0.c
+        n_par = 3 if cfg.yaw_rate else 2
+        gates = np.linspace(1.0, cfg.inlier_m, cfg.icp_iters)
+        if split is None and _k.BACKEND == "numba" and regions:  # the whole loop below, compiled
+            v, w = _k.icp_regions(a, ta, self._joined(regions), m0.v, m0.w, c, cfg.inlier_m, cfg.local_margin_m,
+                                  cfg.max_cluster_points, gates, n_par, _YAW_RIDGE, cfg.max_yaw_rate_rps)
+            return Twist(v, w, c)
         ap = m.at0(a, ta)
         locals_ = []
         for r in regions:
@@ -1081,8 +1100,6 @@ class RigidFlowEstimator:
                 loc = loc[np.linspace(0, loc.size - 1, cfg.max_cluster_points).astype(np.int64)]
             if loc.size:
                 locals_.append((r.points[loc], r.times[loc]))
-        n_par = 3 if cfg.yaw_rate else 2
-        gates = np.linspace(1.0, cfg.inlier_m, cfg.icp_iters)
         if split is None and _k.BACKEND == "numba":  # the same loop, compiled
             v, w = _k.icp_refine(a, ta, locals_, m0.v, m0.w, c, gates, n_par, _YAW_RIDGE,
                                  cfg.max_yaw_rate_rps)

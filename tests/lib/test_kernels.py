@@ -587,3 +587,118 @@ def test_rigid_reuses_partner_queries_of_an_hdf5_scene(monkeypatch, tmp_path):
     for a, b in zip(reused, again):
         assert a.dynamic.sum() > 100
         assert (a.dynamic == b.dynamic).mean() > 0.999
+
+
+@pytest.mark.parametrize("w,cap", [(0.0, 600), (0.3, 120), (-0.2, 2)])
+def test_icp_from_joined_regions_equals_local_rows_then_the_icp(w, cap):
+    """``icp_regions`` (local rows under the starting motion, at most ``cap`` per region evenly
+    spaced, then the ICP, in one call) against the steps it replaced: ``local_rows`` on both
+    compensated, ``np.linspace`` rows, ``icp_refine``: the same bits. Regions larger than the cap,
+    empty, and with no row near the object are all in it."""
+    from himo_lib.estimators.rigid import _YAW_RIDGE
+
+    rng = np.random.default_rng(int(cap))
+    a, ta, b, tb, lab = _region(rng)
+    v0, c = np.array([7.0, 0.5, 0.0]), a.mean(axis=0)
+    regions = [(b, tb, lab), (b[:0], tb[:0], lab[:0]), (b + 300.0, tb, lab),
+               (b[::2] - [0.7, 0.1, 0.0], tb[::2] - 0.2, lab[::2])]
+    gates = np.linspace(1.0, 0.3, 5)
+    with K.use_backend("numba"):
+        ap = K._at0(a, ta, v0, w, c)
+        locals_ = []
+        for rp, rt, rl in regions:
+            loc = K.local_rows(K._at0(rp, rt, v0, w, c), rl, ap, 0.3, 2.0) if rp.shape[0] else np.zeros(0, np.int64)
+            if loc.size > cap:
+                loc = loc[np.linspace(0, loc.size - 1, cap).astype(np.int64)]
+            if loc.size:
+                locals_.append((rp[loc], rt[loc]))
+        assert sum(p.shape[0] for p, _ in locals_) > 0
+        ref = K.icp_refine(a, ta, locals_, v0, w, c, gates, 3, _YAW_RIDGE, 1.2)
+        got = K.icp_regions(a, ta, K.JoinedRegions(regions), v0, w, c, 0.3, 2.0, cap, gates, 3, _YAW_RIDGE, 1.2)
+    assert np.array_equal(got[0], ref[0]) and got[1] == ref[1]
+    assert np.linalg.norm(got[0] - v0) > 0.05  # the ICP moved the motion
+
+
+def test_joined_regions_score_and_separate_as_the_lists():
+    """A cluster's regions joined once (:class:`JoinedRegions`) give the scores and the
+    static/moving separation of the plain lists, bit for bit, whatever the calls before."""
+    rng = np.random.default_rng(3)
+    a, ta, b, tb, lab = _region(rng)
+    sub = rng.choice(a.shape[0], 150, replace=False)
+    regions = [(b, tb, lab), (b[::3] + [0.2, 0.0, 0.0], tb[::3] - 0.2, lab[::3])]
+    joined = K.JoinedRegions(regions)
+    motions = np.array([[0.0, 0.0, 0.0, 0.0], [8.0, 1.0, 0.0, 0.2]])
+    c, v = a.mean(axis=0), np.array([6.0, 0.4, 0.0])
+    with K.use_backend("numba"):
+        for _ in range(2):  # the second call reads the joined arrays kept by the first
+            assert np.array_equal(K.exact_costs(a, ta, sub, joined, motions, c, 0.3, 2.0, 0.1),
+                                  K.exact_costs(a, ta, sub, regions, motions, c, 0.3, 2.0, 0.1))
+        got = K.separation(a, ta, joined, v, 0.1, c, 0.6)
+        ref = K.separation(a, ta, [(p, t) for p, t, _ in regions], v, 0.1, c, 0.6)
+    with K.use_backend("numpy"):
+        twin = K.separation(a, ta, joined, v, 0.1, c, 0.6)
+    for g, r, t in zip(got, ref, twin):
+        assert np.array_equal(g, r) and np.array_equal(g, t)
+
+
+def test_cost_term_sample_search_keeps_every_point_within_the_gate():
+    """The exact score's cluster → region distances search only the kept region points inside
+    the sample's box grown by the gate: a region point just inside that box (and the object's
+    cluster reaching 2 m beyond it) must still be found, as by the KD-tree twin."""
+    rng = np.random.default_rng(17)
+    a = rng.random((60, 3)) * [4.0, 1.8, 1.4]
+    ta = np.zeros(60)
+    sub = np.arange(60)
+    # region: the object shifted by just under the gate along x, and its own cluster's points up
+    # to the 2 m margin around it (kept, but too far to be anyone's nearest)
+    b = np.concatenate([a + [0.299, 0.0, 0.0], a + [1.9, 0.0, 0.0]])
+    tb = np.zeros(b.shape[0])
+    lab = np.full(b.shape[0], 3)
+    with K.use_backend("numpy"):
+        ref = K.cost_term(a, sub, b, tb, lab, np.zeros(3), 0.0, a.mean(axis=0), 0.3, 2.0, 0.1)
+    with K.use_backend("numba"):
+        got = K.cost_term(a, sub, b, tb, lab, np.zeros(3), 0.0, a.mean(axis=0), 0.3, 2.0, 0.1)
+    assert ref is not None and got == pytest.approx(ref, abs=1e-12)
+    d_ab, _ = cKDTree(b).query(a, distance_upper_bound=0.3)
+    assert np.isfinite(d_ab).all()  # every cluster point has its partner 0.299 m away
+
+
+def test_extents_equal_the_eigh_twin():
+    """The road-user size test's extents (closed-form principal axes) against NumPy's
+    ``eigh`` twin, on clusters elongated at any heading, round, tiny and degenerate."""
+    rng = np.random.default_rng(2)
+    clouds = []
+    for k in range(40):
+        th = rng.uniform(-np.pi, np.pi)
+        rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        p = rng.normal(size=(int(rng.integers(2, 500)), 3)) * [rng.uniform(0.1, 10), rng.uniform(0.05, 2), 0.5]
+        p[:, :2] = p[:, :2] @ rot.T + rng.uniform(-60, 60, 2)
+        clouds.append(p)
+    clouds += [np.array([[1.0, 2.0, 0.0]] * 3), np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 1.0]]),
+               np.array([[0.0, 0.0, 0.0], [0.0, 2.0, 0.0], [0.0, 1.0, 4.0]])]
+    for p in clouds:
+        with K.use_backend("numpy"):
+            ref = K.extents(p)
+        with K.use_backend("numba"):
+            got = K.extents(p)
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9)
+    # the major extent is along the elongation: a 20 m × 1 m strip at 30°
+    s = np.c_[np.linspace(-10, 10, 200), np.tile([-0.5, 0.5], 100)]
+    th = np.pi / 6
+    s = s @ np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]).T
+    major, minor, _ = K.extents(np.c_[s, np.zeros(200)])
+    assert major == pytest.approx(20.0, abs=0.01) and minor == pytest.approx(1.0, abs=0.03)
+
+
+def test_region_arrays_in_tree_order_numba_equal_numpy():
+    rng = np.random.default_rng(8)
+    pts = rng.random((500, 3)) * 30
+    times, labels, near = rng.random(500) * 0.1, rng.integers(0, 9, 500), rng.integers(-1, 9, 500)
+    balls = K.BallIndex(cKDTree(pts))
+    with K.use_backend("numpy"):
+        ref = balls.region_arrays(pts, times, 0.1, labels, near)
+    with K.use_backend("numba"):
+        got = balls.region_arrays(pts, times, 0.1, labels, near)
+    for r, g in zip(ref, got):
+        assert np.array_equal(r, g)
+    assert np.array_equal(got[0], pts[cKDTree(pts).indices])
