@@ -989,7 +989,7 @@ class RigidFlowEstimator:
                 pts, t = pts[keep], t[keep]
             _k.vote_hist(a[s], ta[s], pts, t, vmax, b, nb, hist)
         vals, pi, pj = _k.vote_peaks(hist, nb)
-        order = np.argsort(-vals)[: cfg.vote_peaks]
+        order = strongest_peaks(vals, cfg.vote_peaks)
         return [np.zeros(3)] + [np.array([(pi[o] + 0.5) * b - vmax, (pj[o] + 0.5) * b - vmax, 0.0])
                                 for o in order]
 
@@ -1152,6 +1152,10 @@ class RigidFlowEstimator:
 #: for :meth:`RigidFlowEstimator._partners`: 1e-6 moves a point 100 m away by 0.1 mm at most.
 _SAME_MOTION = 1e-6
 
+#: Smoothed vote a maximum needs to be a velocity candidate: half of one vote's 1/9 in the 3×3 mean
+#: (above the running sums' rounding residue, far below any real peak)
+_VOTE_MIN = 0.05
+
 #: Ridge on ω in the ICP's normal equations, relative to the velocity terms' weight (m²·s² units
 #: of ``Σ w²`` vs ``Σ s²``): negligible for a vehicle seen over metres, decisive for a clump of points.
 _YAW_RIDGE = 0.05
@@ -1193,6 +1197,18 @@ def _forget_cluster_pools() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_cluster_pools)
+
+
+def strongest_peaks(vals: np.ndarray, k: int) -> np.ndarray:
+    """Rows of the ``k`` largest smoothed votes ``vals`` (the histogram's local maxima in row-major
+    order) of at least :data:`_VOTE_MIN`, largest first, equal values in their listed order.
+
+    The running sums of the smoothing leave a rounding residue (~1e-17) behind every run of votes
+    along a row, and its plateaus are "maxima" too: ~70 % of the ~2,200 listed in a city vote. And
+    with NumPy's default (introsort) order the 4th candidate of 31 % of city votes, tied with the
+    5th, depended on the order of the whole list (docs/RESULTS.md, tenth session)."""
+    real = np.nonzero(vals > _VOTE_MIN)[0]
+    return real[np.argsort(-vals[real], kind="stable")[:k]]
 
 
 def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -85,3 +85,62 @@ def test_tracked_objects_take_the_prior_shortcut_and_move_as_with_the_search():
     assert np.mean(a.dynamic == b.dynamic) >= 0.995
     same = a.dynamic & b.dynamic
     assert np.percentile(np.linalg.norm(a.residual_flow[same] - b.residual_flow[same], axis=1), 95) < 0.05
+
+
+def test_vote_candidates_are_real_maxima_strongest_first_ties_in_listed_order():
+    """``strongest_peaks``: a maximum below half a vote (the smoothing's rounding residue) is never
+    a candidate, even when fewer than k real ones exist; equal votes keep their row-major order."""
+    from himo_lib.estimators.rigid import strongest_peaks
+
+    vals = np.array([1e-17, 2 / 9, 5 / 9, 3e-17, 2 / 9, 1 / 9, 2 / 9, 4e-18])
+    assert strongest_peaks(vals, 4).tolist() == [2, 1, 4, 6]  # 5/9, then the three 2/9 as listed
+    assert strongest_peaks(vals, 10).tolist() == [2, 1, 4, 6, 5]  # no residue even when k is larger
+    assert strongest_peaks(vals[[0, 3, 7]], 4).size == 0
+    # of equal maxima the first listed are kept, in whatever order they come
+    assert strongest_peaks(vals, 3).tolist() == [2, 1, 4]
+    assert strongest_peaks(vals[::-1], 3).tolist() == [5, 1, 3]
+    big = np.tile([2 / 9, 1e-17], 600)  # 1,200 maxima, 600 tied: still the first listed
+    assert strongest_peaks(big, 4).tolist() == [0, 2, 4, 6]
+
+
+def test_vote_histogram_lists_residue_maxima_that_the_candidates_leave_out():
+    """On a real cluster's vote the histogram's maxima include rounding-residue plateaus (values
+    ~1e-17); every velocity candidate of ``_vote`` is a bin that votes reached."""
+    from himo_lib.estimators import _kernels as K
+
+    scene = simulate("av2", frames=2, seed=0, scenario="urban")
+    est = build_estimator("rigid", threads=1)
+    seen = {"residue": 0, "votes": 0}
+    orig = K.vote_peaks
+
+    def spy(hist, nb):
+        vals, pi, pj = orig(hist, nb)
+        seen["residue"] += int(((vals > 0) & (vals < 1e-9)).sum())
+        seen["votes"] += 1
+        return vals, pi, pj
+
+    hists, cands = [], []
+    vote = est._vote
+
+    def spy_vote(*args):
+        out = vote(*args)
+        cands.append(out)
+        return out
+
+    def spy_peaks(hist, nb):
+        hists.append(hist.reshape(nb, nb).copy())
+        return spy(hist, nb)
+
+    K.vote_peaks = spy_peaks
+    est._vote = spy_vote
+    try:
+        est.estimate(window(scene, 0))
+    finally:
+        K.vote_peaks = orig
+    assert seen["votes"] > 10 and seen["residue"] > 0 and len(hists) == len(cands)
+    vmax, b = est.cfg.max_speed_mps, est.cfg.vote_bin_mps
+    for hist, cs in zip(hists, cands):
+        assert np.array_equal(cs[0], np.zeros(3))
+        for v in cs[1:]:  # each candidate: a bin centre with at least one vote in its 3×3 window
+            i, j = int(np.floor((v[0] + vmax) / b)), int(np.floor((v[1] + vmax) / b))
+            assert hist[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].sum() >= 1
