@@ -448,6 +448,8 @@ def test_whole_frame_queries_work_in_a_forked_child():
         if pid == 0:  # child: answer through the pipe, then leave without running pytest's exit
             try:
                 os.write(w, str(int(K.FrameGrid(pts, 0.3).has_near(pts).sum())).encode())
+            except BaseException as exc:  # noqa: BLE001 - reported to the parent, which fails on it
+                os.write(w, f"ERR {exc!r}"[:4000].encode())
             finally:
                 os._exit(0)
         os.close(w)
@@ -458,8 +460,10 @@ def test_whole_frame_queries_work_in_a_forked_child():
             os.kill(pid, 9)
             os.waitpid(pid, 0)
         assert ready, "the forked child's whole-frame query hung"
-        got = int(os.read(r, 64).decode())
+        answer = os.read(r, 4096).decode()
         os.waitpid(pid, 0)
+        assert answer and not answer.startswith("ERR"), f"the forked child failed: {answer!r}"
+        got = int(answer)
     assert got == ref == pts.shape[0]
 
 
@@ -519,6 +523,8 @@ def test_cluster_pool_works_in_a_forked_child():
     if pid == 0:
         try:
             os.write(w, str(rigid._cluster_pool(2).submit(int, "7").result()).encode())
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent, which fails on it
+            os.write(w, f"ERR {exc!r}"[:4000].encode())
         finally:
             os._exit(0)
     os.close(w)
@@ -527,7 +533,8 @@ def test_cluster_pool_works_in_a_forked_child():
         os.kill(pid, 9)
     os.waitpid(pid, 0)
     assert ready, "the forked child's cluster pool hung"
-    assert os.read(r, 64) == b"7"
+    answer = os.read(r, 4096)
+    assert answer == b"7", f"the forked child failed: {answer!r}"
 
 
 def test_rigid_reuses_each_frame_pairs_partner_query_across_windows(monkeypatch):
