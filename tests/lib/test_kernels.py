@@ -709,3 +709,26 @@ def test_region_arrays_in_tree_order_numba_equal_numpy():
     for r, g in zip(ref, got):
         assert np.array_equal(r, g)
     assert np.array_equal(got[0], pts[cKDTree(pts).indices])
+
+
+def test_search_profile_benchmark_splits_kernels_from_the_interpreter():
+    """``benchmarks/search_profile.py`` (issue 13's profile): a table per method whose kernel
+    and interpreter parts add up to its total, the search's row first among the per-cluster ones."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "search_profile.py"), "--scenario", "highway",
+                          "--rig", "av2", "--frames", "3"], capture_output=True, text=True, timeout=600, cwd=root)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = {}
+    for line in out.stdout.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 5 and cells[0].startswith("`_"):
+            rows[cells[0].strip("`")] = [float(c) for c in cells[1:]]
+    assert {"_cluster_velocity", "_accept", "_refine", "_costs", "_vote", "_regions", "_data"} <= set(rows)
+    for name, (total, kernels, interp, calls) in rows.items():
+        assert kernels >= 0 and interp >= -0.05 and abs(kernels + interp - total) <= 0.15, name
+    assert rows["_cluster_velocity"][0] >= rows["_accept"][0] >= rows["_refine"][0] > 0
+    assert rows["_refine"][1] > 0.5 * rows["_refine"][0]  # the ICP is compiled: mostly kernel time
