@@ -916,6 +916,7 @@ class RigidFlowEstimator:
         # beside the best of those. The score along the axis has one valley (slow movers sit at
         # ±1–2 steps); on 235 sweeps of 16 simulated scenes (city and highway, both rigs, seeds
         # 0–3) this picked the full sweep's speed every time, with 23–25 scores instead of 41
+        # (189 of 192 after the vote cut-off of 2026-12-24; every 4th speed first: 180 of 192)
         n = steps.size
         mult = np.concatenate([[0], np.arange(1, n + 1), np.arange(1, n + 1)])  # steps of each row
         costs = np.full(vels.shape[0], np.inf)
