@@ -1412,9 +1412,10 @@ class BallIndex:
             lo, dims, start, order, spts = self._cols
             return _ball_positions_nb(float(centre[0]), float(centre[1]), float(centre[2]), float(r),
                                       self.cell, lo, dims, start, order, spts)
-        if self._rank is None:
-            self._rank = np.empty(self.perm.size, np.int64)
-            self._rank[self.perm] = np.arange(self.perm.size)
+        if self._rank is None:  # filled before it is published: clusters query on several threads
+            rank = np.empty(self.perm.size, np.int64)
+            rank[self.perm] = np.arange(self.perm.size)
+            self._rank = rank
         rows = np.asarray(self.tree.query_ball_point(centre, r), np.int64).reshape(-1)
         return self._rank[rows]  # ascending: the tree lists its points in this order
 

@@ -103,7 +103,7 @@ import os
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -261,7 +261,7 @@ class _FrameData:
     #: the motion prior of the next frame (module doc, step 8)
     objects: list | None = None
     #: gated nearest-neighbour indexes of ``points`` by gate (static screens, quick scores)
-    grids: dict = None
+    grids: dict = field(default_factory=dict)
     #: threads of their whole-frame queries (the estimator's ``threads``)
     threads: int = 2
 
@@ -271,17 +271,18 @@ class _FrameData:
     #: by that frame's id: (frame, dst_T_src, points there, partner rows)
     partners: dict = None
 
+    # The lazy members below are made by whichever cluster thread first needs them: each is built
+    # whole before it is published (two threads may both build one; both copies are equal)
     def balls(self) -> _k.BallIndex:
         if self.ball_index is None:
             self.ball_index = _k.BallIndex(self.tree)
         return self.ball_index
 
     def grid(self, gate: float) -> _k.FrameGrid:
-        if self.grids is None:
-            self.grids = {}
-        if gate not in self.grids:
-            self.grids[gate] = _k.FrameGrid(self.points, gate, self.tree, threads=self.threads)
-        return self.grids[gate]
+        found = self.grids.get(gate)
+        if found is None:
+            found = self.grids.setdefault(gate, _k.FrameGrid(self.points, gate, self.tree, threads=self.threads))
+        return found
 
 
 @dataclass

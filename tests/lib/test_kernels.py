@@ -732,3 +732,44 @@ def test_search_profile_benchmark_splits_kernels_from_the_interpreter():
         assert kernels >= 0 and interp >= -0.05 and abs(kernels + interp - total) <= 0.15, name
     assert rows["_cluster_velocity"][0] >= rows["_accept"][0] >= rows["_refine"][0] > 0
     assert rows["_refine"][1] > 0.5 * rows["_refine"][0]  # the ICP is compiled: mostly kernel time
+
+
+def test_ball_index_is_safe_to_share_between_cluster_threads():
+    """Clusters run on several threads and share their neighbour frames' ball indexes, whose
+    lookup tables are made lazily by the first query: a table must be whole before another thread
+    can see it (a rank table published before it was filled gave garbage rows: CI, 2026-12-24)."""
+    import sys
+    import threading
+
+    rng = np.random.default_rng(12)
+    pts = rng.random((60000, 3)) * [80.0, 80.0, 3.0]
+    centres = pts[rng.choice(pts.shape[0], 16, replace=False)]
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as the interpreter can
+    try:
+        for backend in ("numpy", "numba"):
+            with K.use_backend(backend):
+                ref = [K.BallIndex(cKDTree(pts)).positions(c, 3.0) for c in centres]
+                for _ in range(12):
+                    balls = K.BallIndex(cKDTree(pts))
+                    got: dict[int, np.ndarray] = {}
+                    errors: list[BaseException] = []
+                    start = threading.Barrier(len(centres))
+
+                    def query(i):
+                        try:
+                            start.wait(timeout=60)
+                            got[i] = balls.positions(centres[i], 3.0)
+                        except BaseException as exc:  # noqa: BLE001 - reported below
+                            errors.append(exc)
+
+                    threads = [threading.Thread(target=query, args=(i,)) for i in range(len(centres))]
+                    for t in threads:
+                        t.start()
+                    for t in threads:
+                        t.join(timeout=120)
+                    assert not errors, (backend, errors[:1])
+                    for i, r in enumerate(ref):
+                        assert np.array_equal(got[i], r), (backend, i)
+    finally:
+        sys.setswitchinterval(old)
