@@ -28,17 +28,16 @@ __all__ = ["ground_mask_grid", "height_above_ground", "ensure_ground_mask"]
 
 
 def _opening(zmin: np.ndarray, k: int) -> np.ndarray:
-    """Grey opening of the lowest-z raster (inf = no return), NaN where the erosion saw no data,
-    holes filled from the nearest surface cell."""
+    """Grey opening of the lowest-z raster (inf = no return), read only at cells with returns.
+
+    At such a cell the erosion (a minimum over a window holding the cell) is finite, and so is the
+    dilation of the eroded raster (a maximum over a window holding it); cells without returns may
+    hold ±inf, and are never read (:func:`height_above_ground` reads the cells of its points and,
+    for the coarse raster, the coarse cells holding them, which hold returns too). Filling those
+    cells from the nearest surface cell (a Euclidean distance transform, 6 ms of a 20 ms fit on a
+    highway frame) changed no value that is read, and is no longer done."""
     eroded = ndimage.minimum_filter(zmin, size=k, mode="nearest")
-    filled = np.isfinite(eroded)
-    surface = ndimage.maximum_filter(np.where(filled, eroded, -np.inf), size=k, mode="nearest")
-    # the max filter may reach into empty regions; keep it only where the erosion saw data
-    surface = np.where(filled & np.isfinite(surface), surface, np.nan)
-    if np.isnan(surface).any() and (~np.isnan(surface)).any():
-        idx = ndimage.distance_transform_edt(np.isnan(surface), return_distances=False, return_indices=True)
-        surface = surface[tuple(idx)]
-    return surface
+    return ndimage.maximum_filter(np.where(np.isfinite(eroded), eroded, -np.inf), size=k, mode="nearest")
 
 
 def ground_mask_grid(points: np.ndarray, *, cell_m: float = 0.5, window_m: float = 10.0,
@@ -91,9 +90,13 @@ def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: fl
         z = np.pad(zmin, ((0, pad[0]), (0, pad[1])), constant_values=np.inf)
         coarse = z.reshape(z.shape[0] // f, f, z.shape[1] // f, f).min(axis=3).min(axis=1)
         wide = _opening(coarse, max(3, int(round(wide_window_m / (f * cell_m))) | 1))
-        wide = np.repeat(np.repeat(wide, f, axis=0), f, axis=1)[:shape[0], :shape[1]]
-        surface = np.where(surface - wide > step_m, wide, surface)
-    out[np.nonzero(near)[0]] = q[:, 2] - surface.reshape(-1)[flat]
+        # at the points' cells only (the raster elsewhere may hold ±inf, module doc of _opening)
+        fine = surface.reshape(-1)[flat]
+        wide = wide[ij[:, 0] // f, ij[:, 1] // f]
+        at = np.where(fine - wide > step_m, wide, fine)
+    else:
+        at = surface.reshape(-1)[flat]
+    out[np.nonzero(near)[0]] = q[:, 2] - at
     return out
 
 

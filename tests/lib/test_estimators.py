@@ -181,6 +181,59 @@ def test_height_above_ground_is_the_mask_s_measure():
     assert np.median(h[:-2][~road & (f.points[:, 2] > 1.0)]) > 1.0
 
 
+def _height_with_filled_raster(p, cell_m=0.5, window_m=10.0, max_range_m=150.0, wide_window_m=40.0,
+                               step_m=0.8):
+    """The grid ground fit written plainly: both openings filled everywhere (holes from the
+    nearest surface cell, as the fit did before 2026-12-24), compared on whole rasters."""
+    from scipy import ndimage
+
+    def opening(z, k):
+        er = ndimage.minimum_filter(z, size=k, mode="nearest")
+        ok = np.isfinite(er)
+        sur = ndimage.maximum_filter(np.where(ok, er, -np.inf), size=k, mode="nearest")
+        sur = np.where(ok & np.isfinite(sur), sur, np.nan)
+        if np.isnan(sur).any() and (~np.isnan(sur)).any():
+            idx = ndimage.distance_transform_edt(np.isnan(sur), return_distances=False, return_indices=True)
+            sur = sur[tuple(idx)]
+        return sur
+
+    p = np.asarray(p, np.float64)
+    out = np.full(len(p), np.inf)
+    near = (np.hypot(p[:, 0], p[:, 1]) <= max_range_m) & np.isfinite(p[:, 2])
+    q = p[near]
+    ij = np.floor((q[:, :2] - q[:, :2].min(axis=0)) / cell_m).astype(np.int64)
+    shape = tuple(ij.max(axis=0) + 1)
+    zmin = np.full(shape, np.inf)
+    np.minimum.at(zmin, (ij[:, 0], ij[:, 1]), q[:, 2])
+    surface = opening(zmin, max(3, int(round(window_m / cell_m)) | 1))
+    if wide_window_m > 0:
+        z = np.pad(zmin, ((0, -shape[0] % 4), (0, -shape[1] % 4)), constant_values=np.inf)
+        coarse = z.reshape(z.shape[0] // 4, 4, z.shape[1] // 4, 4).min(axis=(1, 3))
+        wide = opening(coarse, max(3, int(round(wide_window_m / (4 * cell_m))) | 1))
+        wide = np.kron(wide, np.ones((4, 4)))[:shape[0], :shape[1]]
+        surface = np.where(surface - wide > step_m, wide, surface)
+    out[near] = q[:, 2] - surface[ij[:, 0], ij[:, 1]]
+    return out
+
+
+def test_height_above_ground_equals_the_fit_on_filled_rasters():
+    """The fit reads its rasters only at cells with returns (their holes are not filled): the same
+    heights, bit for bit, as the plain fit on filled rasters — on city and highway frames of both
+    rigs, with and without the occlusion check, and on a cloud with wide empty gaps."""
+    from himo_lib.ground import height_above_ground
+    from himo_lib.sim import simulate
+
+    rng = np.random.default_rng(3)
+    gaps = rng.uniform(-60, 60, (6000, 3))
+    gaps = gaps[(np.abs(gaps[:, 0]) < 8) | (np.abs(gaps[:, 1]) > 45)]  # a road and two far strips
+    gaps[:, 2] = rng.normal(0.0, 0.05, len(gaps)) + np.where(rng.random(len(gaps)) < 0.1, 1.5, 0.0)
+    clouds = [simulate(rig=rig, frames=1, seed=1, scenario=sc).frames[0].points
+              for sc in ("highway", "urban") for rig in ("av2", "truck")] + [gaps]
+    for p in clouds:
+        for kw in ({}, {"wide_window_m": 0.0}, {"cell_m": 0.3, "window_m": 6.0}):
+            assert np.array_equal(height_above_ground(p, **kw), _height_with_filled_raster(p, **kw)), kw
+
+
 def test_twist_transform_is_the_exponential_of_the_velocity_field():
     from himo_lib.estimators.rigid import Twist, twist_transform
     from himo_lib.geometry import se3_exp
