@@ -809,6 +809,7 @@ class RigidFlowEstimator:
         agrees = lambda mm: prior is not None and float(np.linalg.norm(  # noqa: E731
             mm.v[:2] - prior.velocity(mm.c[None])[0, :2])) <= cfg.prior_agree_mps
         prior_here = None
+        known = None  # (static's score, the prior's) when the shortcut below scored them already
         if prior is not None:
             # the prior's yaw rate about its own centre, re-expressed about this cluster's centre
             v_here = prior.velocity(centre[None])[0]
@@ -818,6 +819,7 @@ class RigidFlowEstimator:
                 # there, without the search (step 12)
                 c_static, c_prior = self._costs([Twist(np.zeros(3), 0.0, centre), prior_here], a, ta, regions,
                                                 score_split, sub)
+                known = (c_static, c_prior)
                 if c_prior <= cfg.prior_shortcut_cost and c_prior + cfg.accept_margin <= c_static:
                     m = self._accept(prior_here, c_static, a, ta, n_all, regions, split, score_split, sub, agrees)
                     if m is not None:
@@ -844,7 +846,12 @@ class RigidFlowEstimator:
         twists = [Twist(v, 0.0, centre) for v in cands]
         if prior_here is not None:
             twists.append(prior_here)
-        costs = self._costs(twists, a, ta, regions, score_split, sub)
+        if known is not None and not cands[0].any():
+            # static's and the prior's scores from the shortcut: each twist is scored on its own
+            # (the same sample and regions), so the same numbers as scoring them again
+            costs = [known[0]] + self._costs(twists[1:-1], a, ta, regions, score_split, sub) + [known[1]]
+        else:
+            costs = self._costs(twists, a, ta, regions, score_split, sub)
         best = int(np.argmin(costs))
         if best == 0 and prior is not None and costs[-1] <= costs[0] + cfg.prior_slack:
             best = len(costs) - 1  # static and the prior explain it equally: the sequence decides

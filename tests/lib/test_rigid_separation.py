@@ -87,6 +87,41 @@ def test_tracked_objects_take_the_prior_shortcut_and_move_as_with_the_search():
     assert np.percentile(np.linalg.norm(a.residual_flow[same] - b.residual_flow[same], axis=1), 95) < 0.05
 
 
+def test_a_cluster_search_scores_no_twist_twice(monkeypatch):
+    """Where the prior's shortcut fails and the search runs, static's and the prior's exact scores
+    of the shortcut are reused, not computed again (the same sample, regions and motion)."""
+    from himo_lib.estimators import _kernels as K
+    from himo_lib.estimators import rigid as R
+
+    seen, twice = set(), []
+    real = K.exact_costs
+
+    def spy(a, ta, sub, regions, motions, c, *rest):
+        for row in np.asarray(motions, np.float64).reshape(-1, 4):
+            key = (id(sub), row.tobytes())
+            if key in seen:
+                twice.append(row)
+            seen.add(key)
+        return real(a, ta, sub, regions, motions, c, *rest)
+
+    keep = []  # every sample stays alive: ids are not reused within the run
+    monkeypatch.setattr(R._k, "exact_costs", spy)
+    sc = simulate("truck", frames=4, seed=3, scenario="highway")
+    est = build_estimator("rigid", threads=1)
+    monkeypatch.setattr(R.RigidFlowEstimator, "_costs", _keeping(R.RigidFlowEstimator._costs, keep))
+    for i in range(len(sc)):
+        est.estimate(window(sc, i))
+    assert est.stats["prior_shortcuts"] > 0 and len(seen) > 100
+    assert not twice, f"{len(twice)} twists scored again, e.g. {twice[:2]}"
+
+
+def _keeping(fn, keep):
+    def costs(self, twists, a, ta, regions, split, sub):
+        keep.append(sub)
+        return fn(self, twists, a, ta, regions, split, sub)
+    return costs
+
+
 def test_vote_candidates_are_real_maxima_strongest_first_ties_in_listed_order():
     """``strongest_peaks``: a maximum below half a vote (the smoothing's rounding residue) is never
     a candidate, even when fewer than k real ones exist; equal votes keep their row-major order."""
