@@ -664,6 +664,23 @@ def _vote_hist_nb(a, ta, pts, t, vmax, b, nb, hist):
                 hist[ix * nb + iy] += 1.0
 
 
+@_jit
+def _vote_hist_rows_nb(a, ta, pts, t, rows, vmax, b, nb, hist):
+    """:func:`_vote_hist_nb` against the region points ``rows`` (in that order), read in place."""
+    for i in range(a.shape[0]):
+        for r in range(rows.shape[0]):
+            k = rows[r]
+            dt = t[k] - ta[i]
+            if not abs(dt) > 0.01:
+                continue
+            ux = (pts[k, 0] - a[i, 0]) / dt
+            uy = (pts[k, 1] - a[i, 1]) / dt
+            if abs(ux) < vmax and abs(uy) < vmax:
+                ix = min(max(np.int64(np.floor((ux + vmax) / b)), 0), nb - 1)
+                iy = min(max(np.int64(np.floor((uy + vmax) / b)), 0), nb - 1)
+                hist[ix * nb + iy] += 1.0
+
+
 def _vote_hist_numpy(a, ta, pts, t, vmax, b, nb, hist):
     dt = t[None, :] - ta[:, None]
     ok = np.abs(dt) > 0.01
@@ -1700,13 +1717,20 @@ def icp_normal(a, ta, pb, tb, v, w, c, gate) -> tuple[np.ndarray, np.ndarray]:
     return _icp_normal_numpy(a, ta, pb, tb, v, w, c, gate)
 
 
-def vote_hist(a, ta, pts, t, vmax: float, b: float, nb: int, hist: np.ndarray) -> None:
+def vote_hist(a, ta, pts, t, vmax: float, b: float, nb: int, hist: np.ndarray, rows=None) -> None:
     """Add the time-aware velocity votes of every pair (cluster point, region point) to the
-    (nb·nb,) float histogram ``hist`` of bin ``b`` m/s over ±``vmax`` (module doc, step 4)."""
+    (nb·nb,) float histogram ``hist`` of bin ``b`` m/s over ±``vmax`` (module doc, step 4).
+    ``rows``: vote with the region points ``pts[rows], t[rows]`` only (read in place: no copies)."""
     if BACKEND == "numba":
-        _vote_hist_nb(_f64(a), _f64(ta), _f64(pts), _f64(t), float(vmax), float(b), int(nb), hist)
-    else:
+        if rows is None:
+            _vote_hist_nb(_f64(a), _f64(ta), _f64(pts), _f64(t), float(vmax), float(b), int(nb), hist)
+        else:
+            _vote_hist_rows_nb(_f64(a), _f64(ta), _f64(pts), _f64(t), np.ascontiguousarray(rows, np.int64),
+                               float(vmax), float(b), int(nb), hist)
+    elif rows is None:
         _vote_hist_numpy(a, ta, pts, t, vmax, b, nb, hist)
+    else:
+        _vote_hist_numpy(a, ta, pts[rows], t[rows], vmax, b, nb, hist)
 
 
 def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
@@ -1780,6 +1804,7 @@ def warmup() -> float:
     icp_regions(a, ta, JoinedRegions([(b, tb, np.ones(60, np.int64))]), np.ones(3), 0.1, a[0], 0.3, 2.0, 20,
                 np.linspace(1.0, 0.3, 5), 3, 0.05, 1.2)
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
+    vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200), rows=np.arange(tb.shape[0]))
     vote_peaks(np.zeros(200 * 200), 200)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
     voxel_labels(a, 0.6, 2**19, np.array([[0, 0, 1], [1, 1, 1]], np.int64))

@@ -987,16 +987,21 @@ class RigidFlowEstimator:
         vmax, b = cfg.max_speed_mps, cfg.vote_bin_mps
         nb = int(np.ceil(2 * vmax / b))
         hist = np.zeros(nb * nb)
-        targets = [(r.points, r.times) if r.votable is None or r.votable.sum() < cfg.min_cluster_points
-                   else (r.points[r.votable], r.times[r.votable]) for r in regions]
+        # (points, times, the rows that vote or None for all): the votable rows are read in place
+        targets = []
+        for r in regions:
+            rows = None if r.votable is None else np.flatnonzero(r.votable)
+            targets.append((r.points, r.times, None if rows is None or rows.size < cfg.min_cluster_points else rows))
         if split is not None and (not regions or self.cfg.intra_in_score):
-            targets.append((a, ta))
+            targets.append((a, ta, None))
         s = rng.choice(a.shape[0], min(a.shape[0], cfg.vote_samples), replace=False)
-        for pts, t in targets:
-            if pts.shape[0] > cfg.vote_region_points:
-                keep = rng.choice(pts.shape[0], cfg.vote_region_points, replace=False)
-                pts, t = pts[keep], t[keep]
-            _k.vote_hist(a[s], ta[s], pts, t, vmax, b, nb, hist)
+        a_s, ta_s = a[s], ta[s]
+        for pts, t, rows in targets:
+            n = pts.shape[0] if rows is None else rows.size
+            if n > cfg.vote_region_points:
+                keep = rng.choice(n, cfg.vote_region_points, replace=False)
+                rows = keep if rows is None else rows[keep]
+            _k.vote_hist(a_s, ta_s, pts, t, vmax, b, nb, hist, rows=rows)
         vals, pi, pj = _k.vote_peaks(hist, nb)
         order = strongest_peaks(vals, cfg.vote_peaks)
         return [np.zeros(3)] + [np.array([(pi[o] + 0.5) * b - vmax, (pj[o] + 0.5) * b - vmax, 0.0])

@@ -367,6 +367,24 @@ def test_vote_histogram_numba_equals_numpy():
     assert np.array_equal(hists["numpy"], hists["numba"])
 
 
+def test_vote_histogram_of_some_rows_equals_the_histogram_of_their_copies():
+    """``rows=``: the votes of pts[rows] read in place, on both backends, rows in any order."""
+    rng = np.random.default_rng(5)
+    a, ta, b, tb, _ = _region(rng)
+    rows = rng.permutation(b.shape[0])[: b.shape[0] // 2]
+    ref = np.zeros(200 * 200)
+    with K.use_backend("numpy"):
+        K.vote_hist(a[:48], ta[:48], b[rows], tb[rows], 50.0, 0.5, 200, ref)
+    for name in ("numpy", "numba"):
+        h = np.zeros(200 * 200)
+        with K.use_backend(name):
+            K.vote_hist(a[:48], ta[:48], b, tb, 50.0, 0.5, 200, h, rows=rows)
+        assert np.array_equal(h, ref), name
+    everything = np.zeros(200 * 200)
+    K.vote_hist(a[:48], ta[:48], b, tb, 50.0, 0.5, 200, everything)
+    assert 1000 < ref.sum() < everything.sum()
+
+
 @pytest.mark.parametrize("voxel", [0.6, 0.3, 0.15])
 def test_voxel_components_numba_equals_scipy(voxel):
     rng = np.random.default_rng(int(voxel * 100))
