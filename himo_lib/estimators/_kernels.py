@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 log = logging.getLogger(__name__)
 
 __all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
-           "match_candidates", "separation", "use_backend", "vote_hist", "vote_peaks", "voxel_labels"]
+           "match_candidates", "separation", "use_backend", "vote_candidates", "vote_hist", "vote_peaks", "voxel_labels"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
     import numba
@@ -709,10 +709,11 @@ def _uniform3_lines(a, out):
 
 
 @_jit
-def _vote_peaks_nb(hist, nb):
-    """The vote histogram smoothed by a 3×3 mean and its local maxima over 5×5 bins (both with
-    zeros outside), exactly as ``scipy.ndimage.uniform_filter`` / ``maximum_filter`` give them:
-    the same running sums per axis (axis 0 first), and a separable maximum (exact)."""
+def _vote_smooth_nb(hist, nb):
+    """The vote histogram smoothed by a 3×3 mean, padded by two zeros each side, and its 5×5
+    window maxima along axis 1 (``rmax``), exactly as ``scipy.ndimage.uniform_filter`` /
+    ``maximum_filter`` give them: the same running sums per axis (axis 0 first), and a separable
+    maximum (exact). :func:`_vote_peaks_nb` and :func:`_vote_top_nb` read them."""
     # zero-padded copy (two cells each side): the running sums need no branches
     e = np.zeros((nb + 4, nb + 4))
     for i in range(nb):
@@ -747,6 +748,14 @@ def _vote_peaks_nb(hist, nb):
         out = rmax[i + 2]
         for j in range(nb):
             out[j] = max(max(max(r[j], r[j + 1]), max(r[j + 2], r[j + 3])), r[j + 4])
+    return smp, rmax
+
+
+@_jit
+def _vote_peaks_nb(hist, nb):
+    """The vote histogram smoothed by a 3×3 mean and its local maxima over 5×5 bins (both with
+    zeros outside), exactly as ``scipy.ndimage.uniform_filter`` / ``maximum_filter`` give them."""
+    smp, rmax = _vote_smooth_nb(hist, nb)
     peaks = np.zeros((nb, nb), np.bool_)
     n_peaks = 0
     for i in range(nb):
@@ -768,6 +777,38 @@ def _vote_peaks_nb(hist, nb):
                 pi[k], pj[k], vals[k] = i, j, smp[i + 2, j + 2]
                 k += 1
     return smp[2:nb + 2, 2:nb + 2], peaks, vals, pi, pj
+
+
+@_jit
+def _vote_top_nb(hist, nb, k, min_value):
+    """Rows and columns of the ``k`` largest local maxima of :func:`_vote_peaks_nb` whose value
+    exceeds ``min_value``, largest first, equal values in row-major order — what
+    :func:`strongest_peaks` picks from its list — without listing the other maxima (a city vote
+    lists ~2,200, most of them rounding residue)."""
+    if k <= 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    smp, rmax = _vote_smooth_nb(hist, nb)
+    topv = np.empty(k)
+    topi = np.empty(k, np.int64)
+    topj = np.empty(k, np.int64)
+    n = 0
+    for i in range(nb):
+        r0, r1, r2, r3, r4 = rmax[i], rmax[i + 1], rmax[i + 2], rmax[i + 3], rmax[i + 4]
+        row = smp[i + 2]
+        for j in range(nb):
+            v = row[j + 2]
+            if not v > min_value or (n == k and not v > topv[k - 1]):
+                continue
+            if v < max(max(max(r0[j], r1[j]), max(r2[j], r3[j])), r4[j]):
+                continue
+            p = n if n < k else k - 1  # the slot it takes (the last one dropped when full), moved
+            while p > 0 and topv[p - 1] < v:  # up past every smaller value, not past an equal one
+                topv[p], topi[p], topj[p] = topv[p - 1], topi[p - 1], topj[p - 1]
+                p -= 1
+            topv[p], topi[p], topj[p] = v, i, j
+            if n < k:
+                n += 1
+    return topi[:n].copy(), topj[:n].copy()
 
 
 @_jit_inline
@@ -1741,6 +1782,23 @@ def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
     return None
 
 
+def strongest_peaks(vals: np.ndarray, k: int, min_value: float) -> np.ndarray:
+    """Positions in ``vals`` of its ``k`` largest values above ``min_value``, largest first, equal
+    values in their listed order (a stable sort)."""
+    real = np.nonzero(vals > min_value)[0]
+    return real[np.argsort(-vals[real], kind="stable")[:k]]
+
+
+def vote_candidates(hist: np.ndarray, nb: int, k: int, min_value: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, columns) of the ``k`` strongest maxima of :func:`vote_peaks` above ``min_value``
+    (:func:`strongest_peaks` of its list), in one compiled pass with the numba backend."""
+    if BACKEND == "numba":
+        return _vote_top_nb(np.ascontiguousarray(hist, np.float64), int(nb), int(k), float(min_value))
+    vals, pi, pj = vote_peaks(hist, nb)
+    order = strongest_peaks(vals, k, min_value)
+    return pi[order], pj[order]
+
+
 def vote_peaks(hist: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local maxima of the flat vote histogram smoothed by a 3×3 mean: the bins equal to the
     maximum of their 5×5 window and above zero, as (smoothed values, rows, columns) in row-major
@@ -1806,6 +1864,7 @@ def warmup() -> float:
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200))
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200), rows=np.arange(tb.shape[0]))
     vote_peaks(np.zeros(200 * 200), 200)
+    vote_candidates(np.zeros(200 * 200), 200, 4, 0.05)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
     voxel_labels(a, 0.6, 2**19, np.array([[0, 0, 1], [1, 1, 1]], np.int64))
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)

@@ -1002,10 +1002,9 @@ class RigidFlowEstimator:
                 keep = rng.choice(n, cfg.vote_region_points, replace=False)
                 rows = keep if rows is None else rows[keep]
             _k.vote_hist(a_s, ta_s, pts, t, vmax, b, nb, hist, rows=rows)
-        vals, pi, pj = _k.vote_peaks(hist, nb)
-        order = strongest_peaks(vals, cfg.vote_peaks)
-        return [np.zeros(3)] + [np.array([(pi[o] + 0.5) * b - vmax, (pj[o] + 0.5) * b - vmax, 0.0])
-                                for o in order]
+        pi, pj = _k.vote_candidates(hist, nb, cfg.vote_peaks, _VOTE_MIN)  # = strongest_peaks of the maxima
+        return [np.zeros(3)] + [np.array([(i + 0.5) * b - vmax, (j + 0.5) * b - vmax, 0.0])
+                                for i, j in zip(pi.tolist(), pj.tolist())]
 
     def _score(self, d_list) -> float:
         """Outlier fraction plus the tie-breaking mean truncated distance, of distance arrays."""
@@ -1221,8 +1220,7 @@ def strongest_peaks(vals: np.ndarray, k: int) -> np.ndarray:
     along a row, and its plateaus are "maxima" too: ~70 % of the ~2,200 listed in a city vote. And
     with NumPy's default (introsort) order the 4th candidate of 31 % of city votes, tied with the
     5th, depended on the order of the whole list (docs/RESULTS.md, tenth session)."""
-    real = np.nonzero(vals > _VOTE_MIN)[0]
-    return real[np.argsort(-vals[real], kind="stable")[:k]]
+    return _k.strongest_peaks(vals, k, _VOTE_MIN)
 
 
 def voxel_components(pts: np.ndarray, voxel_m: float) -> np.ndarray:

@@ -450,6 +450,31 @@ def test_vote_peaks_are_scipys_bits():
 
 
 
+@pytest.mark.parametrize("k", [1, 4, 9])
+def test_vote_candidates_are_the_strongest_listed_maxima_on_either_backend(k):
+    """``vote_candidates`` (one compiled pass) picks what ``strongest_peaks`` picks from
+    ``vote_peaks``' whole list: the k largest maxima above the cut, largest first, ties in
+    row-major order — on sparse, dense and tied histograms (equal vote counts in separate bins)."""
+    rng = np.random.default_rng(k)
+    for it in range(40):
+        h = np.zeros(200 * 200)
+        n = int(rng.integers(1, 3000))
+        cells = rng.integers(0, 40000, n) if it % 2 else rng.integers(0, 200, n) * 200 + rng.integers(90, 110, n)
+        np.add.at(h, cells, 1.0)
+        if it % 5 == 0:  # ten isolated bins with one vote each: ten equal maxima
+            h[:] = 0.0
+            h[rng.choice(np.arange(0, 40000, 7), 10, replace=False)] = 1.0
+        vals, pi, pj = K.vote_peaks(h, 200)
+        want = K.strongest_peaks(vals, k, 0.05)
+        for name in ("numba", "numpy"):
+            with K.use_backend(name):
+                gi, gj = K.vote_candidates(h, 200, k, 0.05)
+            assert np.array_equal(gi, pi[want]) and np.array_equal(gj, pj[want]), (name, it)
+        assert want.size == min(k, int((vals > 0.05).sum()))
+    assert K.vote_candidates(np.zeros(200 * 200), 200, 4, 0.05)[0].size == 0
+    assert K.vote_candidates(np.ones(200 * 200), 200, 0, 0.05)[0].size == 0
+
+
 @pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
 def test_whole_frame_queries_work_in_a_forked_child():
     """The two-thread path after a fork (Celery prefork children): the pool the parent made is

@@ -140,42 +140,43 @@ def test_vote_candidates_are_real_maxima_strongest_first_ties_in_listed_order():
 
 def test_vote_histogram_lists_residue_maxima_that_the_candidates_leave_out():
     """On a real cluster's vote the histogram's maxima include rounding-residue plateaus (values
-    ~1e-17); every velocity candidate of ``_vote`` is a bin that votes reached."""
+    ~1e-17); every velocity candidate of ``_vote`` is a bin that votes reached, and the candidates
+    are ``strongest_peaks`` of the whole list of maxima."""
     from himo_lib.estimators import _kernels as K
+    from himo_lib.estimators.rigid import strongest_peaks
 
     scene = simulate("av2", frames=2, seed=0, scenario="urban")
     est = build_estimator("rigid", threads=1)
-    seen = {"residue": 0, "votes": 0}
-    orig = K.vote_peaks
-
-    def spy(hist, nb):
-        vals, pi, pj = orig(hist, nb)
-        seen["residue"] += int(((vals > 0) & (vals < 1e-9)).sum())
-        seen["votes"] += 1
-        return vals, pi, pj
-
     hists, cands = [], []
     vote = est._vote
+    orig = K.vote_candidates
 
     def spy_vote(*args):
         out = vote(*args)
         cands.append(out)
         return out
 
-    def spy_peaks(hist, nb):
+    def spy_candidates(hist, nb, k, min_value):
         hists.append(hist.reshape(nb, nb).copy())
-        return spy(hist, nb)
+        return orig(hist, nb, k, min_value)
 
-    K.vote_peaks = spy_peaks
+    K.vote_candidates = spy_candidates
     est._vote = spy_vote
     try:
         est.estimate(window(scene, 0))
     finally:
-        K.vote_peaks = orig
-    assert seen["votes"] > 10 and seen["residue"] > 0 and len(hists) == len(cands)
+        K.vote_candidates = orig
+    assert len(hists) > 10 and len(hists) == len(cands)
     vmax, b = est.cfg.max_speed_mps, est.cfg.vote_bin_mps
+    residue = 0
     for hist, cs in zip(hists, cands):
+        vals, pi, pj = K.vote_peaks(hist.reshape(-1), hist.shape[0])
+        residue += int(((vals > 0) & (vals < 1e-9)).sum())
+        order = strongest_peaks(vals, est.cfg.vote_peaks)
+        assert [(int(np.floor((v[0] + vmax) / b)), int(np.floor((v[1] + vmax) / b))) for v in cs[1:]] == \
+            list(zip(pi[order].tolist(), pj[order].tolist()))
         assert np.array_equal(cs[0], np.zeros(3))
         for v in cs[1:]:  # each candidate: a bin centre with at least one vote in its 3×3 window
             i, j = int(np.floor((v[0] + vmax) / b)), int(np.floor((v[1] + vmax) / b))
             assert hist[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].sum() >= 1
+    assert residue > 0
