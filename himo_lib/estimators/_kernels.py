@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "BallIndex", "FrameGrid", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
+__all__ = ["BACKEND", "BallIndex", "FrameGrid", "bounds", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
            "match_candidates", "separation", "use_backend", "vote_candidates", "vote_hist", "vote_peaks", "voxel_labels"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
@@ -1782,6 +1782,28 @@ def components(occupied: np.ndarray, offsets: np.ndarray) -> np.ndarray | None:
     return None
 
 
+@_jit
+def _bounds_nb(a):
+    lo = a[0].copy()
+    hi = a[0].copy()
+    for i in range(1, a.shape[0]):
+        for k in range(a.shape[1]):
+            x = a[i, k]
+            if x < lo[k]:
+                lo[k] = x
+            if x > hi[k]:
+                hi[k] = x
+    return lo, hi
+
+
+def bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(``a.min(axis=0)``, ``a.max(axis=0)``) of a non-empty float64 (N, D) array of finite values,
+    in one compiled pass (NumPy's axis-0 reductions over (N, 3) rows are strided: ~10 µs each)."""
+    if BACKEND == "numba" and a.dtype == np.float64 and a.shape[0]:
+        return _bounds_nb(np.ascontiguousarray(a))
+    return a.min(axis=0), a.max(axis=0)
+
+
 def strongest_peaks(vals: np.ndarray, k: int, min_value: float) -> np.ndarray:
     """Positions in ``vals`` of its ``k`` largest values above ``min_value``, largest first, equal
     values in their listed order (a stable sort)."""
@@ -1865,6 +1887,7 @@ def warmup() -> float:
     vote_hist(a, ta, b, tb, 50.0, 0.5, 200, np.zeros(200 * 200), rows=np.arange(tb.shape[0]))
     vote_peaks(np.zeros(200 * 200), 200)
     vote_candidates(np.zeros(200 * 200), 200, 4, 0.05)
+    bounds(a)
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
     voxel_labels(a, 0.6, 2**19, np.array([[0, 0, 1], [1, 1, 1]], np.int64))
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)

@@ -759,8 +759,9 @@ class RigidFlowEstimator:
     # ------------------------------------------------------------------ per cluster
     def _regions(self, a: np.ndarray, ta: np.ndarray, nbs, T: float, own=None) -> list[_Region]:
         cfg = self.cfg
-        centre = 0.5 * (a.min(axis=0) + a.max(axis=0))
-        radius = 0.5 * float(np.linalg.norm(a.max(axis=0) - a.min(axis=0)))
+        lo, hi = _k.bounds(a)
+        centre = 0.5 * (lo + hi)
+        radius = 0.5 * float(np.linalg.norm(hi - lo))
         regions = []
         for nb in nbs:
             dn, nb_T_cur, offset = nb.data, nb.nb_T_cur, nb.offset
@@ -911,7 +912,7 @@ class RigidFlowEstimator:
         sub = rng.choice(a.shape[0], min(a.shape[0], cfg.sweep_samples), replace=False)
         # every region point that can come within the score's box under a velocity of the sweep
         # (moved by at most sweep_max·|τ| along the axis), so each score scans a crop only
-        lo, hi = a.min(axis=0), a.max(axis=0)
+        lo, hi = _k.bounds(a)
         crops = []
         for r in regions:
             reach = cfg.sweep_max_mps * (float(np.abs(r.times).max()) + float(np.abs(ta).max()))

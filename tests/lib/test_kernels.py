@@ -450,6 +450,15 @@ def test_vote_peaks_are_scipys_bits():
 
 
 
+def test_bounds_are_numpys_min_and_max():
+    rng = np.random.default_rng(8)
+    for a in (rng.normal(size=(600, 3)) * 30, rng.normal(size=(1, 3)), np.r_[[[1.0, -2.0, 3.0]] * 5]):
+        for name in ("numba", "numpy"):
+            with K.use_backend(name):
+                lo, hi = K.bounds(a)
+            assert np.array_equal(lo, a.min(axis=0)) and np.array_equal(hi, a.max(axis=0)), name
+
+
 @pytest.mark.parametrize("k", [1, 4, 9])
 def test_vote_candidates_are_the_strongest_listed_maxima_on_either_backend(k):
     """``vote_candidates`` (one compiled pass) picks what ``strongest_peaks`` picks from
