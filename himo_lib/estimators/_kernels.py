@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BACKEND", "BallIndex", "FrameGrid", "bounds", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
+__all__ = ["BACKEND", "BallIndex", "FrameGrid", "bounds", "box_crop", "components", "cost_term", "gated_nn", "icp_normal", "icp_refine", "gather_region", "local_rows",
            "match_candidates", "separation", "use_backend", "vote_candidates", "vote_hist", "vote_peaks", "voxel_labels"]
 
 try:  # numba is optional: the NumPy twin serves everything without it
@@ -1796,6 +1796,36 @@ def _bounds_nb(a):
     return lo, hi
 
 
+@_jit
+def _box_crop_nb(points, times, labels, lo, hi):
+    n = 0
+    keep = np.empty(points.shape[0], np.int64)
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        if x >= lo[0] and x <= hi[0] and y >= lo[1] and y <= hi[1] and z >= lo[2] and z <= hi[2]:
+            keep[n] = i
+            n += 1
+    p = np.empty((n, 3))
+    t = np.empty(n)
+    lab = np.empty(n, labels.dtype)
+    for k in range(n):
+        i = keep[k]
+        p[k, 0], p[k, 1], p[k, 2] = points[i, 0], points[i, 1], points[i, 2]
+        t[k] = times[i]
+        lab[k] = labels[i]
+    return p, t, lab
+
+
+def box_crop(points: np.ndarray, times: np.ndarray, labels: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """(points, times, labels) of the points inside the box [lo, hi] (bounds included), in their
+    order: one compiled pass instead of a mask over a whole region and three gathers."""
+    if BACKEND == "numba" and points.dtype == np.float64 and times.dtype == np.float64:
+        return _box_crop_nb(np.ascontiguousarray(points), np.ascontiguousarray(times), np.ascontiguousarray(labels),
+                            _f64(lo), _f64(hi))
+    keep = np.all((points >= lo) & (points <= hi), axis=1)
+    return points[keep], times[keep], labels[keep]
+
+
 def bounds(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(``a.min(axis=0)``, ``a.max(axis=0)``) of a non-empty float64 (N, D) array of finite values,
     in one compiled pass (NumPy's axis-0 reductions over (N, 3) rows are strided: ~10 µs each)."""
@@ -1888,6 +1918,7 @@ def warmup() -> float:
     vote_peaks(np.zeros(200 * 200), 200)
     vote_candidates(np.zeros(200 * 200), 200, 4, 0.05)
     bounds(a)
+    box_crop(a, ta, np.arange(a.shape[0]), np.zeros(3), np.ones(3))
     components(np.array([0, 1, 5], np.int64), np.array([1, 2], np.int64))
     voxel_labels(a, 0.6, 2**19, np.array([[0, 0, 1], [1, 1, 1]], np.int64))
     grid = FrameGrid(rng.random((_PARALLEL_MIN + 10, 3)) * 50, 0.3)

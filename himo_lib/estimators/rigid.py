@@ -391,6 +391,7 @@ class RigidFlowEstimator:
         self.stats = {"clusters": 0, "estimated": 0, "moving": 0}
         self.last_timings: dict = {}  # the last estimate()'s seconds per step (see estimate)
         self._stats_lock = threading.Lock()
+        self._gates = np.linspace(1.0, cfg.inlier_m, cfg.icp_iters)  # the ICP's gates (_refine)
 
     def neighbour_stride(self, sensor_period_s: float) -> int:
         """Frames between t and the neighbours it is compared with (``min_baseline_s``): 1 at
@@ -830,14 +831,14 @@ class RigidFlowEstimator:
         # (tree, a in the neighbour frame, rotation cur→nb, cur_T_nb, times of its points, offset)
         views = [(dn.grid(cfg.inlier_m), transform_points(nb_T_cur, a).astype(np.float64), nb_T_cur[:3, :3],
                   cur_T_nb, dn, off) for dn, nb_T_cur, cur_T_nb, off in nbs]
-        cands = self._vote(a, ta, regions, split, rng) + self._match_candidates(a, ta, n_all, regions)
+        cands = self._vote(a, ta, regions, split, rng) + self._match_candidates(a, ta, n_all, regions, centre)
         swept = False  # the axis sweep (a fallback, only where static would win) has been run
         if len(cands) > cfg.exact_candidates + 1 and views:
             # cheap pre-selection: one-directional score on the neighbours' own KD-trees
             quick = self._quick_costs(cands, views, sub)
             if cfg.quick_static_reject and prior is None and min(quick[1:]) >= quick[0]:
                 # no candidate explains the cluster's points better than static: the sweep may
-                sweep = self._axis_sweep(a, ta, regions, rng) if cfg.axis_sweep and regions else None
+                sweep = self._axis_sweep(a, ta, regions, rng, centre) if cfg.axis_sweep and regions else None
                 if sweep is None:
                     return None, regions
                 swept, cands = True, [cands[0], sweep]
@@ -863,7 +864,7 @@ class RigidFlowEstimator:
             return None, regions  # "static" explains the cluster best
         # static explains it best of these candidates; but the object may slide along its own
         # visible side, where votes and centre offsets miss its motion
-        sweep = self._axis_sweep(a, ta, regions, rng)
+        sweep = self._axis_sweep(a, ta, regions, rng, centre)
         if sweep is None:
             return None, regions
         m = Twist(sweep, 0.0, centre)
@@ -894,13 +895,13 @@ class RigidFlowEstimator:
             return None
         return m
 
-    def _axis_sweep(self, a, ta, regions, rng) -> np.ndarray | None:
+    def _axis_sweep(self, a, ta, regions, rng, centre=None) -> np.ndarray | None:
         """The best velocity along the cluster's long axis (both senses), by the exact score on a
         small sample, when it beats static's: the candidate for an object sliding along its own
         visible side, which votes (a ridge along the axis) and centre offsets (a different part
         seen in each sweep) miss."""
         cfg = self.cfg
-        centre = a.mean(axis=0)
+        centre = a.mean(axis=0) if centre is None else centre  # (the caller's: the same mean of a)
         if a.shape[0] < cfg.small_cluster_points or np.hypot(centre[0], centre[1]) > cfg.sweep_max_range_m:
             return None
         xy = a[:, :2] - centre[:2]
@@ -917,8 +918,7 @@ class RigidFlowEstimator:
         for r in regions:
             reach = cfg.sweep_max_mps * (float(np.abs(r.times).max()) + float(np.abs(ta).max()))
             grow = cfg.local_margin_m + cfg.inlier_m + np.abs(axis) * reach
-            keep = np.all((r.points >= lo - grow) & (r.points <= hi + grow), axis=1)
-            crops.append((r.points[keep], r.times[keep], r.labels[keep]))
+            crops.append(_k.box_crop(r.points, r.times, r.labels, lo - grow, hi + grow))
         self._count("sweeps")
         vels = np.concatenate([[0.0], steps, -steps])[:, None] * axis
         # coarse to fine: static, ±1 step and the even steps first, then the two odd steps
@@ -946,7 +946,7 @@ class RigidFlowEstimator:
         return best
 
     def _match_candidates(self, a: np.ndarray, ta: np.ndarray, n_all: int,
-                          regions: list[_Region]) -> list[np.ndarray]:
+                          regions: list[_Region], centre: np.ndarray | None = None) -> list[np.ndarray]:
         """Velocities that carry the cluster's centre onto the centre of a similar-sized
         neighbour-frame cluster nearby (time-aware: mean firing times). Votes miss objects whose
         surface is sampled differently in each sweep (a car passing right beside the sensor);
@@ -954,7 +954,7 @@ class RigidFlowEstimator:
         first gate absorbs."""
         cfg = self.cfg
         out = []
-        ca, tca = a.mean(axis=0), float(ta.mean())
+        ca, tca = a.mean(axis=0) if centre is None else centre, float(ta.mean())
         lo, hi = max(cfg.min_cluster_points, 0.25 * n_all), 4.0 * n_all
         for r in regions:
             out += _k.match_candidates(r.points, r.times, r.labels, r.votable, ca, tca, lo, hi,
@@ -1101,7 +1101,7 @@ class RigidFlowEstimator:
         m = m0
         c = m0.c
         n_par = 3 if cfg.yaw_rate else 2
-        gates = np.linspace(1.0, cfg.inlier_m, cfg.icp_iters)
+        gates = self._gates
         if split is None and _k.BACKEND == "numba" and regions:  # the whole loop below, compiled
             v, w = _k.icp_regions(a, ta, self._joined(regions), m0.v, m0.w, c, cfg.inlier_m, cfg.local_margin_m,
                                   cfg.max_cluster_points, gates, n_par, _YAW_RIDGE, cfg.max_yaw_rate_rps)

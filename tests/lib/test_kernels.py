@@ -450,6 +450,21 @@ def test_vote_peaks_are_scipys_bits():
 
 
 
+def test_box_crop_numba_equals_numpy():
+    rng = np.random.default_rng(9)
+    p = rng.normal(size=(3000, 3)) * 5
+    p[:10] = [[1.0, -1.0, 0.5]] * 10  # points on the box's faces are inside
+    t, lab = rng.random(3000), rng.integers(0, 50, 3000)
+    lo, hi = np.array([-2.0, -1.0, -3.0]), np.array([1.0, 4.0, 0.5])
+    outs = {}
+    for name in ("numba", "numpy"):
+        with K.use_backend(name):
+            outs[name] = K.box_crop(p, t, lab, lo, hi)
+    for x, y in zip(outs["numba"], outs["numpy"]):
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+    assert 10 < len(outs["numba"][0]) < 3000
+
+
 def test_bounds_are_numpys_min_and_max():
     rng = np.random.default_rng(8)
     for a in (rng.normal(size=(600, 3)) * 30, rng.normal(size=(1, 3)), np.r_[[[1.0, -2.0, 3.0]] * 5]):
