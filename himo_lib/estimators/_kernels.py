@@ -850,6 +850,34 @@ def _components_nb(occupied, offsets):
 
 
 @_jit
+def _components_table_nb(occupied, offsets, slot):
+    """:func:`_components_nb` with each key's voxel index in the table ``slot`` (−1: empty), the
+    keys' neighbours inside the table (the keys carry a voxel of padding on every side)."""
+    n = occupied.shape[0]
+    parent = np.arange(n)
+    for i in range(n):
+        for o in offsets:
+            p = slot[occupied[i] + o]
+            if p >= 0:
+                ri, rp = _find(parent, i), _find(parent, p)
+                if ri != rp:
+                    if ri < rp:
+                        parent[rp] = ri
+                    else:
+                        parent[ri] = rp
+    labels = np.empty(n, np.int64)
+    count = 0
+    for i in range(n):
+        r = _find(parent, i)
+        if r == i:
+            labels[i] = count
+            count += 1
+        else:
+            labels[i] = labels[r]
+    return labels
+
+
+@_jit
 def _voxel_labels_nb(pts, voxel_m, limit, half_offsets):
     """``rigid.voxel_components`` in one compiled call: the voxel keys (floor, clip to ±limit,
     shifted to start at 0, one voxel of padding), their sorted unique values, the components of
@@ -872,20 +900,39 @@ def _voxel_labels_nb(pts, voxel_m, limit, half_offsets):
     key = np.empty(n, np.int64)
     for i in range(n):
         key[i] = ((ijk[i, 0] - lo[0] + 1) * dims[1] + (ijk[i, 1] - lo[1] + 1)) * dims[2] + (ijk[i, 2] - lo[2] + 1)
-    order = np.argsort(key)
-    inverse = np.empty(n, np.int64)
-    occupied = np.empty(n, np.int64)
-    m = 0
-    for r in range(n):
-        kk = key[order[r]]
-        if m == 0 or occupied[m - 1] != kk:
-            occupied[m] = kk
-            m += 1
-        inverse[order[r]] = m - 1
     offsets = np.empty(half_offsets.shape[0], np.int64)
     for o in range(half_offsets.shape[0]):
         offsets[o] = (half_offsets[o, 0] * dims[1] + half_offsets[o, 1]) * dims[2] + half_offsets[o, 2]
-    labels = _components_nb(occupied[:m].copy(), offsets)
+    n_cells = dims[0] * dims[1] * dims[2]
+    inverse = np.empty(n, np.int64)
+    if n_cells <= max(8 * n, 4096):
+        # a compact box (a cluster's parts): a table of every cell, its occupied voxels numbered
+        # in key order — the same sorted unique keys, the same unions in the same order (every
+        # neighbour found by one lookup instead of a binary search), so the same labels
+        slot = np.full(n_cells, -1, np.int64)
+        for i in range(n):
+            slot[key[i]] = 0
+        occupied = np.empty(n, np.int64)
+        m = 0
+        for c in range(n_cells):
+            if slot[c] == 0:
+                slot[c] = m
+                occupied[m] = c
+                m += 1
+        for i in range(n):
+            inverse[i] = slot[key[i]]
+        labels = _components_table_nb(occupied[:m], offsets, slot)
+    else:
+        order = np.argsort(key)
+        occupied = np.empty(n, np.int64)
+        m = 0
+        for r in range(n):
+            kk = key[order[r]]
+            if m == 0 or occupied[m - 1] != kk:
+                occupied[m] = kk
+                m += 1
+            inverse[order[r]] = m - 1
+        labels = _components_nb(occupied[:m].copy(), offsets)
     out = np.empty(n, np.int64)
     for i in range(n):
         out[i] = labels[inverse[i]] + 1

@@ -387,6 +387,8 @@ def test_vote_histogram_of_some_rows_equals_the_histogram_of_their_copies():
 
 @pytest.mark.parametrize("voxel", [0.6, 0.3, 0.15])
 def test_voxel_components_numba_equals_scipy(voxel):
+    """Both compiled paths: a table of every cell of the box (0.6 m: ~1,700 cells for 1,600 points)
+    and the sorted keys (0.15 m: ~100k cells)."""
     rng = np.random.default_rng(int(voxel * 100))
     pts = np.concatenate([rng.normal(size=(400, 3)) * 0.5 + o for o in ([0, 0, 0], [3, 0, 0], [3.5, 0.4, 0], [0, 9, 1])])
     with K.use_backend("numpy"):
