@@ -923,16 +923,40 @@ def _voxel_labels_nb(pts, voxel_m, limit, half_offsets):
             inverse[i] = slot[key[i]]
         labels = _components_table_nb(occupied[:m], offsets, slot)
     else:
-        order = np.argsort(key)
-        occupied = np.empty(n, np.int64)
+        # a whole frame (~7k voxels of ~90k points at 0.6 m): the distinct keys through a hash
+        # table, then only those sorted — the same sorted unique keys and each point's index in
+        # them as an argsort of every point's key (which took 4–7 ms of a frame), so the same labels
+        bits = 4
+        while (1 << bits) < 2 * n:
+            bits += 1
+        cap = 1 << bits
+        mask = cap - 1
+        shift = np.uint64(64 - bits)
+        table_key = np.full(cap, -1, np.int64)
+        table_id = np.empty(cap, np.int64)
+        first = np.empty(n, np.int64)  # the distinct keys in order of first appearance
+        ids = np.empty(n, np.int64)
         m = 0
-        for r in range(n):
-            kk = key[order[r]]
-            if m == 0 or occupied[m - 1] != kk:
-                occupied[m] = kk
+        for i in range(n):
+            kk = key[i]
+            h = np.int64((np.uint64(kk) * np.uint64(0x9E3779B97F4A7C15)) >> shift)
+            while table_key[h] != -1 and table_key[h] != kk:
+                h = (h + 1) & mask
+            if table_key[h] == -1:
+                table_key[h] = kk
+                table_id[h] = m
+                first[m] = kk
                 m += 1
-            inverse[order[r]] = m - 1
-        labels = _components_nb(occupied[:m].copy(), offsets)
+            ids[i] = table_id[h]
+        order = np.argsort(first[:m])
+        rank = np.empty(m, np.int64)
+        occupied = np.empty(m, np.int64)
+        for r in range(m):
+            rank[order[r]] = r
+            occupied[r] = first[order[r]]
+        for i in range(n):
+            inverse[i] = rank[ids[i]]
+        labels = _components_nb(occupied, offsets)
     out = np.empty(n, np.int64)
     for i in range(n):
         out[i] = labels[inverse[i]] + 1

@@ -399,6 +399,19 @@ def test_voxel_components_numba_equals_scipy(voxel):
     assert np.array_equal(got, ref)  # the same components, numbered the same way
 
 
+def test_voxel_components_of_a_whole_frame_numba_equal_scipy():
+    """A frame's ~90k points in ~8k voxels (the compiled path's hash of distinct keys)."""
+    from himo_lib.sim import simulate
+
+    f = simulate(rig="av2", frames=1, seed=2, scenario="urban").frames[0]
+    pts = f.points[~f.ground_mask].astype(np.float64)
+    with K.use_backend("numpy"):
+        ref = voxel_components(pts, 0.6)
+    with K.use_backend("numba"):
+        got = voxel_components(pts, 0.6)
+    assert ref.max() > 100 and np.array_equal(got, ref)
+
+
 def test_voxel_components_numba_equal_scipy_on_far_and_clipped_points():
     """The compiled keys (floor, clip at ±2**19 voxels, padding) on a cloud with a point 3 km up,
     one beyond the clip, duplicates and negative coordinates: the SciPy path's labels exactly."""
