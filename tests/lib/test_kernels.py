@@ -816,6 +816,31 @@ def test_search_profile_benchmark_splits_kernels_from_the_interpreter():
     assert rows["_refine"][1] > 0.5 * rows["_refine"][0]  # the ICP is compiled: mostly kernel time
 
 
+def test_ab_benchmark_compares_a_commit_with_the_working_tree():
+    """``benchmarks/ab_estimator.py``: HEAD's estimator against the working tree's in one process
+    (the NumPy twin, one short scene); the same flow exactly when the tree's himo_lib is HEAD's."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    if subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True).returncode:
+        pytest.skip("not a git checkout: the benchmark extracts a commit with git archive")
+    env = dict(os.environ, HIMO_KERNELS="numpy")
+    out = subprocess.run([sys.executable, str(root / "benchmarks" / "ab_estimator.py"), "--base", "HEAD", "--reps", "1",
+                          "--frames", "2", "--scenes", "highway av2"], capture_output=True, text=True, timeout=600,
+                         cwd=root, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in out.stdout.splitlines()
+            if line.startswith("| sim")]
+    assert len(rows) == 1 and rows[0][0] == "sim highway av2", out.stdout
+    base, new, ratio = (float(x) for x in rows[0][1:4])
+    assert base > 0 and new > 0 and ratio > 0
+    clean = subprocess.run(["git", "-C", str(root), "diff", "--quiet", "HEAD", "--", "himo_lib"]).returncode == 0
+    assert rows[0][4] == ("yes" if clean else rows[0][4]) and rows[0][4] in ("yes", "no")
+
+
 def test_ball_index_is_safe_to_share_between_cluster_threads():
     """Clusters run on several threads and share their neighbour frames' ball indexes, whose
     lookup tables are made lazily by the first query: a table must be whole before another thread
