@@ -837,11 +837,19 @@ def _components_nb(occupied, offsets):
                         parent[rp] = ri
                     else:
                         parent[ri] = rp
+    return _numbered(parent)
+
+
+@_jit_inline
+def _numbered(parent):
+    """Labels 0..K−1 of the union-find forest ``parent``, in order of each tree's root (unions
+    keep the smaller index as the root, so the root is the component's first voxel)."""
+    n = parent.shape[0]
     labels = np.empty(n, np.int64)
     count = 0
     for i in range(n):
         r = _find(parent, i)
-        if r == i:  # the root is the component's first voxel (unions keep the smaller index)
+        if r == i:
             labels[i] = count
             count += 1
         else:
@@ -865,16 +873,7 @@ def _components_table_nb(occupied, offsets, slot):
                         parent[rp] = ri
                     else:
                         parent[ri] = rp
-    labels = np.empty(n, np.int64)
-    count = 0
-    for i in range(n):
-        r = _find(parent, i)
-        if r == i:
-            labels[i] = count
-            count += 1
-        else:
-            labels[i] = labels[r]
-    return labels
+    return _numbered(parent)
 
 
 @_jit
