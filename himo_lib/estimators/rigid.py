@@ -212,6 +212,14 @@ class RigidConfig:
     #: no 20 Hz row worse (docs/RESULTS.md). Streams do the same: a centred result waits for t+s
     #: (docs/grpc.md "Modes")
     min_baseline_s: float = 0.1
+    #: step 11 for tracked objects: a cluster that claims a frame t−1 object (its prior) whose own
+    #: separation found no static part, and whose point count is within ``tracked_size_slack`` of
+    #: that object's, skips the separation (nothing new can have joined it), but at most
+    #: ``tracked_separation_every`` − 1 frames in a row (0 or 1: never skipped). On the benchmark
+    #: scenes 25–50 % of the separations, −5…−14 % per frame, every CDE/MPE row equal or better
+    #: (docs/RESULTS.md, eleventh session)
+    tracked_separation_every: int = 3
+    tracked_size_slack: float = 0.15
 
     def __post_init__(self) -> None:
         """Every number finite and not negative; sizes, counts and rates that divide or bound a
@@ -260,6 +268,9 @@ class _FrameData:
     #: the moving objects estimated on this frame, (centroid (3,), Twist), once it was estimated:
     #: the motion prior of the next frame (module doc, step 8)
     objects: list | None = None
+    #: per object of ``objects``: (its points, frames since its step-11 separation ran, or −1
+    #: when that separation found a static part): whether the next frame's cluster may skip it
+    object_info: list | None = None
     #: gated nearest-neighbour indexes of ``points`` by gate (static screens, quick scores)
     grids: dict = field(default_factory=dict)
     #: threads of their whole-frame queries (the estimator's ``threads``)
@@ -444,29 +455,46 @@ class RigidFlowEstimator:
         return data
 
     # ------------------------------------------------------------------ state across frames
-    #: one moving object of ``carry_state``: centroid (3), v (3), w, c (3); float64, little endian
-    _OBJECT_FIELDS = 10
+    #: one moving object of ``carry_state``: centroid (3), v (3), w, c (3), its points, frames since
+    #: its step-11 separation ran (−1: it found a static part); float64, little endian
+    _OBJECT_FIELDS = 12
+    #: ``carry_state``'s first bytes (the format of 2026-12-24; before it: rows of the first 10
+    #: fields without a header, still read, see :meth:`restore_state`)
+    _STATE_MAGIC = b"HIMORG2\0"
+    _LEGACY_FIELDS = 10
 
     def carry_state(self, frame: Frame) -> bytes | None:
-        """The moving objects estimated on ``frame`` (the next frame's motion priors, step 8) as
-        bytes: ``(n, 10)`` little-endian float64 rows ``centroid, v, w, c``; None when ``frame``
-        was not estimated by this estimator (see :class:`~.base.CarriesState`)."""
+        """The moving objects estimated on ``frame`` (the next frame's motion priors, step 8, and
+        whether its clusters may skip step 11) as bytes: :data:`_STATE_MAGIC`, then ``(n, 12)``
+        little-endian float64 rows ``centroid, v, w, c, points, since``; None when ``frame`` was not
+        estimated by this estimator (see :class:`~.base.CarriesState`)."""
         hit = self._cache.get(id(frame))
         if hit is None or hit.frame is not frame or hit.objects is None:
             return None
         rows = np.zeros((len(hit.objects), self._OBJECT_FIELDS), "<f8")
-        for i, (centre, m) in enumerate(hit.objects):
+        info = hit.object_info if hit.object_info is not None else [(0, -1)] * len(hit.objects)
+        for i, ((centre, m), (n, since)) in enumerate(zip(hit.objects, info)):
             rows[i, 0:3], rows[i, 3:6], rows[i, 6], rows[i, 7:10] = centre, m.v, m.w, m.c
-        return rows.tobytes()
+            rows[i, 10], rows[i, 11] = n, since
+        return self._STATE_MAGIC + rows.tobytes()
 
     def restore_state(self, frame: Frame, data: bytes) -> None:
         """Seed the priors of the frame after ``frame`` with objects ``carry_state`` gave for it
-        (a stream resumed by another process): the next estimate equals an uninterrupted run."""
-        if len(data) % (8 * self._OBJECT_FIELDS):
-            raise ValueError(f"rigid state: {len(data)} bytes is not a whole number of objects")
-        rows = np.frombuffer(data, "<f8").reshape(-1, self._OBJECT_FIELDS).astype(np.float64)
-        self._data(frame).objects = [(r[0:3].copy(), Twist(r[3:6].copy(), float(r[6]), r[7:10].copy()))
-                                     for r in rows]
+        (a stream resumed by another process): the next estimate equals an uninterrupted run. A
+        state of the earlier format (10 fields, no header: a session saved before an upgrade)
+        gives the priors only; its next frame then runs every separation."""
+        data = bytes(data)
+        if data.startswith(self._STATE_MAGIC):
+            body, fields_ = data[len(self._STATE_MAGIC):], self._OBJECT_FIELDS
+        else:
+            body, fields_ = data, self._LEGACY_FIELDS
+        if len(body) % (8 * fields_):
+            raise ValueError(f"rigid state: {len(body)} bytes is not a whole number of objects of {fields_} "
+                             "float64 fields")
+        rows = np.frombuffer(body, "<f8").reshape(-1, fields_).astype(np.float64)
+        d = self._data(frame)
+        d.objects = [(r[0:3].copy(), Twist(r[3:6].copy(), float(r[6]), r[7:10].copy())) for r in rows]
+        d.object_info = [(int(r[10]), int(r[11])) for r in rows] if fields_ == self._OBJECT_FIELDS else None
 
     def _clusters(self, pts: np.ndarray) -> np.ndarray:
         """26-connected voxel components: (M,) label per point, 1..K (see :func:`voxel_components`)."""
@@ -505,7 +533,8 @@ class RigidFlowEstimator:
 
         t_nbs = time.perf_counter()
         k = int(labels.max()) if labels.size else 0
-        priors = self._priors(window, d0, k)
+        prior_info: dict = {}
+        priors = self._priors(window, d0, k, prior_info)
         counts = np.bincount(labels, minlength=k + 1)
         far_frac = np.zeros(k + 1)
         far_masks = []  # per neighbour: points with no partner there (ego motion removed)
@@ -546,14 +575,22 @@ class RigidFlowEstimator:
                         jobs += [(part, d, path + (j,)) for j, (part, _, d) in
                                  enumerate(self._resplit(pts, members, lab, depth, far_masks))]
                     continue
-                keep = self._moving_part(m, pts[members], times[members], regions, depth)
-                if keep is not None:  # part of the cluster is static background: fit the rest again
+                info = prior_info.get(lab) if depth == 0 else None
+                skip = (info is not None and 0 <= info[1] < cfg.tracked_separation_every - 1
+                        and abs(members.size / max(info[0], 1) - 1.0) <= cfg.tracked_size_slack)
+                if skip:  # a tracked object that nothing static has joined (RigidConfig)
+                    self._count("separations_skipped")
+                    since = info[1] + 1
+                else:
+                    keep = self._moving_part(m, pts[members], times[members], regions, depth)
+                    since = 0 if keep is None else -1
+                if not skip and keep is not None:  # part of the cluster is static background: fit the rest again
                     members = members[keep]
                     m, _ = self._cluster_velocity(pts[members], times[members], nbs, T, rng,
                                                   own=own, prior=prior)
                     if m is None:
                         continue
-                out.append((depth, path, members, m))
+                out.append((depth, path, members, m, since))
             return out
 
         t_screens = time.perf_counter()
@@ -572,7 +609,8 @@ class RigidFlowEstimator:
         found = sorted((r for part in parts for r in part), key=lambda r: (r[0], r[1]))
         owner = np.full(d0.points.shape[0], -1, np.int64)  # object per clustered point
         inside_rows = np.nonzero(inside)[0]
-        for _, _, members, m in found:
+        object_info = []
+        for _, _, members, m, since in found:
             self._count("moving")
             motion = twist_transform(m, T)
             p = pts[members]
@@ -582,6 +620,7 @@ class RigidFlowEstimator:
             owner[inside_rows[members]] = len(transforms)
             transforms.append(motion)
             objects.append((p.mean(axis=0), m))
+            object_info.append((int(members.size), int(since)))
         t_clusters = time.perf_counter()
         if transforms and d0.low.size:
             self._rescue_low(cur, d0, owner, transforms, residual, dynamic, cluster)
@@ -592,6 +631,7 @@ class RigidFlowEstimator:
                              "clusters": t_clusters - t_screens, "rescue": t_end - t_clusters,
                              "clusters_tried": len(todo)}
         d0.objects = objects
+        d0.object_info = object_info
         motions = ObjectMotions(cluster, np.asarray(transforms, np.float64).reshape(-1, 4, 4))
         return FlowEstimate(residual, dynamic, motions)
 
@@ -662,7 +702,7 @@ class RigidFlowEstimator:
             src.partners.pop(next(iter(src.partners)))
         return pts, j
 
-    def _priors(self, window: FrameWindow, d0: _FrameData, k: int) -> dict[int, Twist]:
+    def _priors(self, window: FrameWindow, d0: _FrameData, k: int, info: dict | None = None) -> dict[int, Twist]:
         """Motion priors per frame-t cluster from the objects estimated on frame t−1 (when this
         estimator did so, i.e. when frames are processed in order, as every path of this project
         does): each object's centre is carried forward by its own motion into frame t's ego frame
@@ -676,7 +716,7 @@ class RigidFlowEstimator:
         dt = (window.cur.timestamp_ns - prev.timestamp_ns) * 1e-9
         rot = window.cur_T_prev[:3, :3]
         out: dict[int, Twist] = {}
-        for centre, m in dp.objects:
+        for idx, (centre, m) in enumerate(dp.objects):
             moved = twist_transform(m, dt)
             c_t = transform_points(window.cur_T_prev, (moved[:3, :3] @ centre + moved[:3, 3])[None])[0]
             d, j = d0.tree.query(c_t.astype(np.float64), k=1, distance_upper_bound=self.cfg.prior_reach_m)
@@ -685,6 +725,8 @@ class RigidFlowEstimator:
             lab = int(d0.labels[j])
             if lab <= k and lab not in out:
                 out[lab] = Twist(rot @ m.v, m.w, c_t.astype(np.float64))
+                if info is not None and dp.object_info is not None and idx < len(dp.object_info):
+                    info[lab] = dp.object_info[idx]
         return out
 
     def _reverse_screen(self, d0: _FrameData, nbs, k: int) -> np.ndarray:

@@ -87,6 +87,55 @@ def test_tracked_objects_take_the_prior_shortcut_and_move_as_with_the_search():
     assert np.percentile(np.linalg.norm(a.residual_flow[same] - b.residual_flow[same], axis=1), 95) < 0.05
 
 
+def test_tracked_objects_skip_the_separation_at_most_n_minus_1_frames_in_a_row(monkeypatch):
+    """``tracked_separation_every``: a cluster claiming a frame t−1 object whose separation found
+    nothing, of about its size, skips step 11 — at most n − 1 frames in a row per track; 0 and 1
+    never skip; the points moved are those of the run that always separates."""
+    from himo_lib.estimators import rigid as R
+
+    sc = simulate("truck", frames=6, seed=3, scenario="highway")
+    runs = {}
+    for every in (0, 1, 2, 3):
+        est = build_estimator("rigid", threads=1, tracked_separation_every=every)
+        calls = []
+        real = R.RigidFlowEstimator._moving_part
+        monkeypatch.setattr(R.RigidFlowEstimator, "_moving_part",
+                            lambda self, *a, _r=real, _c=calls: _c.append(1) or _r(self, *a))
+        flows = [est.estimate(window(sc, i)) for i in range(len(sc))]
+        runs[every] = (est.stats.get("separations_skipped", 0), len(calls), flows)
+        monkeypatch.setattr(R.RigidFlowEstimator, "_moving_part", real)
+    assert runs[0][0] == runs[1][0] == 0 and runs[0][1] == runs[1][1]
+    assert 0 < runs[2][0] < runs[3][0]  # every 2nd frame: fewer skips than every 3rd
+    for every in (2, 3):  # each skip is one separation fewer
+        assert runs[every][0] + runs[every][1] >= runs[0][1] - 5
+    for a, b in zip(runs[3][2], runs[0][2]):
+        assert np.mean(a.dynamic == b.dynamic) >= 0.995
+
+
+def test_rigid_state_carries_the_separation_record_and_reads_the_earlier_format():
+    from himo_lib.estimators.rigid import RigidFlowEstimator
+
+    sc = simulate("truck", frames=3, seed=3, scenario="highway")
+    est = build_estimator("rigid", threads=1)
+    for i in range(2):
+        est.estimate(window(sc, i))
+    state = est.carry_state(sc.frames[1])
+    assert state.startswith(RigidFlowEstimator._STATE_MAGIC)
+    info = est._cache[id(sc.frames[1])].object_info
+    assert info and all(n > 0 and since >= -1 for n, since in info)
+    fresh = build_estimator("rigid", threads=1)
+    fresh.restore_state(sc.frames[1], state)
+    assert fresh._cache[id(sc.frames[1])].object_info == info
+    # a state saved by the earlier format (10 fields, no header): the priors, no record
+    rows = np.frombuffer(state[len(RigidFlowEstimator._STATE_MAGIC):], "<f8").reshape(-1, 12)
+    old = build_estimator("rigid", threads=1)
+    old.restore_state(sc.frames[1], np.ascontiguousarray(rows[:, :10]).tobytes())
+    d = old._cache[id(sc.frames[1])]
+    assert len(d.objects) == len(info) and d.object_info is None
+    with pytest.raises(ValueError, match="whole number of objects of 12"):
+        old.restore_state(sc.frames[1], RigidFlowEstimator._STATE_MAGIC + b"\0" * 20)
+
+
 def test_a_cluster_search_scores_no_twist_twice(monkeypatch):
     """Where the prior's shortcut fails and the search runs, static's and the prior's exact scores
     of the shortcut are reused, not computed again (the same sample, regions and motion)."""
