@@ -52,6 +52,9 @@ For cities (issue 10: slow, long and turning movers among parked cars, poles and
     A motion that leaves more than ``max_moving_cost`` of the cluster unexplained is refused.
     A cluster of more than ``separate_max_points`` points votes with a sample of them (every k-th,
     and every point of a part with few in the sample): the same CDE/MPE on every benchmark row.
+    A tracked object (step 12) whose separation found nothing in frame t−1 and whose size has not
+    changed (``tracked_size_slack``) is not separated again, for at most
+    ``tracked_separation_every`` − 1 frames in a row.
 12. **Motion prior from the sequence**: the objects found on frame t−1 (when frames are estimated
     in order, as every path of this project does) are carried into frame t by their own motion;
     the cluster each lands on gets that motion as a candidate, and a motion that agrees with it is
@@ -215,9 +218,9 @@ class RigidConfig:
     #: step 11 for tracked objects: a cluster that claims a frame t−1 object (its prior) whose own
     #: separation found no static part, and whose point count is within ``tracked_size_slack`` of
     #: that object's, skips the separation (nothing new can have joined it), but at most
-    #: ``tracked_separation_every`` − 1 frames in a row (0 or 1: never skipped). On the benchmark
-    #: scenes 25–50 % of the separations, −5…−14 % per frame, every CDE/MPE row equal or better
-    #: (docs/RESULTS.md, eleventh session)
+    #: ``tracked_separation_every`` − 1 frames in a row (0 or 1: never skipped). On the seed-0
+    #: benchmark scenes the separations of 31–41 % of the moving clusters, −2…−8 % per frame, every
+    #: CDE/MPE row equal or better (docs/RESULTS.md, eleventh session)
     tracked_separation_every: int = 3
     tracked_size_slack: float = 0.15
 
