@@ -439,6 +439,119 @@ def _grid_any(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, out):
 
 
 @_jit
+def _grid_nn_shells(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
+    """:func:`_grid_nn` on a grid of cells smaller than the gate (``cell`` < ``gate``): the same
+    nearest point within ``gate`` (the same distances; among points at exactly equal distance
+    another may be taken, as the cells are visited in another order), found in shells of cells
+    around the query's own — shell k holds the cells k steps away — and stopped once the best
+    distance is below the nearest any later shell can hold ((k − 1)·cell); inside a shell a cell
+    is read only when its box is closer than the best so far.
+
+    Why: at a wide gate (the ICP's first, 1 m) on a dense surface a gate-sized cell holds tens of
+    points, and each query reads its own cell whole although its nearest point is a few
+    centimetres away; at 0.4 m cells it reads a few small cells instead (the ICP −18 %)."""
+    g2 = gate * gate
+    n_ref = ref.shape[0]
+    mode = _grid_mode(cols, dims)
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    reach = np.int64(np.ceil(gate / cell))
+    for i in range(q.shape[0]):
+        best = g2
+        bj = -1
+        qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
+        f0 = (qx - lo[0]) / cell
+        f1 = (qy - lo[1]) / cell
+        f2 = (qz - lo[2]) / cell
+        c0, c1, c2 = np.floor(f0), np.floor(f1), np.floor(f2)
+        if (c0 < -reach or c1 < -reach or c2 < -reach or c0 > n0 - 1 + reach or c1 > n1 - 1 + reach
+                or c2 > n2 - 1 + reach):
+            d[i] = np.inf
+            j[i] = n_ref
+            continue
+        i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
+        # distances from the query to its cell's lower / upper faces, per axis
+        lo0, hi0 = (f0 - c0) * cell, (c0 + 1 - f0) * cell
+        lo1, hi1 = (f1 - c1) * cell, (c1 + 1 - f1) * cell
+        lo2, hi2 = (f2 - c2) * cell, (c2 + 1 - f2) * cell
+        for k in range(reach + 1):
+            if k >= 2 and best <= ((k - 1) * cell) ** 2:
+                break  # every cell of shell k and beyond is farther than the best
+            for a in range(-k, k + 1):
+                x = i0 + a
+                if x < 0 or x >= n0:
+                    continue
+                ga = 0.0 if a == 0 else ((-a - 1) * cell + lo0 if a < 0 else (a - 1) * cell + hi0)
+                b0 = ga * ga
+                if b0 >= best:
+                    continue
+                for b in range(-k, k + 1):
+                    y = i1 + b
+                    if y < 0 or y >= n1:
+                        continue
+                    gb = 0.0 if b == 0 else ((-b - 1) * cell + lo1 if b < 0 else (b - 1) * cell + hi1)
+                    b1 = b0 + gb * gb
+                    if b1 >= best:
+                        continue
+                    cs, ce = _column(cols, mode, n1, n2, x, y)
+                    if cs == ce:
+                        continue
+                    # inside the shell's (x, y) square only its two z faces belong to shell k
+                    zstep = 2 * k if (k > 0 and abs(a) < k and abs(b) < k) else 1
+                    c = -k
+                    while c <= k:
+                        z = i2 + c
+                        if z >= 0 and z < n2:
+                            gc = 0.0 if c == 0 else ((-c - 1) * cell + lo2 if c < 0 else (c - 1) * cell + hi2)
+                            if b1 + gc * gc < best:
+                                s, e = _cell_in(skeys, cols, mode, cs, ce, (x * n1 + y) * n2 + z)
+                                for p in range(s, e):
+                                    dx = qx - sref[p, 0]
+                                    dy = qy - sref[p, 1]
+                                    dz = qz - sref[p, 2]
+                                    dd = dx * dx + dy * dy + dz * dz
+                                    if dd < best:
+                                        best = dd
+                                        bj = order[p]
+                        c += zstep
+        if bj >= 0:
+            d[i] = np.sqrt(best)
+            j[i] = bj
+        else:
+            d[i] = np.inf
+            j[i] = n_ref
+
+
+@_jit_inline
+def _grid_nn_cell(q, ref, ag, cell, gate, d, j):
+    """Nearest ``ref`` point within ``gate`` of every ``q`` point on the grid ``ag`` of ``ref``
+    built with edge ``cell`` (≤ gate): :func:`_grid_nn` when the two are equal, else the shells."""
+    if cell >= gate:
+        _grid_nn(q, ref, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], gate, gate, d, j)
+    else:
+        _grid_nn_shells(q, ref, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], cell, gate, d, j)
+
+
+@_jit
+def _nn_cell(q, ref, gate, cell):
+    """:func:`_nn` on a grid of ``min(cell, gate)`` cells (:func:`_grid_nn_shells`)."""
+    d = np.empty(q.shape[0])
+    j = np.empty(q.shape[0], np.int64)
+    if ref.shape[0] == 0:
+        d[:] = np.inf
+        j[:] = 0
+        return d, j
+    cell = min(cell, gate)
+    _grid_nn_cell(q, ref, _grid_build(ref, cell), cell, gate, d, j)
+    return d, j
+
+
+#: Cell edge of the ICP's nearest-neighbour grids (metres; gates above it are searched in shells of
+#: cells, :func:`_grid_nn_shells`): 0.4 m was the fastest of 0.25–1.0 m on 646 ICPs of city and
+#: highway frames (0.5 m and 0.3 m within 3 %)
+ICP_CELL = 0.4
+
+
+@_jit
 def _nn(q, ref, gate):
     d = np.empty(q.shape[0])
     j = np.empty(q.shape[0], np.int64)
@@ -610,20 +723,21 @@ def _icp_normal_nb(a, ta, pb, tb, vx, vy, vz, w, cx, cy, gate):
     if a.shape[0] == 0 or pb.shape[0] == 0:
         return np.zeros((3, 3)), np.zeros(3)
     ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
-    return _icp_normal_core(a, ta, ap, _grid_build(ap, gate), pb, tb, vx, vy, vz, w, cx, cy, gate)
+    cell = min(gate, ICP_CELL)
+    return _icp_normal_core(a, ta, ap, _grid_build(ap, cell), cell, pb, tb, vx, vy, vz, w, cx, cy, gate)
 
 
 @_jit
-def _icp_normal_core(a, ta, ap, ag, pb, tb, vx, vy, vz, w, cx, cy, gate):
+def _icp_normal_core(a, ta, ap, ag, cell, pb, tb, vx, vy, vz, w, cx, cy, gate):
     """:func:`_icp_normal_nb` with the compensated cluster ``ap`` and its index given (one per
-    iteration for every neighbour frame); ``a`` and ``pb`` non-empty."""
+    iteration for every neighbour frame; cells of ``cell`` ≤ gate); ``a`` and ``pb`` non-empty."""
     bp = _at0_nb(pb, tb, vx, vy, vz, w, cx, cy)
     ata = np.zeros((3, 3))
     atb = np.zeros(3)
-    d1, j1 = _nn(ap, bp, gate)
+    d1, j1 = _nn_cell(ap, bp, gate, cell)
     d2 = np.empty(bp.shape[0])
     j2 = np.empty(bp.shape[0], np.int64)
-    _grid_nn(bp, ap, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], gate, gate, d2, j2)
+    _grid_nn_cell(bp, ap, ag, cell, gate, d2, j2)
     for direction in range(2):
         if direction == 0:
             n, P, tP, Q, tQ, dd, jj = a.shape[0], a, ta, pb, tb, d1, j1
@@ -1590,12 +1704,14 @@ def _icp_refine_nb(a, ta, pb, tb, seg, vx, vy, vz, w, cx, cy, gates, n_par, ridg
         atb = np.zeros(3)
         if a.shape[0]:
             ap = _at0_nb(a, ta, vx, vy, vz, w, cx, cy)
-            ag = _grid_build(ap, gate)
+            cell = min(gate, ICP_CELL)
+            ag = _grid_build(ap, cell)
             for r in range(seg.shape[0] - 1):
                 s, e = seg[r], seg[r + 1]
                 if e == s:
                     continue
-                ata_r, atb_r = _icp_normal_core(a, ta, ap, ag, pb[s:e], tb[s:e], vx, vy, vz, w, cx, cy, gate)
+                ata_r, atb_r = _icp_normal_core(a, ta, ap, ag, cell, pb[s:e], tb[s:e], vx, vy, vz, w, cx, cy,
+                                                gate)
                 ata += ata_r
                 atb += atb_r
         if ata[0, 0] <= 1e-12:

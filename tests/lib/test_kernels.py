@@ -43,6 +43,25 @@ def test_gated_nn_equals_kdtree(nq, nr, ext, gate):
     assert np.isinf(d[:5]).all() and (j[:5] == nr).all()
 
 
+@pytest.mark.parametrize("cell,gate", [(0.4, 1.0), (0.4, 0.65), (0.3, 0.3), (0.25, 1.2), (0.4, 0.8)])
+def test_shell_search_on_fine_cells_equals_kdtree(cell, gate):
+    """The ICP's neighbour search on cells finer than its gate (:func:`_grid_nn_shells`): the
+    KD-tree's nearest point within the gate, for dense surfaces, sparse points, queries on cell
+    faces (a grid of the cell's multiples) and queries far outside the grid."""
+    rng = np.random.default_rng(int(gate * 100 + cell * 10))
+    for nq, nr, ext, flat in [(400, 3000, 4.0, 0.3), (300, 60, 6.0, 1.0), (50, 1, 1.0, 1.0), (200, 800, 20.0, 0.05)]:
+        q, r = _clouds(rng, nq, nr, ext, flat)
+        q[:20] = np.round(q[:20] / cell) * cell  # exactly on cell faces
+        r[:20] = np.round(r[:20] / cell) * cell
+        q[20:25] += 1000.0
+        d_ref, j_ref = cKDTree(r).query(q, k=1, distance_upper_bound=gate)
+        d, j = K._nn_cell(q, r, gate, cell)
+        assert np.array_equal(np.isfinite(d), np.isfinite(d_ref)), (nq, nr)
+        np.testing.assert_allclose(d[np.isfinite(d)], d_ref[np.isfinite(d_ref)], rtol=0, atol=1e-12)
+        assert np.array_equal(j, j_ref), (nq, nr)
+        assert np.isfinite(d_ref).any() or nr == 1
+
+
 def test_frame_grid_queries_equal_kdtree_on_both_paths():
     rng = np.random.default_rng(3)
     q, r = _clouds(rng, K._PARALLEL_MIN + 500, 30000, 60.0, flat=0.1)
