@@ -763,15 +763,30 @@ def _icp_normal_core(a, ta, ap, ag, cell, pb, tb, vx, vy, vz, w, cx, cy, gate):
     return ata, atb
 
 
+#: a vote pair is left before its divisions beyond this factor of vmax·|Δt| (:func:`_vote_hist_nb`)
+_VOTE_REACH = 1.0 + 1e-9
+
+
 @_jit
 def _vote_hist_nb(a, ta, pts, t, vmax, b, nb, hist):
+    """Each (sample, point) pair votes for the velocity (Δx, Δy) / Δt when it is below vmax on
+    both axes. A pair clearly beyond vmax on one axis (|Δ| > vmax·|Δt|·(1 + 1e-9)) is left before
+    the divisions: its quotient, rounded, is beyond vmax too (the margin is ~10⁷ roundings), so
+    the same pairs vote (a third to a half of a city region's pairs are that far)."""
     for i in range(a.shape[0]):
         for k in range(pts.shape[0]):
             dt = t[k] - ta[i]
             if not abs(dt) > 0.01:
                 continue
-            ux = (pts[k, 0] - a[i, 0]) / dt
-            uy = (pts[k, 1] - a[i, 1]) / dt
+            lim = vmax * abs(dt) * _VOTE_REACH
+            dx = pts[k, 0] - a[i, 0]
+            if abs(dx) > lim:
+                continue
+            dy = pts[k, 1] - a[i, 1]
+            if abs(dy) > lim:
+                continue
+            ux = dx / dt
+            uy = dy / dt
             if abs(ux) < vmax and abs(uy) < vmax:
                 ix = min(max(np.int64(np.floor((ux + vmax) / b)), 0), nb - 1)
                 iy = min(max(np.int64(np.floor((uy + vmax) / b)), 0), nb - 1)
@@ -787,8 +802,15 @@ def _vote_hist_rows_nb(a, ta, pts, t, rows, vmax, b, nb, hist):
             dt = t[k] - ta[i]
             if not abs(dt) > 0.01:
                 continue
-            ux = (pts[k, 0] - a[i, 0]) / dt
-            uy = (pts[k, 1] - a[i, 1]) / dt
+            lim = vmax * abs(dt) * _VOTE_REACH
+            dx = pts[k, 0] - a[i, 0]
+            if abs(dx) > lim:
+                continue
+            dy = pts[k, 1] - a[i, 1]
+            if abs(dy) > lim:
+                continue
+            ux = dx / dt
+            uy = dy / dt
             if abs(ux) < vmax and abs(uy) < vmax:
                 ix = min(max(np.int64(np.floor((ux + vmax) / b)), 0), nb - 1)
                 iy = min(max(np.int64(np.floor((uy + vmax) / b)), 0), nb - 1)

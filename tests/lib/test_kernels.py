@@ -386,6 +386,37 @@ def test_vote_histogram_numba_equals_numpy():
     assert np.array_equal(hists["numpy"], hists["numba"])
 
 
+def test_vote_pairs_at_the_speed_limit_vote_as_in_numpy():
+    """The compiled vote leaves pairs clearly beyond vmax before dividing: pairs within a few
+    roundings of ±vmax on either axis (and far beyond it) must vote exactly as NumPy's."""
+    vmax, b, nb = 50.0, 0.5, 200
+    rng = np.random.default_rng(9)
+    a = rng.normal(size=(6, 3))
+    ta = rng.uniform(0.0, 0.1, 6)
+    dt = np.r_[0.1, -0.1, 0.0137, -0.09, 0.2]
+    f = np.r_[1 - 1e-15, 1 - 3e-16, 1.0, 1 + 2e-16, 1 + 1e-15, 1 + 1e-10, 1 + 1e-9, 1 + 2e-9, 1.5, 0.999, 0.0]
+    pts, t = [], []
+    for i in range(a.shape[0]):
+        for d in dt:
+            for fx in f:
+                for fy in (0.0, 0.5, -fx):
+                    for sx in (1.0, -1.0):
+                        pts.append(a[i] + [sx * vmax * abs(d) * fx, vmax * abs(d) * fy, 0.0])
+                        t.append(ta[i] + d)
+    pts, t = np.array(pts), np.array(t)
+    hists = {}
+    for name in ("numpy", "numba"):
+        h = np.zeros(nb * nb)
+        with K.use_backend(name):
+            K.vote_hist(a, ta, pts, t, vmax, b, nb, h)
+            h2 = np.zeros(nb * nb)
+            K.vote_hist(a, ta, pts, t, vmax, b, nb, h2, rows=np.arange(pts.shape[0])[::-1].copy())
+        assert np.array_equal(h, h2), name
+        hists[name] = h
+    assert hists["numpy"].sum() > 100
+    assert np.array_equal(hists["numpy"], hists["numba"])
+
+
 def test_vote_histogram_of_some_rows_equals_the_histogram_of_their_copies():
     """``rows=``: the votes of pts[rows] read in place, on both backends, rows in any order."""
     rng = np.random.default_rng(5)
