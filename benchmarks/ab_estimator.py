@@ -13,7 +13,7 @@ temporary folder (its numba kernels compile there once, ~1 min); the working tre
 as ``himo_lib``. ``same flow`` compares the two versions' residual flow and dynamic masks bit for bit.
 
     python benchmarks/ab_estimator.py --base a352a54 [--reps 5] [--frames 5] [--data ../shared/data]
-                                      [--scenes highway,real]
+                                      [--scenes highway,real] [--new-options prior_icp_gates=0]
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import io
+import json
 import os
 import statistics
 import subprocess
@@ -66,9 +67,9 @@ def scenes_of(pkg: str, frames: int, data: Path) -> dict:
     return out
 
 
-def run(pkg: str, scene) -> tuple[float, list]:
+def run(pkg: str, scene, options: dict | None = None) -> tuple[float, list]:
     est = importlib.import_module(pkg + ".estimators")
-    e = est.build_estimator("rigid", threads=1)
+    e = est.build_estimator("rigid", threads=1, **(options or {}))
     flows = []
     t = time.perf_counter()
     for i in range(len(scene)):
@@ -83,7 +84,13 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=5)
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--scenes", default="", help="comma-separated words: only the scenes whose name holds one")
+    ap.add_argument("--new-options", default="", help="key=value,... options of the working tree's `rigid` "
+                    "(e.g. an option that restores the base's behaviour: the exact part of a change)")
     args = ap.parse_args()
+    new_opts = {}
+    for kv in filter(None, args.new_options.split(",")):
+        key, _, value = kv.partition("=")
+        new_opts[key.strip()] = json.loads(value)
     sys.path.insert(0, str(ROOT))
     tmp = Path(tempfile.mkdtemp(prefix="himo_ab_"))
     extract(args.base, tmp)
@@ -97,15 +104,16 @@ def main() -> int:
     same = {}
     for name in names:  # compile, warm the caches, compare the flows
         _, fb = run("himo_base", scenes["himo_base"][name])
-        _, fn = run("himo_lib", scenes["himo_lib"][name])
+        _, fn = run("himo_lib", scenes["himo_lib"][name], new_opts)
         same[name] = all(np.array_equal(a.residual_flow, b.residual_flow) and np.array_equal(a.dynamic, b.dynamic)
                          for a, b in zip(fb, fn))
     times: dict = {}
     for r in range(args.reps):
         for name in names:
             for p in (pkgs if r % 2 == 0 else pkgs[::-1]):
-                times.setdefault((p, name), []).append(run(p, scenes[p][name])[0])
-    print(f"base {args.base} vs working tree; {args.reps} alternated repetitions, {args.frames} frames, one core, "
+                times.setdefault((p, name), []).append(run(p, scenes[p][name], new_opts if p == "himo_lib" else None)[0])
+    opts = f" with {args.new_options}" if new_opts else ""
+    print(f"base {args.base} vs working tree{opts}; {args.reps} alternated repetitions, {args.frames} frames, one core, "
           f"`rigid` threads=1; date {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}\n")
     print("| data | base s/frame | new s/frame | new ÷ base | same flow |")
     print("|---|---|---|---|---|")
