@@ -645,9 +645,9 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
     for i in range(sub.shape[0]):
         qa[i] = ap[sub[i]]
     # the sample's nearest kept points within g: only kept points inside the sample's box grown
-    # by g can be one, so the grid is built over those (the same distances, a minimum over the
+    # by g can be one, so the grid is laid over that box (the same distances, a minimum over the
     # same candidates; the kept box is up to 2 m wider on every side)
-    d_ab, _ = _nn(qa, _in_box_nb(bl, qa, g), g)
+    d_ab = _nn_dist_boxed(qa, bl, g)
     s = sub.shape[0]
     if n_keep > s:
         step = (n_keep - 1) / (s - 1) if s > 1 else 0.0
@@ -673,6 +673,124 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
         out += n_out / d.shape[0]
         dist += tot / d.shape[0]
     return out / 2 + tie * (dist / 2 / g)
+
+
+#: :func:`_nn_dist_boxed` lays its own table over at most this many cells (else the general grid)
+_BOXED_MAX_CELLS = 1 << 21
+
+
+@_jit
+def _nn_dist_boxed(q, p, g):
+    """Distance from each ``q`` point to its nearest ``p`` point closer than ``g`` (inf where
+    none): :func:`_nn` to the ``p`` inside the box of ``q`` grown by ``g`` (:func:`_in_box_nb`),
+    with the grid laid over that box — known before ``p`` is read — and filled by a counting sort
+    in one pass over ``p``: no copy of the box's points and no bounds pass over them. Only the
+    distances: each is the minimum of the same expression over the same candidates (the points
+    within ``g``, which the query's own and 26 neighbour cells hold), whichever grid holds them.
+    The exact score's sample → region direction, ~40 % of a score before (city sweeps)."""
+    nq = q.shape[0]
+    d = np.full(nq, np.inf)
+    if nq == 0 or p.shape[0] == 0:
+        return d
+    lo = np.empty(3)
+    hi = np.empty(3)
+    for k in range(3):
+        lo[k] = q[0, k]
+        hi[k] = q[0, k]
+    for i in range(1, nq):
+        for k in range(3):
+            lo[k] = min(lo[k], q[i, k])
+            hi[k] = max(hi[k], q[i, k])
+    for k in range(3):  # the arithmetic of _in_box_nb: the same box
+        lo[k] = lo[k] - g
+        hi[k] = hi[k] + g
+    dims = np.empty(3, np.int64)
+    n_cells = 1
+    for k in range(3):
+        span = (hi[k] - lo[k]) / g
+        if not span < 4.0 * _BOXED_MAX_CELLS:  # (also a non-finite box)
+            return _nn(q, _in_box_nb(p, q, g), g)[0]
+        dims[k] = np.int64(np.floor(span)) + 1
+        n_cells *= dims[k]
+        if n_cells > _BOXED_MAX_CELLS:
+            return _nn(q, _in_box_nb(p, q, g), g)[0]
+    n1, n2 = dims[1], dims[2]
+    m = p.shape[0]
+    key = np.empty(m, np.int64)
+    cols = np.zeros(n_cells + 1, np.int64)
+    n = 0
+    for i in range(m):
+        x, y, z = p[i, 0], p[i, 1], p[i, 2]
+        if x >= lo[0] and x <= hi[0] and y >= lo[1] and y <= hi[1] and z >= lo[2] and z <= hi[2]:
+            # (x − lo) ≤ (hi − lo) in floating point too (rounding is monotonic): inside dims
+            kk = ((np.int64(np.floor((x - lo[0]) / g)) * n1 + np.int64(np.floor((y - lo[1]) / g))) * n2
+                  + np.int64(np.floor((z - lo[2]) / g)))
+            key[i] = kk
+            cols[kk + 1] += 1
+            n += 1
+        else:
+            key[i] = -1
+    if n == 0:
+        return d
+    for c in range(n_cells):
+        cols[c + 1] += cols[c]
+    nxt = cols[:-1].copy()
+    sp = np.empty((n, 3))
+    for i in range(m):
+        kk = key[i]
+        if kk >= 0:
+            r = nxt[kk]
+            sp[r, 0], sp[r, 1], sp[r, 2] = p[i, 0], p[i, 1], p[i, 2]
+            nxt[kk] = r + 1
+    g2 = g * g
+    n0 = dims[0]
+    for i in range(nq):
+        qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
+        f0 = (qx - lo[0]) / g
+        f1 = (qy - lo[1]) / g
+        f2 = (qz - lo[2]) / g
+        c0, c1, c2 = np.floor(f0), np.floor(f1), np.floor(f2)
+        i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
+        lo0, hi0 = ((f0 - c0) * g) ** 2, ((c0 + 1 - f0) * g) ** 2
+        lo1, hi1 = ((f1 - c1) * g) ** 2, ((c1 + 1 - f1) * g) ** 2
+        lo2, hi2 = ((f2 - c2) * g) ** 2, ((c2 + 1 - f2) * g) ** 2
+        best = g2
+        for rnd in range(2):  # round 0: the own cell; round 1: the 26 others closer than the best
+            for a in range(-1, 2):
+                x = i0 + a
+                if x < 0 or x >= n0:
+                    continue
+                b0 = lo0 if a < 0 else (hi0 if a > 0 else 0.0)
+                if rnd == 1 and b0 >= best:
+                    continue
+                for b in range(-1, 2):
+                    if rnd == 0 and (a != 0 or b != 0):
+                        continue
+                    y = i1 + b
+                    if y < 0 or y >= n1:
+                        continue
+                    b1 = b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0))
+                    if rnd == 1 and b1 >= best:
+                        continue
+                    for c in range(-1, 2):
+                        if (rnd == 0) != (a == 0 and b == 0 and c == 0):
+                            continue
+                        z = i2 + c
+                        if z < 0 or z >= n2:
+                            continue
+                        if rnd == 1 and b1 + (lo2 if c < 0 else (hi2 if c > 0 else 0.0)) >= best:
+                            continue
+                        cell = (x * n1 + y) * n2 + z
+                        for r in range(cols[cell], cols[cell + 1]):
+                            dx = qx - sp[r, 0]
+                            dy = qy - sp[r, 1]
+                            dz = qz - sp[r, 2]
+                            dd = dx * dx + dy * dy + dz * dz
+                            if dd < best:
+                                best = dd
+        if best < g2:
+            d[i] = np.sqrt(best)
+    return d
 
 
 @_jit

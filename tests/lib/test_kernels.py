@@ -62,6 +62,29 @@ def test_shell_search_on_fine_cells_equals_kdtree(cell, gate):
         assert np.isfinite(d_ref).any() or nr == 1
 
 
+def test_boxed_distances_equal_the_grid_over_the_box_points_and_the_kdtree():
+    """The exact score's sample → region distances (:func:`_nn_dist_boxed`, its own grid over the
+    sample's box): bit for bit the distances of the grid built over the points inside that box,
+    and the KD-tree's, for surfaces, points on the box's faces, none inside, and a box too large
+    for its table (the general path)."""
+    rng = np.random.default_rng(17)
+    g = 0.3
+    for nq, nr, ext, flat in [(80, 4000, 8.0, 0.3), (150, 300, 3.0, 1.0), (1, 50, 1.0, 1.0), (80, 5, 10.0, 1.0)]:
+        q, r = _clouds(rng, nq, nr, ext, flat)
+        lo, hi = q.min(axis=0) - g, q.max(axis=0) + g
+        r[:4] = [lo, hi, [lo[0], hi[1], lo[2]], [hi[0], lo[1], hi[2]]]  # on the box's corners
+        got = K._nn_dist_boxed(q, r, g)
+        ref = K._nn(q, K._in_box_nb(r, q, g), g)[0]
+        assert np.array_equal(got, ref), (nq, nr)
+        d_kd = cKDTree(r).query(q, k=1, distance_upper_bound=g)[0]
+        assert np.array_equal(np.isfinite(got), np.isfinite(d_kd))
+        np.testing.assert_allclose(got[np.isfinite(got)], d_kd[np.isfinite(d_kd)], rtol=0, atol=1e-12)
+    q = np.array([[0.0, 0.0, 0.0], [5e5, 5e5, 0.0]])  # ~10^12 cells: the general path
+    r = np.array([[0.1, 0.0, 0.0], [5e5, 5e5, 0.2], [3.0, 0.0, 0.0]])
+    np.testing.assert_array_equal(K._nn_dist_boxed(q, r, g), [0.1, np.sqrt(0.2 ** 2)])
+    assert np.isinf(K._nn_dist_boxed(q, r[2:], g)).all() and K._nn_dist_boxed(q[:0], r, g).size == 0
+
+
 def test_frame_grid_queries_equal_kdtree_on_both_paths():
     rng = np.random.default_rng(3)
     q, r = _clouds(rng, K._PARALLEL_MIN + 500, 30000, 60.0, flat=0.1)
