@@ -596,12 +596,15 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
             hi[k] = max(hi[k], ap[i, k])
     big = max(g, margin)
     m = rp.shape[0]
-    crop = np.empty((m, 3))
-    lab = np.empty(m, np.int64)
-    touch = np.zeros(m, np.bool_)
+    # one pass: the rows inside the box grown by max(g, margin) (their compensated points are not
+    # stored: the keep pass below computes them again, the same arithmetic, for the rows it keeps)
+    # and the clusters touching the box grown by g
+    rows = np.empty(m, np.int64)
     n = 0
     max_lab = 0
     any_touch = False
+    touched = np.empty(m, np.int64)
+    n_t = 0
     for i in range(m):
         ux = vx - w * (rp[i, 1] - cy)
         uy = vy + w * (rp[i, 0] - cx)
@@ -611,36 +614,39 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
         if (bx < lo[0] - big or bx > hi[0] + big or by < lo[1] - big or by > hi[1] + big
                 or bz < lo[2] - big or bz > hi[2] + big):
             continue
-        crop[n, 0], crop[n, 1], crop[n, 2] = bx, by, bz
-        lab[n] = rl[i]
-        if lab[n] > max_lab:
-            max_lab = lab[n]
+        rows[n] = i
+        li = rl[i]
+        if li > max_lab:
+            max_lab = li
         if not (bx < lo[0] - g or bx > hi[0] + g or by < lo[1] - g or by > hi[1] + g
                 or bz < lo[2] - g or bz > hi[2] + g):
-            touch[n] = True
+            touched[n_t] = li
+            n_t += 1
             any_touch = True
         n += 1
     if not any_touch:
         return -1.0
     hit = np.zeros(max_lab + 1, np.bool_)
-    for i in range(n):
-        if touch[i]:
-            hit[lab[i]] = True
-    keep = np.empty(n, np.int64)
+    for t in range(n_t):
+        hit[touched[t]] = True
+    bl = np.empty((n, 3))
     n_keep = 0
-    for i in range(n):
-        if not hit[lab[i]]:
+    for r in range(n):
+        i = rows[r]
+        if not hit[rl[i]]:
             continue
+        ux = vx - w * (rp[i, 1] - cy)
+        uy = vy + w * (rp[i, 0] - cx)
+        bx = rp[i, 0] - rt[i] * ux
+        by = rp[i, 1] - rt[i] * uy
+        bz = rp[i, 2] - rt[i] * vz
         if margin < g:
-            bx, by, bz = crop[i, 0], crop[i, 1], crop[i, 2]
             if (bx < lo[0] - margin or bx > hi[0] + margin or by < lo[1] - margin
                     or by > hi[1] + margin or bz < lo[2] - margin or bz > hi[2] + margin):
                 continue
-        keep[n_keep] = i
+        bl[n_keep, 0], bl[n_keep, 1], bl[n_keep, 2] = bx, by, bz
         n_keep += 1
-    bl = np.empty((n_keep, 3))
-    for i in range(n_keep):
-        bl[i] = crop[keep[i]]
+    bl = bl[:n_keep]
     qa = np.empty((sub.shape[0], 3))
     for i in range(sub.shape[0]):
         qa[i] = ap[sub[i]]
@@ -685,9 +691,10 @@ def _nn_dist_boxed(q, p, g):
     none): :func:`_nn` to the ``p`` inside the box of ``q`` grown by ``g`` (:func:`_in_box_nb`),
     with the grid laid over that box — known before ``p`` is read — and filled by a counting sort
     in one pass over ``p``: no copy of the box's points and no bounds pass over them. Only the
-    distances: each is the minimum of the same expression over the same candidates (the points
-    within ``g``, which the query's own and 26 neighbour cells hold), whichever grid holds them.
-    The exact score's sample → region direction, ~40 % of a score before (city sweeps)."""
+    distances: each is the minimum of the same expression over the points within ``g``, which
+    the query's 3×3×3 cells hold (read as nine (x, y) columns, each one run of consecutive rows),
+    whichever grid holds them and in whatever order. The exact score's sample → region
+    direction, ~40 % of a score before (city sweeps)."""
     nq = q.shape[0]
     d = np.full(nq, np.inf)
     if nq == 0 or p.shape[0] == 0:
@@ -753,9 +760,12 @@ def _nn_dist_boxed(q, p, g):
         i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
         lo0, hi0 = ((f0 - c0) * g) ** 2, ((c0 + 1 - f0) * g) ** 2
         lo1, hi1 = ((f1 - c1) * g) ** 2, ((c1 + 1 - f1) * g) ** 2
-        lo2, hi2 = ((f2 - c2) * g) ** 2, ((c2 + 1 - f2) * g) ** 2
         best = g2
-        for rnd in range(2):  # round 0: the own cell; round 1: the 26 others closer than the best
+        # a column's three cells around the query's z are consecutive rows of the sorted points:
+        # one run per (x, y) column, the query's own first, the other 8 when closer than the best
+        zs = max(i2 - 1, 0)
+        ze = min(i2 + 1, n2 - 1)
+        for rnd in range(2):
             for a in range(-1, 2):
                 x = i0 + a
                 if x < 0 or x >= n0:
@@ -764,30 +774,21 @@ def _nn_dist_boxed(q, p, g):
                 if rnd == 1 and b0 >= best:
                     continue
                 for b in range(-1, 2):
-                    if rnd == 0 and (a != 0 or b != 0):
+                    if (rnd == 0) != (a == 0 and b == 0):
                         continue
                     y = i1 + b
                     if y < 0 or y >= n1:
                         continue
-                    b1 = b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0))
-                    if rnd == 1 and b1 >= best:
+                    if rnd == 1 and b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0)) >= best:
                         continue
-                    for c in range(-1, 2):
-                        if (rnd == 0) != (a == 0 and b == 0 and c == 0):
-                            continue
-                        z = i2 + c
-                        if z < 0 or z >= n2:
-                            continue
-                        if rnd == 1 and b1 + (lo2 if c < 0 else (hi2 if c > 0 else 0.0)) >= best:
-                            continue
-                        cell = (x * n1 + y) * n2 + z
-                        for r in range(cols[cell], cols[cell + 1]):
-                            dx = qx - sp[r, 0]
-                            dy = qy - sp[r, 1]
-                            dz = qz - sp[r, 2]
-                            dd = dx * dx + dy * dy + dz * dz
-                            if dd < best:
-                                best = dd
+                    base = (x * n1 + y) * n2
+                    for r in range(cols[base + zs], cols[base + ze + 1]):
+                        dx = qx - sp[r, 0]
+                        dy = qy - sp[r, 1]
+                        dz = qz - sp[r, 2]
+                        dd = dx * dx + dy * dy + dz * dz
+                        if dd < best:
+                            best = dd
         if best < g2:
             d[i] = np.sqrt(best)
     return d
