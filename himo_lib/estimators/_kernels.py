@@ -394,6 +394,90 @@ def _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, d, j):
 
 
 @_jit
+def _grid_dist(q, ref, lo, dims, order, skeys, cols, sref, gate, d):
+    """The distances of :func:`_grid_nn` alone (cell = gate; inf where none within the gate),
+    for callers that read no index: each (x, y) column's three cells around the query's z are
+    one run of consecutive sorted rows (with a cell table: two lookups; with a column table: two
+    bisections inside the column), so a query reads nine runs instead of 27 cells, the own
+    column first and the others only when their box is closer than the best so far. The minimum
+    of the same expression over the same points within the gate: the same distances. Grids
+    without a table (2) go through :func:`_grid_nn`."""
+    mode = _grid_mode(cols, dims)
+    if mode == 2:
+        j = np.empty(q.shape[0], np.int64)
+        _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, gate, gate, d, j)
+        return
+    g2 = gate * gate
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    for i in range(q.shape[0]):
+        best = g2
+        qx, qy, qz = q[i, 0], q[i, 1], q[i, 2]
+        f0 = (qx - lo[0]) / gate
+        f1 = (qy - lo[1]) / gate
+        f2 = (qz - lo[2]) / gate
+        c0, c1, c2 = np.floor(f0), np.floor(f1), np.floor(f2)
+        if c0 < -1 or c1 < -1 or c2 < -1 or c0 > n0 or c1 > n1 or c2 > n2:
+            d[i] = np.inf
+            continue
+        i0, i1, i2 = np.int64(c0), np.int64(c1), np.int64(c2)
+        zs = max(i2 - 1, 0)
+        ze = min(i2 + 1, n2 - 1)
+        if zs > ze:
+            d[i] = np.inf
+            continue
+        lo0, hi0 = ((f0 - c0) * gate) ** 2, ((c0 + 1 - f0) * gate) ** 2
+        lo1, hi1 = ((f1 - c1) * gate) ** 2, ((c1 + 1 - f1) * gate) ** 2
+        for rnd in range(2):
+            for a in range(-1, 2):
+                x = i0 + a
+                if x < 0 or x >= n0:
+                    continue
+                b0 = lo0 if a < 0 else (hi0 if a > 0 else 0.0)
+                if rnd == 1 and b0 >= best:
+                    continue
+                for b in range(-1, 2):
+                    if (rnd == 0) != (a == 0 and b == 0):
+                        continue
+                    y = i1 + b
+                    if y < 0 or y >= n1:
+                        continue
+                    if rnd == 1 and b0 + (lo1 if b < 0 else (hi1 if b > 0 else 0.0)) >= best:
+                        continue
+                    base = (x * n1 + y) * n2
+                    if mode == 0:
+                        s, e = cols[base + zs], cols[base + ze + 1]
+                    else:
+                        cs, ce = cols[x * n1 + y], cols[x * n1 + y + 1]
+                        if cs == ce:
+                            continue
+                        k_lo, k_hi = base + zs, base + ze
+                        s, e = cs, ce
+                        while s < e:  # first row with key >= k_lo
+                            mid = (s + e) >> 1
+                            if skeys[mid] < k_lo:
+                                s = mid + 1
+                            else:
+                                e = mid
+                        e = ce
+                        lo_e = s
+                        while lo_e < e:  # first row with key > k_hi
+                            mid = (lo_e + e) >> 1
+                            if skeys[mid] <= k_hi:
+                                lo_e = mid + 1
+                            else:
+                                e = mid
+                        e = lo_e
+                    for r in range(s, e):
+                        dx = qx - sref[r, 0]
+                        dy = qy - sref[r, 1]
+                        dz = qz - sref[r, 2]
+                        dd = dx * dx + dy * dy + dz * dz
+                        if dd < best:
+                            best = dd
+        d[i] = np.sqrt(best) if best < g2 else np.inf
+
+
+@_jit
 def _grid_any(q, ref, lo, dims, order, skeys, cols, sref, cell, gate, out):
     """out[i] = the index of *a* ``ref`` point closer than ``gate`` (≤ cell) to ``q[i]``, the
     first one found (own column first), or ``len(ref)`` when there is none."""
@@ -663,8 +747,7 @@ def _cost_term_core(ap, ag, sub, rp, rt, rl, vx, vy, vz, w, cx, cy, g, margin, t
             bs[k] = bl[idx]
         bl = bs
     d_ba = np.empty(bl.shape[0])
-    j_ba = np.empty(bl.shape[0], np.int64)
-    _grid_nn(bl, ap, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], g, g, d_ba, j_ba)
+    _grid_dist(bl, ap, ag[0], ag[1], ag[2], ag[3], ag[4], ag[5], g, d_ba)
     out = 0.0
     dist = 0.0
     for d in (d_ab, d_ba):
@@ -1544,18 +1627,17 @@ def match_candidates(points, times, labels, votable, ca, tca: float, lo_count: f
 
 @_jit
 def _quick_terms_nb(base, shifts, ref, lo, dims, order, skeys, cols, sref, g, tie):
-    """:meth:`FrameGrid.quick_terms`, compiled: the same distances (:func:`_grid_nn`) and NumPy's
+    """:meth:`FrameGrid.quick_terms`, compiled: the same distances (:func:`_grid_dist`) and NumPy's
     pairwise mean of them, so the same bits."""
     s = base.shape[0]
     out = np.empty(shifts.shape[0])
     q = np.empty((s, 3))
     d = np.empty(s)
-    j = np.empty(s, np.int64)
     for c in range(shifts.shape[0]):
         for i in range(s):
             for k in range(3):
                 q[i, k] = base[i, k] + shifts[c, k]
-        _grid_nn(q, ref, lo, dims, order, skeys, cols, sref, g, g, d, j)
+        _grid_dist(q, ref, lo, dims, order, skeys, cols, sref, g, d)
         n_in = 0
         for i in range(s):
             if np.isfinite(d[i]):

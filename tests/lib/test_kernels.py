@@ -85,6 +85,34 @@ def test_boxed_distances_equal_the_grid_over_the_box_points_and_the_kdtree():
     assert np.isinf(K._nn_dist_boxed(q, r[2:], g)).all() and K._nn_dist_boxed(q[:0], r, g).size == 0
 
 
+@pytest.mark.parametrize("nr,ext,flat", [(600, 4.0, 0.4),     # a cluster: a table of every cell (mode 0)
+                                         (2000, 25.0, 0.3),   # spread: a table of (x, y) columns (mode 1)
+                                         (30000, 60.0, 0.1),  # a whole frame: columns
+                                         (200, 5.0, 0.0),     # one z layer: the columns are the cells
+                                         (3, 1e6, 1.0)])      # no table (mode 2)
+def test_distance_only_grid_queries_equal_the_nearest_neighbour_search(nr, ext, flat):
+    """:func:`_grid_dist` (nine column runs per query, read by the scores' region → cluster
+    direction and the quick scores) against :func:`_grid_nn`: the same distances bit for bit,
+    on every kind of grid, with queries on cell faces, beside and far outside the grid."""
+    rng = np.random.default_rng(nr)
+    g = 0.3
+    q, r = _clouds(rng, 700, nr, ext, flat)
+    q[:50] = r[rng.integers(0, nr, 50)] + rng.normal(0, 0.05, (50, 3)).clip(-0.1, 0.1)  # near points
+    q[50:60] = np.round(q[50:60] / g) * g
+    q[60:65] = r.min(axis=0) - [0.25, 0.0, 0.1]  # just outside the grid, within the gate
+    q[65:70] += 1e7
+    grid = K._grid_build(r, g)
+    d_ref = np.empty(q.shape[0])
+    j_ref = np.empty(q.shape[0], np.int64)
+    K._grid_nn(q, r, *grid, g, g, d_ref, j_ref)
+    d = np.empty(q.shape[0])
+    K._grid_dist(q, r, *grid, g, d)
+    assert np.array_equal(d, d_ref)
+    assert np.isfinite(d).sum() >= 50 and np.isinf(d[65:70]).all()
+    mode = K._grid_mode(grid[4], grid[1])
+    assert mode == {600: 0, 2000: 1, 30000: 1, 200: 0, 3: 2}[nr]
+
+
 def test_frame_grid_queries_equal_kdtree_on_both_paths():
     rng = np.random.default_rng(3)
     q, r = _clouds(rng, K._PARALLEL_MIN + 500, 30000, 60.0, flat=0.1)
