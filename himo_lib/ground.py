@@ -63,7 +63,38 @@ def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: fl
     """(N,) float64 height of each point above the fitted ground surface (steps 1–4 of the module
     doc), metres; +inf for points farther than ``max_range_m`` or with a non-finite z (never
     ground). :func:`ground_mask_grid` is ``height < height_m``."""
-    p = np.asarray(points, dtype=np.float64)
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    from .estimators import _kernels as _k  # (here: the estimators package imports this module)
+
+    if _k.BACKEND == "numba" and p.shape[0]:
+        return _height_compiled(_k, p, cell_m, window_m, max_range_m, wide_window_m, step_m)
+    return _height_numpy(p, cell_m, window_m, max_range_m, wide_window_m, step_m)
+
+
+#: coarse cells of the occlusion check: 4×4 fine cells
+_COARSE = 4
+
+
+def _height_compiled(_k, p, cell_m, window_m, max_range_m, wide_window_m, step_m) -> np.ndarray:
+    """:func:`_height_numpy` with the rasterisation, the coarse raster and the per-point lookups
+    compiled (``himo_lib.estimators._kernels``; the openings stay SciPy's): the same arithmetic,
+    so the same heights (tests), 17 → ~7 ms on a 118k-point highway frame."""
+    rows, gi, gj, s0, s1, zmin = _k._ground_raster_nb(p, float(max_range_m), float(cell_m))
+    if not rows.size:
+        return np.full(p.shape[0], np.inf)
+    zmin = zmin.reshape(s0, s1)
+    surface = _opening(zmin, max(3, int(round(window_m / cell_m)) | 1))
+    f = 0
+    wide = surface[:1, :1]
+    if wide_window_m > 0:
+        f = _COARSE
+        wide = _opening(_k._coarse_min_nb(zmin, f), max(3, int(round(wide_window_m / (f * cell_m))) | 1))
+    return _k._ground_heights_nb(p, rows, gi, gj, surface, np.ascontiguousarray(wide), f, float(step_m),
+                                 p.shape[0])
+
+
+def _height_numpy(p, cell_m, window_m, max_range_m, wide_window_m, step_m) -> np.ndarray:
+    """:func:`height_above_ground` in NumPy (the twin of the compiled path, and its test oracle)."""
     n = p.shape[0]
     out = np.full(n, np.inf)
     if n == 0:
@@ -85,7 +116,7 @@ def height_above_ground(points: np.ndarray, *, cell_m: float = 0.5, window_m: fl
     k = max(3, int(round(window_m / cell_m)) | 1)
     surface = _opening(zmin, k)
     if wide_window_m > 0:
-        f = 4  # coarse cells of 4×4 fine cells
+        f = _COARSE
         pad = (-shape[0] % f, -shape[1] % f)
         z = np.pad(zmin, ((0, pad[0]), (0, pad[1])), constant_values=np.inf)
         coarse = z.reshape(z.shape[0] // f, f, z.shape[1] // f, f).min(axis=3).min(axis=1)

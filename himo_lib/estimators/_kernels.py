@@ -2305,6 +2305,77 @@ def icp_regions(a, ta, regions: "JoinedRegions", v, w, c, g: float, margin: floa
     return np.array([vx, vy, vz]), float(w)
 
 
+# ------------------------------------------------------------------------------ ground fit
+@_jit
+def _ground_raster_nb(p, max_range, cell):
+    """Steps 1 of :func:`himo_lib.ground.height_above_ground` in two passes over the points: the
+    rows within ``max_range`` (xy) with a finite z, their raster cells (i, j) from the lowest x
+    and y among them, and the raster of lowest z (inf where no return), flat. The same
+    arithmetic as the NumPy code (``hypot``, ``floor((x − lo) / cell)``, minima), so the same
+    values."""
+    n = p.shape[0]
+    rows = np.empty(n, np.int64)
+    m = 0
+    lo0 = np.inf
+    lo1 = np.inf
+    for i in range(n):
+        if np.hypot(p[i, 0], p[i, 1]) <= max_range and np.isfinite(p[i, 2]):
+            rows[m] = i
+            m += 1
+            lo0 = min(lo0, p[i, 0])
+            lo1 = min(lo1, p[i, 1])
+    gi = np.empty(m, np.int64)
+    gj = np.empty(m, np.int64)
+    s0 = 0
+    s1 = 0
+    for k in range(m):
+        r = rows[k]
+        a = np.int64(np.floor((p[r, 0] - lo0) / cell))
+        b = np.int64(np.floor((p[r, 1] - lo1) / cell))
+        gi[k] = a
+        gj[k] = b
+        s0 = max(s0, a + 1)
+        s1 = max(s1, b + 1)
+    zmin = np.full(s0 * s1, np.inf)
+    for k in range(m):
+        c = gi[k] * s1 + gj[k]
+        z = p[rows[k], 2]
+        if z < zmin[c]:
+            zmin[c] = z
+    return rows[:m].copy(), gi, gj, s0, s1, zmin
+
+
+@_jit
+def _coarse_min_nb(z, f):
+    """The minimum of every f×f block of the raster z (blocks past its edge padded with inf):
+    ``np.pad(z, inf)`` then two reshaped minima, in one pass."""
+    c0 = (z.shape[0] + f - 1) // f
+    c1 = (z.shape[1] + f - 1) // f
+    out = np.full((c0, c1), np.inf)
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            v = z[i, j]
+            if v < out[i // f, j // f]:
+                out[i // f, j // f] = v
+    return out
+
+
+@_jit
+def _ground_heights_nb(p, rows, gi, gj, surface, wide, f, step, n):
+    """Steps 4–5: each raster point's height above the fine surface at its cell, or above the
+    coarse one where the fine one stands more than ``step`` above it; inf for the other rows."""
+    out = np.full(n, np.inf)
+    for k in range(rows.shape[0]):
+        fine = surface[gi[k], gj[k]]
+        if f > 0:
+            w = wide[gi[k] // f, gj[k] // f]
+            at = w if fine - w > step else fine
+        else:
+            at = fine
+        out[rows[k]] = p[rows[k], 2] - at
+    return out
+
+
 def warmup() -> float:
     """Compile (or load from the disk cache) every kernel with the argument types the estimator
     passes; returns the seconds it took. Installs and images run it once so that no request pays
@@ -2346,6 +2417,9 @@ def warmup() -> float:
     balls.region_arrays(grid.points, np.zeros(n), 0.1, np.ones(n, np.int64), np.ones(n, np.int64))
     gather_region(np.arange(3), b, tb, np.ones(60, np.int64), np.zeros(60, np.int64), 1)
     extents(a)
+    rows, gi, gj, s0, s1, zmin = _ground_raster_nb(a * 10.0, 150.0, 0.5)  # the ground fit's kernels
+    z2 = zmin.reshape(s0, s1)
+    _ground_heights_nb(a, rows, gi, gj, z2, np.ascontiguousarray(_coarse_min_nb(z2, 4)), 4, 0.8, a.shape[0])
     return time.perf_counter() - t0
 
 

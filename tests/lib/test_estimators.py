@@ -234,6 +234,35 @@ def test_height_above_ground_equals_the_fit_on_filled_rasters():
             assert np.array_equal(height_above_ground(p, **kw), _height_with_filled_raster(p, **kw)), kw
 
 
+def test_compiled_ground_fit_equals_its_numpy_twin():
+    """The ground fit's compiled rasterisation, coarse raster and lookups against the NumPy code
+    (``_height_numpy``): the same heights bit for bit, on simulated frames, a cloud with
+    non-finite and far points, one point, and nothing in range."""
+    from himo_lib import ground as G
+    from himo_lib.estimators import _kernels as K
+    from himo_lib.sim import simulate
+
+    if K.numba is None:
+        pytest.skip("numba is not installed")
+    rng = np.random.default_rng(8)
+    odd = rng.uniform(-200, 200, (3000, 3))
+    odd[:10, 2] = np.nan
+    odd[10:20, 0] = np.inf
+    odd[20:30] = [150.0, 0.0, 0.3]  # exactly at the range limit
+    clouds = [simulate(rig=rig, frames=1, seed=2, scenario=sc).frames[0].points
+              for sc in ("highway", "urban") for rig in ("av2", "truck")]
+    clouds += [odd, np.array([[1.0, 2.0, 0.1]]), np.array([[500.0, 0.0, 0.0]])]
+    for p in clouds:
+        p64 = np.ascontiguousarray(p, np.float64)
+        for kw in ({}, {"wide_window_m": 0.0}, {"cell_m": 0.3, "window_m": 6.0}):
+            args = (kw.get("cell_m", 0.5), kw.get("window_m", 10.0), 150.0, kw.get("wide_window_m", 40.0), 0.8)
+            got = G._height_compiled(K, p64, *args)
+            assert np.array_equal(got, G._height_numpy(p64, *args)), (len(p), kw)
+    with K.use_backend("numpy"):
+        ref = G.height_above_ground(clouds[0])
+    assert np.array_equal(G.height_above_ground(clouds[0]), ref)
+
+
 def test_twist_transform_is_the_exponential_of_the_velocity_field():
     from himo_lib.estimators.rigid import Twist, twist_transform
     from himo_lib.geometry import se3_exp
