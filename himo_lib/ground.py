@@ -1,7 +1,8 @@
 """Ground removal for inputs without a ground mask (reference-method.md §3.1 step 2).
 
 The reference runs ``linefit`` on sensor-centred points. We use a grid fit instead, which needs no
-compiled dependency and is robust to the large vehicles of highway scenes:
+compiled dependency (its loops run compiled when numba is there — ``himo_lib.estimators._kernels``,
+the same heights as the NumPy code, its twin) and is robust to the large vehicles of highway scenes:
 
 1. rasterise the points on an xy grid (``cell_m``), keeping each cell's lowest z;
 2. a grey-scale **opening** of that raster (min filter, then max filter, window ``window_m``)

@@ -6,7 +6,8 @@ frame: the exact two-directional outlier score of one motion against one neighbo
 nearest-neighbour distances between small point sets (:func:`gated_nn`). In NumPy each is a
 dozen array calls on a few hundred points plus a KD-tree build, so Python overhead dominates; the
 numba versions fuse them into one call (a sorted-cell hash with the gate as the cell edge instead
-of a KD-tree). Around them, the steps that were still a dozen NumPy calls per cluster are single
+of a KD-tree; the ICP's wide gates on finer cells searched in shells, and distance-only queries where
+no index is read). Around them, the steps that were still a dozen NumPy calls per cluster are single
 calls too (issue 13): the regions' ball queries (:class:`BallIndex`, in the KD-tree's own order),
 the centre-matching candidates (:func:`match_candidates`, NumPy's pairwise means reproduced), the
 quick scores (:meth:`FrameGrid.quick_terms`), the static/moving separation (:func:`separation`),
