@@ -79,7 +79,7 @@ _COARSE = 4
 def _height_compiled(_k, p, cell_m, window_m, max_range_m, wide_window_m, step_m) -> np.ndarray:
     """:func:`_height_numpy` with the rasterisation, the coarse raster and the per-point lookups
     compiled (``himo_lib.estimators._kernels``; the openings stay SciPy's): the same arithmetic,
-    so the same heights (tests), 17 → ~7 ms on a 118k-point highway frame."""
+    so the same heights (tests); 22.8 → 10.4 ms on a 118k-point highway frame (one run)."""
     rows, gi, gj, s0, s1, zmin = _k._ground_raster_nb(p, float(max_range_m), float(cell_m))
     if not rows.size:
         return np.full(p.shape[0], np.inf)
