@@ -54,13 +54,18 @@ def main() -> int:
 
     in_kernels = [0.0]
 
-    def kernel_timer(fn):
+    per_kernel, kernel_calls = collections.Counter(), collections.Counter()
+
+    def kernel_timer(name, fn):
         def timed(*a, **kw):
             t = time.perf_counter()
             try:
                 return fn(*a, **kw)
             finally:
-                in_kernels[0] += time.perf_counter() - t
+                dt = time.perf_counter() - t
+                in_kernels[0] += dt
+                per_kernel[name] += dt
+                kernel_calls[name] += 1
         return timed
 
     total, kernels, calls = collections.Counter(), collections.Counter(), collections.Counter()
@@ -85,7 +90,7 @@ def main() -> int:
         obj = getattr(K, name)
         if hasattr(obj, "py_func"):  # a numba dispatcher
             saved[(K, name)] = obj
-            setattr(K, name, kernel_timer(obj))
+            setattr(K, name, kernel_timer(name, obj))
     for name in METHODS:
         saved[(R.RigidFlowEstimator, name)] = getattr(R.RigidFlowEstimator, name)
         setattr(R.RigidFlowEstimator, name, method_timer(name, getattr(R.RigidFlowEstimator, name)))
@@ -94,7 +99,7 @@ def main() -> int:
     try:
         for i in range(len(scene)):
             if i == 1:  # frame 0 has no motion priors: not counted
-                total.clear(), kernels.clear(), calls.clear(), steps.clear()
+                total.clear(), kernels.clear(), calls.clear(), steps.clear(), per_kernel.clear(), kernel_calls.clear()
             est.estimate(window(scene, i))
             steps.update({k: v for k, v in est.last_timings.items() if k != "clusters_tried"})
     finally:
@@ -109,6 +114,11 @@ def main() -> int:
     for name, t in total.most_common():
         print(f"| `{name}` | {1e3 * t / n:.1f} | {1e3 * kernels[name] / n:.1f} | {1e3 * (t - kernels[name]) / n:.1f} | "
               f"{calls[name] / n:.0f} |")
+    print()
+    print("| kernel (called from Python) | ms/frame | calls/frame | µs/call |")
+    print("|---|---|---|---|")
+    for name, t in per_kernel.most_common(15):
+        print(f"| `{name}` | {1e3 * t / n:.1f} | {kernel_calls[name] / n:.0f} | {1e6 * t / kernel_calls[name]:.0f} |")
     return 0
 
 

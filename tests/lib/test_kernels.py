@@ -915,6 +915,19 @@ def test_search_profile_benchmark_splits_kernels_from_the_interpreter():
         assert kernels >= 0 and interp >= -0.05 and abs(kernels + interp - total) <= 0.15, name
     assert rows["_cluster_velocity"][0] >= rows["_accept"][0] >= rows["_refine"][0] > 0
     assert rows["_refine"][1] > 0.5 * rows["_refine"][0]  # the ICP is compiled: mostly kernel time
+    kernels = {}
+    for line in out.stdout.splitlines():  # the per-kernel table: ms/frame, calls/frame, µs/call
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 4 and cells[0].startswith("`_"):
+            kernels[cells[0].strip("`")] = [float(c) for c in cells[1:]]
+    assert "_icp_regions_nb" in kernels and "_exact_costs_nb" in kernels, sorted(kernels)
+    for name, (ms, calls, us) in kernels.items():
+        assert ms >= 0 and calls >= 0, name
+        if calls >= 5:  # (µs/call from unrounded figures: a row of ~1 call rounds too coarsely)
+            assert abs(us - 1e3 * ms / calls) <= 0.05 * us + 2, name
+    assert sum(ms for ms, _, _ in kernels.values()) <= sum(r[1] for n, r in rows.items()
+                                                           if n in ("_cluster_velocity", "_data", "_partners",
+                                                                    "_neighbour", "_resplit", "_moving_part")) + 1.0
 
 
 def test_ab_benchmark_compares_a_commit_with_the_working_tree():
