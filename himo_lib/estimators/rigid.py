@@ -4,7 +4,7 @@ Pipeline per frame t (window t−1, t, t+1; paper Sec. IV; reference-method.md �
 ICP-Flow baseline it improves on):
 
 1. **Ground removal**: the input's mask, else :func:`himo_lib.ground.ground_mask_grid`.
-2. **Clustering**: non-ground points within ``max_range_m`` are voxelised (``voxel_m``) and split
+2. **Clustering**: non-ground points within ``index_range_m`` are voxelised (``voxel_m``) and split
    into 26-connected voxel components (sparse: memory grows with the point count, never with the
    coordinate extent). The smeared or doubled copies of a moving object overlap,
    so they land in one cluster.
@@ -130,7 +130,16 @@ class RigidConfig:
     """Options of the ``rigid`` estimator; every one has a working default."""
 
     voxel_m: float = 0.6  #: clustering voxel edge, metres
-    max_range_m: float = 80.0  #: points farther (xy) get no object motion; far above/below: ignored
+    #: clusters' points farther (xy) get no object motion. 70 m: beyond it what the search moves is
+    #: mostly static (simulation, 15 scenes: 16 % of the points it moved at 70–80 m truly move, and
+    #: the flow error there falls 14.7 → 9.3 cm without it; the real AV2 log: nothing found there),
+    #: for 12–14 % of the search time (docs/RESULTS.md, thirteenth session; was 80 m)
+    max_range_m: float = 70.0
+    #: points within max(this, ``max_range_m`` + ``max_speed_mps``·0.3 s) (xy, and in height) are
+    #: clustered and indexed: the regions of clusters near ``max_range_m`` hold what moves in from
+    #: beyond, and the frame's index (whose order decides which points the searches sample) is the
+    #: one the 80 m range had: the flow of clusters inside 70 m is unchanged (tests; docs/RESULTS.md)
+    index_range_m: float = 95.0
     min_cluster_points: int = 10
     max_speed_mps: float = 50.0
     min_speed_mps: float = 1.0  #: slower clusters are static
@@ -248,7 +257,7 @@ class RigidConfig:
 _MAX_THREADS = 64
 
 #: options of :class:`RigidConfig` that must be > 0 (the others >= 0)
-_POSITIVE = {"voxel_m", "max_range_m", "min_cluster_points", "max_speed_mps", "static_screen_m", "vote_samples",
+_POSITIVE = {"voxel_m", "max_range_m", "index_range_m", "min_cluster_points", "max_speed_mps", "static_screen_m", "vote_samples",
              "vote_region_points", "vote_bin_mps", "vote_peaks", "cost_samples", "inlier_m", "icp_iters",
              "exact_candidates", "max_cluster_points", "max_object_length_m", "max_object_width_m",
              "max_object_height_m", "small_cluster_points", "sweep_max_mps", "sweep_step_mps", "sweep_samples",
@@ -440,7 +449,7 @@ class RigidFlowEstimator:
             if cfg.ground_rescue_m > 0:
                 low = np.nonzero(ground & (height >= cfg.ground_rescue_min_m)
                                  & (np.hypot(p[:, 0], p[:, 1]) <= cfg.max_range_m))[0]
-        reach = cfg.max_range_m + cfg.max_speed_mps * 0.3
+        reach = max(cfg.index_range_m, cfg.max_range_m + cfg.max_speed_mps * 0.3)
         # a box, not a cylinder: points more than ``reach`` above/below the sensor (sky, garbage
         # such as z = 3 km, non-finite values of frames made with Frame.with_) are never
         # clustered, so they cannot cost memory or renumber the clusters of the normal points
