@@ -9,7 +9,9 @@ ICP-Flow baseline it improves on):
    coordinate extent). The smeared or doubled copies of a moving object overlap,
    so they land in one cluster.
 3. **Static screen**: a cluster whose points almost all have a point of *every* neighbour frame
-   (ego motion removed) within ``static_screen_m`` is static and costs nothing more.
+   (ego motion removed) within ``static_screen_m`` is static and costs nothing more. Beyond
+   ``far_field_m`` (50 m) a cluster without a motion prior needs ``far_evidence_frac`` (20 %) of
+   such points: sparse far clusters with less were almost never moving when the search said so.
 4. **Time-aware velocity voting**: a pair (a in frame t fired at τ_a, b in a neighbour frame fired
    at τ_b, both in seconds from frame t's start) votes for u = (b − a)/(τ_b − τ_a). Per-point
    firing times are part of the vote, so the copies of a doubled object vote consistently.
@@ -140,6 +142,14 @@ class RigidConfig:
     #: beyond, and the frame's index (whose order decides which points the searches sample) is the
     #: one the 80 m range had: the flow of clusters inside 70 m is unchanged (tests; docs/RESULTS.md)
     index_range_m: float = 95.0
+    #: a cluster whose centre is this far (xy) or farther, with no motion prior, is searched only
+    #: when at least ``far_evidence_frac`` of its points (or of a neighbour-frame cluster touching
+    #: it) have no partner within ``static_screen_m`` in a neighbour frame: at 50–70 m the clusters
+    #: below 0.2 were 375 of the 3,683 searched in 32 simulated frames, and of the 72 the search
+    #: moved 3 truly moved (64 points right, 6,421 wrong); nearer, such clusters are slow movers
+    #: as often as not, and they stay searched (docs/RESULTS.md, thirteenth session)
+    far_field_m: float = 50.0
+    far_evidence_frac: float = 0.2
     min_cluster_points: int = 10
     max_speed_mps: float = 50.0
     min_speed_mps: float = 1.0  #: slower clusters are static
@@ -564,6 +574,14 @@ class RigidFlowEstimator:
         todo = [lab for lab in np.nonzero(counts >= cfg.min_cluster_points)[0]
                 if not (nbs and far_frac[lab] <= cfg.static_screen_frac
                         and reverse[lab] <= cfg.reverse_screen_frac)]
+        if nbs and todo and cfg.far_field_m < cfg.max_range_m:
+            # far clusters with little motion evidence (RigidConfig.far_field_m): static, unless tracked
+            cx = np.bincount(labels, weights=pts[:, 0], minlength=k + 1) / np.maximum(counts, 1)
+            cy = np.bincount(labels, weights=pts[:, 1], minlength=k + 1) / np.maximum(counts, 1)
+            weak = (np.hypot(cx, cy) >= cfg.far_field_m) & (np.maximum(far_frac, reverse) < cfg.far_evidence_frac)
+            kept = [lab for lab in todo if not weak[lab] or lab in priors]
+            self._count("far_weak", len(todo) - len(kept))
+            todo = kept
         self.stats["clusters"] += int((counts >= cfg.min_cluster_points).sum())
         self.stats["estimated"] += len(todo)
         cluster = np.full(cur.num_points, -1, np.int32)

@@ -43,3 +43,19 @@ def test_nothing_beyond_the_search_range_moves_and_the_near_field_is_unchanged(h
         assert near.dynamic[inside].any()  # (the highway's traffic is found)
         far_moved += int(far.dynamic[r > 70.0].sum())
     assert far_moved > 0  # the 80 m search does move far points here: the comparison can tell them apart
+
+
+def test_far_clusters_without_motion_evidence_are_not_searched(highway):
+    """Beyond ``far_field_m`` (50 m) a cluster with no motion prior needs ``far_evidence_frac`` of
+    its points without a neighbour-frame partner; the near field is not touched."""
+    on, off = build_estimator("rigid", threads=1), build_estimator("rigid", threads=1, far_field_m=1000.0)
+    for i, f in enumerate(highway.frames):
+        a, b = on.estimate(window(highway, i)), off.estimate(window(highway, i))
+        if i == 0:  # no priors yet: every weak far cluster is skipped, and only those
+            assert on.stats["far_weak"] > 0
+            assert off.stats["estimated"] - on.stats["estimated"] == on.stats["far_weak"]
+        near = np.hypot(f.points[:, 0], f.points[:, 1]) < 35.0
+        assert np.array_equal(a.residual_flow[near], b.residual_flow[near]), i
+    assert off.stats.get("far_weak", 0) == 0
+    with pytest.raises(ConfigError, match="far_evidence_frac"):
+        RigidConfig(far_evidence_frac=-0.1)
