@@ -133,14 +133,14 @@ class RigidConfig:
 
     voxel_m: float = 0.6  #: clustering voxel edge, metres
     #: clusters' points farther (xy) get no object motion. 70 m: beyond it what the search moves is
-    #: mostly static (simulation, 15 scenes: 16 % of the points it moved at 70–80 m truly move, and
-    #: the flow error there falls 14.7 → 9.3 cm without it; the real AV2 log: nothing found there),
-    #: for 12–14 % of the search time (docs/RESULTS.md, thirteenth session; was 80 m)
+    #: mostly static (simulation, 12 scenes: 16 % of the points it moved at 70–80 m truly move, 25 %
+    #: on 12 others; the flow error there falls 14.7 → 9.3 cm without it; the real AV2 log: nothing
+    #: found there), for 12–14 % of the search time (docs/RESULTS.md, thirteenth session; was 80 m)
     max_range_m: float = 70.0
     #: points within max(this, ``max_range_m`` + ``max_speed_mps``·0.3 s) (xy, and in height) are
     #: clustered and indexed: the regions of clusters near ``max_range_m`` hold what moves in from
     #: beyond, and the frame's index (whose order decides which points the searches sample) is the
-    #: one the 80 m range had: the flow of clusters inside 70 m is unchanged (tests; docs/RESULTS.md)
+    #: one the 80 m range had: the flow of clusters well inside 70 m is unchanged (tests; docs/RESULTS.md)
     index_range_m: float = 95.0
     #: a cluster whose centre is this far (xy) or farther, with no motion prior, is searched only
     #: when at least ``far_evidence_frac`` of its points (or of a neighbour-frame cluster touching
