@@ -95,11 +95,49 @@ def main() -> int:
         saved[(R.RigidFlowEstimator, name)] = getattr(R.RigidFlowEstimator, name)
         setattr(R.RigidFlowEstimator, name, method_timer(name, getattr(R.RigidFlowEstimator, name)))
     est = build_estimator("rigid", threads=1)
+    # each search's outcome (what a faster path for one kind of cluster could save): the time of
+    # every _cluster_velocity call (callees included) by how it ended
+    outcome_t, outcome_n = collections.Counter(), collections.Counter()
+    flags: dict = {}
+
+    def accept_seen(fn):
+        def seen(self, *a, **kw):
+            m = fn(self, *a, **kw)
+            flags["accepted" if m is not None else "refused"] = True
+            return m
+        return seen
+
+    def by_outcome(fn):
+        def classified(self, *a, **kw):
+            flags.clear()
+            shortcuts = est.stats.get("prior_shortcuts", 0)
+            t = time.perf_counter()
+            m, regions = fn(self, *a, **kw)
+            dt = time.perf_counter() - t
+            if m is not None:
+                kind = "moving, from its prior (shortcut)" if est.stats.get("prior_shortcuts", 0) > shortcuts \
+                    else "moving, searched"
+            elif flags.get("refused"):
+                kind = "static: a candidate refined and refused"
+            elif regions:
+                kind = "static: no candidate beat static"
+            else:
+                kind = "static: not searched (size, no region)"
+            outcome_t[kind] += dt
+            outcome_n[kind] += 1
+            return m, regions
+        return classified
+
+    for name, wrap in (("_accept", accept_seen), ("_cluster_velocity", by_outcome)):
+        if (R.RigidFlowEstimator, name) not in saved:
+            saved[(R.RigidFlowEstimator, name)] = getattr(R.RigidFlowEstimator, name)
+        setattr(R.RigidFlowEstimator, name, wrap(getattr(R.RigidFlowEstimator, name)))
     steps = collections.Counter()
     try:
         for i in range(len(scene)):
             if i == 1:  # frame 0 has no motion priors: not counted
                 total.clear(), kernels.clear(), calls.clear(), steps.clear(), per_kernel.clear(), kernel_calls.clear()
+                outcome_t.clear(), outcome_n.clear()
             est.estimate(window(scene, i))
             steps.update({k: v for k, v in est.last_timings.items() if k != "clusters_tried"})
     finally:
@@ -114,6 +152,13 @@ def main() -> int:
     for name, t in total.most_common():
         print(f"| `{name}` | {1e3 * t / n:.1f} | {1e3 * kernels[name] / n:.1f} | {1e3 * (t - kernels[name]) / n:.1f} | "
               f"{calls[name] / n:.0f} |")
+    print()
+    searched = sum(outcome_t.values()) or 1.0
+    print("| cluster search ended as | searches/frame | ms/frame | ms/search | share |")
+    print("|---|---|---|---|---|")
+    for kind, t in outcome_t.most_common():
+        print(f"| {kind} | {outcome_n[kind] / n:.1f} | {1e3 * t / n:.1f} | {1e3 * t / outcome_n[kind]:.2f} | "
+              f"{100 * t / searched:.0f} % |")
     print()
     print("| kernel (called from Python) | ms/frame | calls/frame | µs/call |")
     print("|---|---|---|---|")

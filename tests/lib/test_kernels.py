@@ -923,11 +923,24 @@ def test_search_profile_benchmark_splits_kernels_from_the_interpreter():
     assert "_icp_regions_nb" in kernels and "_exact_costs_nb" in kernels, sorted(kernels)
     for name, (ms, calls, us) in kernels.items():
         assert ms >= 0 and calls >= 0, name
-        if calls >= 5:  # (µs/call from unrounded figures: a row of ~1 call rounds too coarsely)
-            assert abs(us - 1e3 * ms / calls) <= 0.05 * us + 2, name
+        if calls >= 5 and ms > 0:  # µs/call is printed from unrounded figures: allow the rounding
+            # of ms/frame (to 0.1) and calls/frame (to 1) it is recomputed from here
+            assert abs(us - 1e3 * ms / calls) <= us * (0.5 / calls + 0.05 / ms) * 1.2 + 2, name
     assert sum(ms for ms, _, _ in kernels.values()) <= sum(r[1] for n, r in rows.items()
                                                            if n in ("_cluster_velocity", "_data", "_partners",
                                                                     "_neighbour", "_resplit", "_moving_part")) + 1.0
+    outcomes = {}  # how the searches ended: searches/frame, ms/frame, ms/search, share
+    for line in out.stdout.splitlines():
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        if len(cells) == 5 and cells[0].startswith(("moving", "static")):
+            outcomes[cells[0]] = [float(c.rstrip(" %")) for c in cells[1:]]
+    assert any(k.startswith("moving") for k in outcomes) and any(k.startswith("static") for k in outcomes), outcomes
+    assert abs(sum(r[3] for r in outcomes.values()) - 100) <= 3
+    for kind, (per_frame, ms, per_search, _) in outcomes.items():
+        assert per_frame > 0 and ms >= 0, kind
+        assert abs(per_search * per_frame - ms) <= 0.05 * ms + 0.2, kind
+    # the searches' time is the search method's (both timers wrap the same calls)
+    assert abs(sum(r[1] for r in outcomes.values()) - rows["_cluster_velocity"][0]) <= 0.1 * rows["_cluster_velocity"][0] + 1
 
 
 def test_ab_benchmark_compares_a_commit_with_the_working_tree():
